@@ -1,0 +1,257 @@
+"""The one config tree.  Loaded from YAML (CLI tools) and from ROS parameters (nodes) alike.
+
+Every leaf is a dataclass field whose ``metadata['doc']`` is its description; the nodes declare
+each leaf as a ROS parameter named by its dotted path (``localizer.top_n``) with that text as the
+descriptor, so YAML keys, ROS parameter names and this file never drift apart.
+"""
+from __future__ import annotations
+
+import dataclasses
+import types
+import typing
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import yaml
+
+
+class ConfigError(ValueError):
+    """An invalid config value.  The message names the parameter."""
+
+
+def _f(default, doc: str, choices=None, lo=None, hi=None):
+    meta = {'doc': doc}
+    if choices is not None:
+        meta['choices'] = tuple(choices)
+    if lo is not None:
+        meta['min'] = lo
+    if hi is not None:
+        meta['max'] = hi
+    if isinstance(default, (list, dict)):
+        return field(default_factory=lambda: type(default)(default), metadata=meta)
+    return field(default=default, metadata=meta)
+
+
+@dataclass
+class ModelsConfig:
+    models_dir: str = _f('', "Folder holding manifest.json and the ONNX files ('' = $ANYVISLOC_MODELS or <repo>/models).")
+    provider: str = _f('cpu', "onnxruntime execution provider; falls back to cpu with a warning when missing.",
+                       choices=('cpu', 'cuda', 'tensorrt'))
+    threads: int = _f(0, "onnxruntime intra-op threads (0 = onnxruntime's default).", lo=0)
+
+
+@dataclass
+class GalleryConfig:
+    descriptor: str = _f('effnet_lite0_gem', "Global descriptor: a manifest 'global' model name, or 'vlad'.")
+    altitude_min_m: float = _f(30.0, "Lowest flight height above ground the tiling must cover.", lo=1.0)
+    altitude_max_m: float = _f(300.0, "Highest flight height above ground the tiling must cover.", lo=1.0)
+    hfov_deg: float = _f(70.0, "Horizontal field of view assumed when sizing tiles.", lo=5.0, hi=170.0)
+    overlap: float = _f(0.5, "Fractional overlap between neighbouring tiles of one level.", lo=0.0, hi=0.9)
+    scale_step: float = _f(2 ** 0.5, "Ratio between successive tile ground sizes.", lo=1.1, hi=4.0)
+    tile_px: int = _f(512, "Tile image size in pixels for local features (square).", lo=128, hi=2048)
+    max_levels: int = _f(8, "Upper bound on the number of tile sizes.", lo=1, hi=16)
+    cache_local_features: bool = _f(True, "Extract and cache local features for every tile.")
+    cache_dir: str = _f('', "Gallery cache folder ('' = <scene>/.anyvisloc_cache or the user cache dir).")
+
+
+@dataclass
+class GateConfig:
+    min_inliers: int = _f(25, "Fewest PnP inliers for a FIX.", lo=4)
+    min_inlier_ratio: float = _f(0.10, "Fewest inliers / matches for a FIX.", lo=0.0, hi=1.0)
+    max_reproj_rms_px: float = _f(3.0, "Largest inlier reprojection RMS (raw pixels) for a FIX.", lo=0.1)
+    max_attitude_error_deg: float = _f(10.0, "Largest angle between PnP and IMU camera attitude.", lo=0.1, hi=180.0)
+    max_altitude_error_m: float = _f(15.0, "Largest PnP-vs-prior altitude difference (plus 10 % of height).", lo=0.1)
+    max_speed_mps: float = _f(40.0, "Largest speed implied by the jump from the last fix.", lo=0.1)
+    ambiguity_ratio: float = _f(0.8, "NO_FIX when a distant runner-up has at least this share of the best inliers.",
+                                lo=0.0, hi=1.0)
+    ambiguity_distance_m: float = _f(20.0, "Runner-ups closer than this to the best are not ambiguous.", lo=0.0)
+    max_sigma_m: float = _f(15.0, "Largest 1-sigma horizontal uncertainty for a FIX.", lo=0.01)
+
+
+@dataclass
+class LocalizerConfig:
+    geometry: str = _f('rectify', "Query geometry: 'rectify' (ground-plane homography, ours) or 'baseline' (paper).",
+                       choices=('rectify', 'baseline'))
+    prior: str = _f('yp', "Attitude prior used: yaw+pitch, pitch only, or none.", choices=('yp', 'p', 'unknown'))
+    strategy: str = _f('topn', "Candidate choice: top1, topn (re-rank by inliers), all, or none (direct search).",
+                       choices=('top1', 'topn', 'all', 'none'))
+    top_n: int = _f(5, "Candidates matched for 'topn'.", lo=1, hi=100)
+    extractor: str = _f('xfeat', "Local features: xfeat, aliked_n16rot, aliked_t16, sift, orb.",
+                        choices=('xfeat', 'aliked_n16rot', 'aliked_t16', 'sift', 'orb'))
+    matcher: str = _f('mnn', "Matcher: mnn, lighterglue (xfeat), lightglue (aliked), ratio (sift), hamming (orb).",
+                      choices=('mnn', 'lighterglue', 'lightglue', 'ratio', 'hamming'))
+    top_k: int = _f(2048, "Keypoints per image.", lo=64, hi=8192)
+    query_max_px: int = _f(640, "Longest side of the rectified query.", lo=128, hi=4096)
+    max_gsd_degradation: float = _f(4.0, "Clip the rectified view where the ground resolution is this much worse.",
+                                    lo=1.0, hi=20.0)
+    search_radius_m: float = _f(0.0, "With a position prior, search tiles within this radius (0 = from its sigma).",
+                                lo=0.0)
+    pnp: str = _f('p3p', "Minimal solver inside RANSAC.", choices=('p3p', 'ap3p', 'epnp'))
+    ransac_reproj_px: float = _f(8.0, "RANSAC reprojection threshold, raw pixels (paper: 8).", lo=0.1)
+    ransac_iterations: int = _f(2000, "RANSAC iterations (paper: 2000).", lo=10)
+    ransac_confidence: float = _f(0.999, "RANSAC confidence (paper: 0.999).", lo=0.5, hi=0.999999)
+    refine: str = _f('sqpnp', "Refit on the inliers: sqpnp, lm or none.", choices=('sqpnp', 'lm', 'none'))
+    covariance_scale: float = _f(1.0, "Inflation of the Jacobian covariance, calibrated by NEES (docs).", lo=0.01)
+    sigma_floor_m: float = _f(0.5, "Floor on the horizontal 1-sigma (DSM and map georeferencing error).", lo=0.0)
+    gates: GateConfig = field(default_factory=GateConfig)
+
+
+@dataclass
+class Config:
+    models: ModelsConfig = field(default_factory=ModelsConfig)
+    gallery: GalleryConfig = field(default_factory=GalleryConfig)
+    localizer: LocalizerConfig = field(default_factory=LocalizerConfig)
+
+
+#: Documented presets: 'fast' meets the latency targets, 'accurate' the accuracy ones.
+PRESETS: dict[str, dict] = {
+    'fast': {'localizer': {'extractor': 'xfeat', 'matcher': 'mnn', 'top_k': 2048, 'query_max_px': 640,
+                           'top_n': 5}},
+    'accurate': {'localizer': {'extractor': 'xfeat', 'matcher': 'lighterglue', 'top_k': 2048,
+                               'query_max_px': 768, 'top_n': 5}},
+    'sift': {'localizer': {'extractor': 'sift', 'matcher': 'ratio', 'top_k': 4096}},
+}
+
+
+def _hints(cls) -> dict:
+    return typing.get_type_hints(cls)
+
+
+def _coerce(value, typ, name: str, meta: dict):
+    origin = typing.get_origin(typ)
+    if origin in (typing.Union, types.UnionType):
+        typ = next(a for a in typing.get_args(typ) if a is not type(None))
+    try:
+        if typ is bool:
+            if isinstance(value, str):
+                if value.lower() not in ('true', 'false', '1', '0', 'yes', 'no'):
+                    raise ValueError
+                value = value.lower() in ('true', '1', 'yes')
+            elif not isinstance(value, (bool, int)):
+                raise ValueError
+            value = bool(value)
+        elif typ is int:
+            if isinstance(value, bool) or (isinstance(value, float) and not value.is_integer()):
+                raise ValueError
+            value = int(value)
+        elif typ is float:
+            if isinstance(value, bool):
+                raise ValueError
+            value = float(value)
+            if value != value:
+                raise ValueError
+        elif typ is str:
+            if not isinstance(value, (str, Path)):
+                raise ValueError
+            value = str(value)
+    except (TypeError, ValueError):
+        raise ConfigError(f"parameter '{name}': expected {typ.__name__}, got {value!r}") from None
+    if 'choices' in meta and value not in meta['choices']:
+        raise ConfigError(f"parameter '{name}': {value!r} is not one of {list(meta['choices'])}")
+    if 'min' in meta and value < meta['min']:
+        raise ConfigError(f"parameter '{name}': {value!r} is below the minimum {meta['min']}")
+    if 'max' in meta and value > meta['max']:
+        raise ConfigError(f"parameter '{name}': {value!r} is above the maximum {meta['max']}")
+    return value
+
+
+def _apply(obj, data: dict, prefix: str):
+    if not isinstance(data, dict):
+        raise ConfigError(f"parameter '{prefix.rstrip('.') or '<root>'}': expected a mapping, got {data!r}")
+    hints = _hints(type(obj))
+    names = {f.name: f for f in dataclasses.fields(obj)}
+    for key, value in data.items():
+        name = prefix + key
+        if key not in names:
+            raise ConfigError(f"parameter '{name}': unknown (valid: {sorted(names)})")
+        cur = getattr(obj, key)
+        if dataclasses.is_dataclass(cur):
+            _apply(cur, value, name + '.')
+        else:
+            setattr(obj, key, _coerce(value, hints[key], name, names[key].metadata))
+
+
+def _check_cross(cfg: Config):
+    g = cfg.gallery
+    if g.altitude_min_m > g.altitude_max_m:
+        raise ConfigError("parameter 'gallery.altitude_min_m': must not exceed gallery.altitude_max_m")
+    pairs = {'mnn': ('xfeat', 'aliked_n16rot', 'aliked_t16', 'sift'), 'lighterglue': ('xfeat',),
+             'lightglue': ('aliked_n16rot', 'aliked_t16'), 'ratio': ('sift',), 'hamming': ('orb',)}
+    loc = cfg.localizer
+    if loc.extractor not in pairs[loc.matcher]:
+        raise ConfigError(f"parameter 'localizer.matcher': {loc.matcher!r} cannot match {loc.extractor!r} features "
+                          f"(it takes {list(pairs[loc.matcher])})")
+
+
+def build_config(*layers: dict, preset: str | None = None) -> Config:
+    """Defaults, then the preset, then each layer (nested dicts) in order; validated."""
+    cfg = Config()
+    if preset:
+        if preset not in PRESETS:
+            raise ConfigError(f"preset {preset!r} is unknown (valid: {sorted(PRESETS)})")
+        _apply(cfg, PRESETS[preset], '')
+    for layer in layers:
+        if layer:
+            _apply(cfg, layer, '')
+    _check_cross(cfg)
+    return cfg
+
+
+def load_yaml(path) -> dict:
+    """A YAML file in either plain form or ROS form (``<node>: ros__parameters: {...}``)."""
+    try:
+        data = yaml.safe_load(Path(path).read_text()) or {}
+    except (OSError, yaml.YAMLError) as e:
+        raise ConfigError(f"config file {path}: {e}") from None
+    if not isinstance(data, dict):
+        raise ConfigError(f"config file {path}: top level must be a mapping")
+    merged: dict = {}
+    ros_form = False
+    for value in data.values():
+        if isinstance(value, dict) and 'ros__parameters' in value:
+            ros_form = True
+            merged.update(unflatten(value['ros__parameters']))
+    return merged if ros_form else data
+
+
+def flatten(obj, prefix: str = '') -> dict[str, object]:
+    """Dotted leaf names -> values (the ROS parameter view of the tree)."""
+    out: dict[str, object] = {}
+    for f in dataclasses.fields(obj):
+        v = getattr(obj, f.name)
+        if dataclasses.is_dataclass(v):
+            out.update(flatten(v, prefix + f.name + '.'))
+        else:
+            out[prefix + f.name] = v
+    return out
+
+
+def describe(obj=None, prefix: str = '') -> dict[str, str]:
+    """Dotted leaf names -> description, for ROS ParameterDescriptors and the README."""
+    obj = obj or Config()
+    out: dict[str, str] = {}
+    for f in dataclasses.fields(obj):
+        v = getattr(obj, f.name)
+        if dataclasses.is_dataclass(v):
+            out.update(describe(v, prefix + f.name + '.'))
+        else:
+            out[prefix + f.name] = f.metadata.get('doc', '')
+    return out
+
+
+def unflatten(flat: dict) -> dict:
+    out: dict = {}
+    for key, value in flat.items():
+        node = out
+        parts = key.split('.')
+        for p in parts[:-1]:
+            node = node.setdefault(p, {})
+        if isinstance(value, dict):
+            node.setdefault(parts[-1], {}).update(unflatten(value))
+        else:
+            node[parts[-1]] = value
+    return out
+
+
+def to_dict(cfg) -> dict:
+    return dataclasses.asdict(cfg)

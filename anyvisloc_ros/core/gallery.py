@@ -1,0 +1,338 @@
+"""The gallery: multi-scale tiles of a reference map, one global descriptor per tile, optional
+cached local features per tile, and a versioned, content-keyed cache file.
+
+Tile ground sizes grow in ``scale_step`` (sqrt 2) steps from the nadir footprint at the lowest
+altitude to the rectified oblique footprint at the highest, capped by the map itself.  One
+gallery, built once, serves every query: the localizer rectifies each query to the GSD of the
+level whose tile size matches its footprint (DESIGN.md section 5).
+"""
+from __future__ import annotations
+
+import hashlib
+import json
+import logging
+import math
+import os
+import tempfile
+import zipfile
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import numpy as np
+
+from anyvisloc_ros.config import GalleryConfig
+from anyvisloc_ros.core.features import Features
+from anyvisloc_ros.core.refmap import RasterGrid, ReferenceMap
+
+log = logging.getLogger(__name__)
+
+CACHE_VERSION = 3
+#: The rectified oblique footprint reaches about this many nadir footprints (clipped at 4x GSD loss).
+OBLIQUE_FOOTPRINT_FACTOR = 2.5
+
+
+class GalleryCacheError(RuntimeError):
+    """A cache file is stale or corrupt; callers rebuild."""
+
+
+@dataclass(frozen=True)
+class TileLevel:
+    index: int
+    size_m: float     # tile side on the ground
+    tile_px: int      # tile image side (a multiple of 32)
+    stride_m: float
+
+    @property
+    def gsd(self) -> float:
+        return self.size_m / self.tile_px
+
+
+@dataclass(frozen=True)
+class GalleryKey:
+    """Everything a cache's content depends on.  Any difference makes the cache stale."""
+
+    version: int
+    map_hash: str
+    descriptor_id: str
+    extractor_id: str         # '' when local features are not cached
+    tiling: str               # hash of the tiling parameters
+
+    def to_json(self) -> str:
+        return json.dumps(asdict(self), sort_keys=True)
+
+
+@dataclass
+class Gallery:
+    """Tiles of every level.  Arrays are indexed by tile id."""
+
+    levels: list[TileLevel]
+    centres: np.ndarray        # (N, 2) map-frame tile centres
+    heights: np.ndarray        # (N,) DSM height at the centre (NaN = none)
+    level_of: np.ndarray       # (N,) level index
+    descriptors: np.ndarray    # (N, D) float32, L2-normalized
+    key: GalleryKey
+    feature_kind: str = ''
+    kp_offsets: np.ndarray | None = None   # (N+1,) into the ragged feature arrays
+    keypoints: np.ndarray | None = None    # (M, 2) tile pixels
+    scores: np.ndarray | None = None       # (M,)
+    local_desc: np.ndarray | None = None   # (M, Dl)
+    vlad_centroids: np.ndarray | None = None
+
+    def __len__(self) -> int:
+        return len(self.centres)
+
+    @property
+    def sizes_m(self) -> np.ndarray:
+        return np.array([self.levels[i].size_m for i in self.level_of])
+
+    @property
+    def has_features(self) -> bool:
+        return self.kp_offsets is not None
+
+    def tile_grid(self, tile_id: int) -> RasterGrid:
+        """Pixel <-> map transform of tile ``tile_id``'s image."""
+        lv = self.levels[int(self.level_of[tile_id])]
+        cx, cy = self.centres[tile_id]
+        g = lv.gsd
+        half = (lv.tile_px - 1) / 2.0
+        return RasterGrid(shape=(lv.tile_px, lv.tile_px), res=(g, g), origin=(cx - half * g, cy + half * g))
+
+    def tile_bounds(self, tile_id: int) -> tuple[float, float, float, float]:
+        lv = self.levels[int(self.level_of[tile_id])]
+        cx, cy = self.centres[tile_id]
+        h = lv.size_m / 2.0
+        return cx - h, cy - h, cx + h, cy + h
+
+    def tile_features(self, tile_id: int) -> Features:
+        if not self.has_features:
+            raise GalleryCacheError("this gallery was built without cached local features")
+        a, b = int(self.kp_offsets[tile_id]), int(self.kp_offsets[tile_id + 1])
+        px = self.levels[int(self.level_of[tile_id])].tile_px
+        return Features(keypoints=self.keypoints[a:b], scores=self.scores[a:b], descriptors=self.local_desc[a:b],
+                        image_size=(px, px), kind=self.feature_kind)
+
+    def tiles_of_level(self, level: int) -> np.ndarray:
+        return np.flatnonzero(self.level_of == level)
+
+    def tiles_near(self, xy, radius_m: float, level: int | None = None) -> np.ndarray:
+        d = np.linalg.norm(self.centres - np.asarray(xy, dtype=np.float64).reshape(1, 2), axis=1)
+        ok = d <= radius_m
+        if level is not None:
+            ok &= self.level_of == level
+        return np.flatnonzero(ok)
+
+    def level_for_size(self, size_m: float) -> int:
+        """The level whose tile size is nearest ``size_m`` in log scale."""
+        sizes = np.array([lv.size_m for lv in self.levels])
+        return int(np.argmin(np.abs(np.log(sizes) - math.log(max(size_m, 1e-3)))))
+
+    def manifest(self) -> dict:
+        """The JSON the gallery node publishes beside the tiles."""
+        return {'key': asdict(self.key), 'tiles': len(self), 'descriptor_dim': int(self.descriptors.shape[1]),
+                'levels': [asdict(lv) for lv in self.levels], 'feature_kind': self.feature_kind}
+
+    # -- cache file ------------------------------------------------------------------------
+    def save(self, path) -> Path:
+        """Atomic write of an npz with no object arrays (loadable with allow_pickle=False)."""
+        path = Path(path)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        arrays = {
+            'key': np.array(self.key.to_json()),
+            'levels': np.array([[lv.index, lv.size_m, lv.tile_px, lv.stride_m] for lv in self.levels]),
+            'centres': self.centres, 'heights': self.heights, 'level_of': self.level_of,
+            'descriptors': self.descriptors, 'feature_kind': np.array(self.feature_kind),
+        }
+        for name in ('kp_offsets', 'keypoints', 'scores', 'local_desc', 'vlad_centroids'):
+            v = getattr(self, name)
+            if v is not None:
+                arrays[name] = v
+        fd, tmp = tempfile.mkstemp(dir=path.parent, suffix='.tmp.npz')
+        os.close(fd)
+        try:
+            np.savez(tmp, **arrays)
+            os.replace(tmp, path)
+        finally:
+            if os.path.exists(tmp):
+                os.unlink(tmp)
+        return path
+
+    @classmethod
+    def load(cls, path, expected: GalleryKey | None = None) -> Gallery:
+        """Load a cache; raise GalleryCacheError when it is corrupt or its key differs from ``expected``."""
+        path = Path(path)
+        try:
+            with np.load(path, allow_pickle=False) as z:
+                data = {k: z[k] for k in z.files}
+        except (OSError, ValueError, EOFError, zipfile.BadZipFile, KeyError) as e:
+            raise GalleryCacheError(f"gallery cache {path} is unreadable ({e})") from None
+        try:
+            key = GalleryKey(**json.loads(str(data['key'])))
+            lv = data['levels']
+            levels = [TileLevel(int(r[0]), float(r[1]), int(r[2]), float(r[3])) for r in lv]
+            g = cls(levels=levels, centres=data['centres'], heights=data['heights'],
+                    level_of=data['level_of'].astype(np.int64), descriptors=data['descriptors'], key=key,
+                    feature_kind=str(data['feature_kind']),
+                    kp_offsets=data.get('kp_offsets'), keypoints=data.get('keypoints'), scores=data.get('scores'),
+                    local_desc=data.get('local_desc'), vlad_centroids=data.get('vlad_centroids'))
+        except (KeyError, TypeError, ValueError, IndexError) as e:
+            raise GalleryCacheError(f"gallery cache {path} is missing or has malformed fields ({e})") from None
+        n = len(g.centres)
+        shapes_ok = (g.centres.shape == (n, 2) and g.heights.shape == (n,) and g.level_of.shape == (n,)
+                     and g.descriptors.ndim == 2 and g.descriptors.shape[0] == n
+                     and np.all(np.isfinite(g.descriptors)) and (n == 0 or g.level_of.max() < len(levels)))
+        if g.kp_offsets is not None:
+            shapes_ok &= (g.kp_offsets.shape == (n + 1,) and g.kp_offsets[-1] == len(g.keypoints)
+                          == len(g.local_desc) == len(g.scores) and bool(np.all(np.diff(g.kp_offsets) >= 0)))
+        if not shapes_ok:
+            raise GalleryCacheError(f"gallery cache {path} has inconsistent array shapes")
+        if expected is not None and key != expected:
+            diff = [f for f in asdict(key) if getattr(key, f) != getattr(expected, f)]
+            raise GalleryCacheError(f"gallery cache {path} is stale: {', '.join(diff)} changed")
+        return g
+
+
+# -- tiling -------------------------------------------------------------------------------
+
+def _ceil32(v: float) -> int:
+    return int(max(32, 32 * math.ceil(v / 32.0)))
+
+
+def plan_levels(refmap: ReferenceMap, cfg: GalleryConfig) -> list[TileLevel]:
+    xmin, ymin, xmax, ymax = refmap.bounds
+    map_side = min(xmax - xmin, ymax - ymin)
+    span = 2.0 * math.tan(math.radians(cfg.hfov_deg) / 2.0)
+    s_min = cfg.altitude_min_m * span
+    s_max = min(cfg.altitude_max_m * span * OBLIQUE_FOOTPRINT_FACTOR, map_side)
+    map_gsd = min(refmap.ortho.res)
+    levels = []
+    size = min(s_min, map_side)
+    while len(levels) < cfg.max_levels:
+        # A tile never samples the map finer than the map itself.
+        px = min(cfg.tile_px, _ceil32(size / map_gsd))
+        levels.append(TileLevel(index=len(levels), size_m=size, tile_px=px, stride_m=size * (1.0 - cfg.overlap)))
+        if size >= s_max * 0.999:
+            break
+        size = min(size * cfg.scale_step, s_max)
+    return levels
+
+
+def tile_centres(refmap: ReferenceMap, level: TileLevel) -> np.ndarray:
+    """Regular grid of centres covering the map; edge tiles are pulled inside the map."""
+    xmin, ymin, xmax, ymax = refmap.bounds
+
+    def axis(lo, hi):
+        half = level.size_m / 2.0
+        if hi - lo <= level.size_m:
+            return np.array([(lo + hi) / 2.0])
+        n = int(math.ceil((hi - lo - level.size_m) / level.stride_m)) + 1
+        return np.linspace(lo + half, hi - half, n)
+
+    xs, ys = axis(xmin, xmax), axis(ymin, ymax)
+    gx, gy = np.meshgrid(xs, ys[::-1])  # north-first rows, like the map
+    return np.stack([gx.ravel(), gy.ravel()], axis=1)
+
+
+def tiling_hash(cfg: GalleryConfig, levels: list[TileLevel]) -> str:
+    body = json.dumps({'levels': [asdict(lv) for lv in levels], 'overlap': cfg.overlap}, sort_keys=True)
+    return hashlib.sha256(body.encode()).hexdigest()[:16]
+
+
+def read_tile(refmap: ReferenceMap, centre, level: TileLevel) -> np.ndarray:
+    """The tile image at the level's GSD (RGB uint8, tile_px square)."""
+    cx, cy = centre
+    h = level.size_m / 2.0
+    img, _ = refmap.read_ortho_region(cx - h, cy - h, cx + h, cy + h, level.gsd)
+    if img.shape[:2] != (level.tile_px, level.tile_px):
+        import cv2  # noqa: PLC0415 - only for the rare off-by-one region size
+        img = cv2.resize(img, (level.tile_px, level.tile_px), interpolation=cv2.INTER_AREA)
+    return img
+
+
+def default_cache_path(refmap: ReferenceMap, cfg: GalleryConfig, key: GalleryKey) -> Path:
+    name = f"gallery_{refmap.name}_{refmap.mode}_{hashlib.sha256(key.to_json().encode()).hexdigest()[:12]}.npz"
+    if cfg.cache_dir:
+        return Path(cfg.cache_dir) / name
+    base = Path(os.environ.get('XDG_CACHE_HOME', Path.home() / '.cache')) / 'anyvisloc_ros'
+    return base / name
+
+
+def build_gallery(refmap: ReferenceMap, cfg: GalleryConfig, descriptor, extractor=None, *,
+                  cache_path=None, progress: bool = True, batch: int = 16) -> Gallery:
+    """Load the gallery from its cache when the cache matches, else build and cache it.
+
+    ``descriptor`` is a retrieval.GlobalDescriptor, ``extractor`` a features.Extractor (or None to
+    skip local features).  Only one tile image is in memory at a time (plus one batch).
+    """
+    from tqdm import tqdm  # noqa: PLC0415
+
+    levels = plan_levels(refmap, cfg)
+    want_features = bool(cfg.cache_local_features and extractor is not None)
+    key = GalleryKey(version=CACHE_VERSION, map_hash=refmap.content_hash(), descriptor_id=descriptor.model_id,
+                     extractor_id=getattr(extractor, 'model_id', extractor.name) if want_features else '',
+                     tiling=tiling_hash(cfg, levels))
+    path = Path(cache_path) if cache_path else default_cache_path(refmap, cfg, key)
+    if path.exists():
+        try:
+            g = Gallery.load(path, expected=key)
+            log.info("gallery cache %s: %d tiles, loaded", path, len(g))
+            return g
+        except GalleryCacheError as e:
+            log.warning("%s; rebuilding", e)
+
+    centres, level_of = [], []
+    for lv in levels:
+        c = tile_centres(refmap, lv)
+        centres.append(c)
+        level_of.append(np.full(len(c), lv.index))
+    centres = np.concatenate(centres)
+    level_of = np.concatenate(level_of)
+    n = len(centres)
+
+    codebook = None
+    if getattr(descriptor, 'needs_codebook', False):
+        sample = np.random.default_rng(0).choice(n, size=min(n, 64), replace=False)
+        codebook = descriptor.fit([read_tile(refmap, centres[i], levels[level_of[i]]) for i in sample])
+
+    desc = None
+    kps, scs, lds, counts = [], [], [], np.zeros(n, dtype=np.int64)
+    kind = ''
+    pending_imgs, pending_ids = [], []
+
+    def flush():
+        nonlocal desc
+        if not pending_imgs:
+            return
+        d = descriptor.describe_batch(pending_imgs)
+        if desc is None:
+            desc = np.zeros((n, d.shape[1]), dtype=np.float32)
+        desc[pending_ids] = d
+        pending_imgs.clear()
+        pending_ids.clear()
+
+    for i in tqdm(range(n), desc=f"gallery {refmap.name}/{refmap.mode}", unit='tile', disable=not progress,
+                  mininterval=1.0):
+        img = read_tile(refmap, centres[i], levels[level_of[i]])
+        if want_features:
+            f = extractor.extract(img)
+            kps.append(f.keypoints.astype(np.float32))
+            scs.append(f.scores.astype(np.float32))
+            lds.append(f.descriptors)
+            counts[i] = len(f.keypoints)
+            kind = f.kind
+        pending_imgs.append(img)
+        pending_ids.append(i)
+        if len(pending_imgs) >= batch:
+            flush()
+    flush()
+    heights = refmap.dsm_height(centres)
+    g = Gallery(levels=levels, centres=centres, heights=heights, level_of=level_of,
+                descriptors=desc if desc is not None else np.zeros((0, 1), np.float32), key=key,
+                feature_kind=kind, vlad_centroids=None if codebook is None else codebook.centroids)
+    if want_features:
+        g.kp_offsets = np.concatenate([[0], np.cumsum(counts)]).astype(np.int64)
+        g.keypoints = np.concatenate(kps) if kps else np.zeros((0, 2), np.float32)
+        g.scores = np.concatenate(scs) if scs else np.zeros(0, np.float32)
+        g.local_desc = np.concatenate(lds) if lds else np.zeros((0, 1), np.float32)
+    g.save(path)
+    log.info("gallery cache %s: %d tiles in %d levels, built", path, n, len(levels))
+    return g

@@ -1,0 +1,50 @@
+"""The config tree: YAML (plain and ROS form), presets, validation that names the parameter."""
+import pytest
+
+from anyvisloc_ros.config import ConfigError, build_config, describe, flatten, load_yaml, unflatten
+
+
+def test_defaults_are_the_papers_ransac():
+    cfg = build_config()
+    assert (cfg.localizer.ransac_reproj_px, cfg.localizer.ransac_iterations,
+            cfg.localizer.ransac_confidence) == (8.0, 2000, 0.999)
+
+
+def test_preset_then_layers_override():
+    cfg = build_config({'localizer': {'top_n': 3}}, preset='accurate')
+    assert cfg.localizer.matcher == 'lighterglue' and cfg.localizer.top_n == 3
+
+
+@pytest.mark.parametrize('layer,name', [
+    ({'localizer': {'top_n': 0}}, 'localizer.top_n'),
+    ({'localizer': {'geometry': 'warp'}}, 'localizer.geometry'),
+    ({'localizer': {'gates': {'min_inliers': 'many'}}}, 'localizer.gates.min_inliers'),
+    ({'localizer': {'no_such': 1}}, 'localizer.no_such'),
+    ({'gallery': {'altitude_min_m': 500.0}}, 'gallery.altitude_min_m'),
+    ({'localizer': {'extractor': 'orb', 'matcher': 'lighterglue'}}, 'localizer.matcher'),
+    ({'localizer': {'ransac_confidence': float('nan')}}, 'localizer.ransac_confidence'),
+])
+def test_invalid_values_name_the_parameter(layer, name):
+    with pytest.raises(ConfigError, match=f"'{name}'"):
+        build_config(layer)
+
+
+def test_ros_form_yaml_and_flat_round_trip(tmp_path):
+    p = tmp_path / 'loc.yaml'
+    p.write_text("localizer:\n  ros__parameters:\n    localizer.top_n: 7\n    localizer.gates.min_inliers: 40\n"
+                 "    models.provider: cuda\n")
+    cfg = build_config(load_yaml(p))
+    assert cfg.localizer.top_n == 7 and cfg.localizer.gates.min_inliers == 40 and cfg.models.provider == 'cuda'
+    flat = flatten(cfg)
+    assert build_config(unflatten(flat)) == cfg
+    docs = describe()
+    assert set(docs) == set(flat) and all(docs.values())
+
+
+def test_plain_yaml(tmp_path):
+    p = tmp_path / 'c.yaml'
+    p.write_text("localizer:\n  strategy: top1\n")
+    assert build_config(load_yaml(p)).localizer.strategy == 'top1'
+    p.write_text("- not a mapping\n")
+    with pytest.raises(ConfigError, match='mapping'):
+        load_yaml(p)

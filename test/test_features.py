@@ -1,0 +1,332 @@
+"""Local features and matchers: classical parts always; ONNX parts when models/ is exported."""
+from __future__ import annotations
+
+import cv2
+import numpy as np
+import pytest
+
+from anyvisloc_ros.core import features as F
+from anyvisloc_ros.core.features import FeatureConfig, Features, create_extractor, create_matcher
+from anyvisloc_ros.tools.bench import procedural_texture
+
+
+@pytest.fixture(scope='module')
+def texture() -> np.ndarray:
+    return procedural_texture(640, 480, seed=3)
+
+
+def rotated(image: np.ndarray, angle_deg: float, scale: float = 1.0):
+    """Rotated copy about the centre and the 2x3 map from original to rotated pixels."""
+    h, w = image.shape[:2]
+    M = cv2.getRotationMatrix2D(((w - 1) / 2, (h - 1) / 2), angle_deg, scale)
+    return cv2.warpAffine(image, M, (w, h)), M
+
+
+def correct_matches(a: Features, b: Features, m: F.Matches, M: np.ndarray, tol: float = 3.0) -> int:
+    pa, pb = m.points(a, b)
+    pred = pa @ M[:, :2].T + M[:, 2]
+    return int(np.sum(np.linalg.norm(pred - pb, axis=1) < tol))
+
+
+# --------------------------------------------------------------------------------------------
+# validate_image
+
+
+def test_validate_image_accepts_rgb_and_grayscale(texture):
+    out = F.validate_image(texture)
+    assert out.dtype == np.uint8 and out.shape == texture.shape
+    gray = texture[:, :, 0]
+    g3 = F.validate_image(gray)
+    assert g3.shape == (*gray.shape, 3) and np.array_equal(g3[:, :, 2], gray)
+    assert F.validate_image(gray[:, :, None]).shape == (*gray.shape, 3)
+    strided = texture[:, ::2]  # a view: not C-contiguous
+    assert not strided.flags['C_CONTIGUOUS']
+    fixed = F.validate_image(strided)
+    assert fixed.flags['C_CONTIGUOUS'] and np.array_equal(fixed, strided)
+
+
+@pytest.mark.parametrize('bad, words', [
+    (np.zeros((64, 64, 3), np.float32), 'uint8'),
+    (np.zeros((64, 64, 4), np.uint8), '4 channels'),
+    (np.zeros((64, 64, 2), np.uint8), 'shape'),
+    (np.zeros((0, 0, 3), np.uint8), 'empty'),
+    (np.zeros((16, 64, 3), np.uint8), 'too small'),
+    (None, 'None'),
+])
+def test_validate_image_errors(bad, words):
+    with pytest.raises(ValueError, match=words):
+        F.validate_image(bad)
+
+
+def test_extractors_reject_bad_images():
+    with pytest.raises(ValueError, match='uint8'):
+        create_extractor('sift').extract(np.zeros((100, 100, 3), np.float64))
+    with pytest.raises(ValueError, match='too small'):
+        create_extractor('orb').extract(np.zeros((20, 20, 3), np.uint8))
+
+
+def test_unknown_names_are_refused():
+    with pytest.raises(ValueError, match='unknown extractor'):
+        create_extractor('superpoint')
+    with pytest.raises(ValueError, match='unknown matcher'):
+        create_matcher('nn')
+
+
+# --------------------------------------------------------------------------------------------
+# bucketing and preprocessing
+
+
+def test_bucketing_keeps_input_shapes_few():
+    rng = np.random.default_rng(0)
+    shapes = set()
+    for _ in range(200):
+        w, h = int(rng.integers(300, 1400)), int(rng.integers(200, 1100))
+        prep = F.prepare(np.zeros((h, w, 3), np.uint8), max_size=1024)
+        H, W = prep.canvas.shape[:2]
+        assert H % 32 == 0 and W % 32 == 0
+        cw, ch = prep.content_size
+        assert cw <= W and ch <= H and max(cw, ch) <= 1024
+        shapes.add((H, W))
+    # 200 random sizes collapse onto a handful of canvases (<= 6 x 6 possible below 1024)
+    assert len(shapes) <= 36
+    assert F.bucket_side(480) == 512 and F.bucket_side(640) == 640 and F.bucket_side(5000) == 5120
+
+
+def test_prepare_maps_back_to_original_pixels():
+    img = np.zeros((768, 1024, 3), np.uint8)
+    prep = F.prepare(img, max_size=512)
+    assert prep.content_size == (512, 384) and prep.canvas.shape[:2] == (384, 512)
+    # pixel-centre convention: resized pixel centre 0 is the centre of original pixels 0 and 1
+    back = prep.to_original(np.array([[0.0, 0.0], [511.0, 383.0]]))
+    np.testing.assert_allclose(back, [[0.5, 0.5], [1022.5, 766.5]], atol=1e-4)
+    inside = prep.inside(np.array([[10.0, 10.0], [600.0, 10.0], [10.0, 390.0]], np.float32))
+    assert inside.tolist() == [True, False, False]
+
+
+# --------------------------------------------------------------------------------------------
+# matchers on hand-made descriptors
+
+
+def _feats(desc, kind='xfeat') -> Features:
+    n = len(desc)
+    return Features(np.zeros((n, 2)), np.ones(n), desc, (100, 100), kind)
+
+
+def test_mnn_recovers_a_permutation_and_drops_non_mutual():
+    rng = np.random.default_rng(1)
+    d = rng.normal(size=(50, 64)).astype(np.float32)
+    d /= np.linalg.norm(d, axis=1, keepdims=True)
+    perm = rng.permutation(50)
+    noisy = d[perm] + rng.normal(scale=0.05, size=d.shape).astype(np.float32)
+    noisy /= np.linalg.norm(noisy, axis=1, keepdims=True)
+    m = create_matcher('mnn').match(_feats(d), _feats(noisy))
+    assert len(m) == 50
+    # b[j] = a[perm[j]]  ->  a index perm[j] matches b index j
+    assert np.array_equal(perm[m.idx[:, 1]], m.idx[:, 0])
+    assert np.all(m.scores > 0.9)
+
+    # a0 and a1 both prefer b0; only the mutual pair (a0, b0) survives, a1 gets nothing
+    A = np.array([[1, 0, 0], [0.8, 0.6, 0], [0, 0, 1]], np.float32)
+    B = np.array([[1, 0, 0], [0, 0, 1]], np.float32)
+    m = create_matcher('mnn').match(_feats(A), _feats(B))
+    assert sorted(map(tuple, m.idx.tolist())) == [(0, 0), (2, 1)]
+    strict = create_matcher('mnn', FeatureConfig(min_similarity=0.99)).match(
+        _feats(A), _feats(np.array([[1, 0, 0], [0, 0.2, 0.98]], np.float32)))
+    assert strict.idx.tolist() == [[0, 0]]
+
+
+def test_mnn_is_fast_enough_shape_wise_on_4k():
+    # 4096 x 4096: a matrix product and two arg-max passes; checks shape handling, not time
+    rng = np.random.default_rng(2)
+    d = rng.normal(size=(4096, 64)).astype(np.float32)
+    d /= np.linalg.norm(d, axis=1, keepdims=True)
+    m = create_matcher('mnn').match(_feats(d), _feats(d[::-1].copy()))
+    assert len(m) == 4096 and np.array_equal(m.idx[:, 1], 4095 - m.idx[:, 0])
+
+
+def test_ratio_test_rejects_ambiguous_descriptors():
+    A = np.array([[1, 0, 0], [0, 1, 0]], np.float32)
+    # b0 == a0 exactly; b1 and b2 are equally close to a1 -> a1 is ambiguous and rejected
+    B = np.array([[1, 0, 0], [0, 0.95, 0.312], [0, 0.95, -0.312]], np.float32)
+    B /= np.linalg.norm(B, axis=1, keepdims=True)
+    m = create_matcher('ratio').match(_feats(A, 'sift'), _feats(B, 'sift'))
+    assert m.idx.tolist() == [[0, 0]]
+    loose = create_matcher('ratio', FeatureConfig(ratio=1.0)).match(_feats(A, 'sift'), _feats(B, 'sift'))
+    assert len(loose) == 2
+
+
+def test_matchers_refuse_foreign_features():
+    rng = np.random.default_rng(0)
+    x = _feats(rng.normal(size=(5, 64)).astype(np.float32), 'xfeat')
+    s = _feats(rng.normal(size=(5, 128)).astype(np.float32), 'sift')
+    with pytest.raises(ValueError, match="'xfeat' features against 'sift'"):
+        create_matcher('mnn').match(x, s)
+    orb = _feats(rng.integers(0, 255, (5, 32), dtype=np.uint8), 'orb')
+    with pytest.raises(ValueError, match='binary'):
+        create_matcher('hamming').match(x, x)
+    with pytest.raises(ValueError, match='float'):
+        create_matcher('mnn').match(orb, orb)
+
+
+def test_features_validate_lengths():
+    with pytest.raises(ValueError, match='3 keypoints but 2 scores'):
+        Features(np.zeros((3, 2)), np.zeros(2), np.zeros((3, 8)), (10, 10), 'x')
+
+
+# --------------------------------------------------------------------------------------------
+# SIFT and ORB on real pixels
+
+
+@pytest.mark.parametrize('extractor, matcher, angle, needed', [
+    ('sift', 'ratio', 30, 200),
+    ('sift', 'ratio', 180, 200),
+    ('orb', 'hamming', 30, 200),
+    ('orb', 'hamming', 180, 200),
+])
+def test_classical_match_rotated_copy(texture, extractor, matcher, angle, needed):
+    ex, mt = create_extractor(extractor), create_matcher(matcher)
+    a = ex.extract(texture)
+    rot, M = rotated(texture, angle)
+    b = ex.extract(rot)
+    assert a.kind == extractor and len(a) > needed and len(b) > needed
+    m = mt.match(a, b)
+    good = correct_matches(a, b, m, M)
+    assert good >= needed, f"{extractor}+{matcher} at {angle} deg: {good} correct of {len(m)}"
+    assert good >= 0.8 * len(m)
+
+
+def test_rootsift_descriptors_are_unit_and_nonnegative(texture):
+    f = create_extractor('sift').extract(texture)
+    assert f.descriptors.dtype == np.float32 and f.dim == 128
+    np.testing.assert_allclose(np.linalg.norm(f.descriptors, axis=1), 1.0, atol=1e-5)
+    assert f.descriptors.min() >= 0
+    w, h = f.image_size
+    assert (w, h) == (640, 480)
+    assert np.all((f.keypoints >= -0.5) & (f.keypoints <= [w - 0.5, h - 0.5]))
+
+
+def test_orb_top_k_is_respected(texture):
+    f = create_extractor('orb', FeatureConfig(top_k=500)).extract(texture)
+    assert 0 < len(f) <= 500 and f.descriptors.dtype == np.uint8 and f.dim == 32
+
+
+def _scale_back_agreement(name: str, cfg_small: FeatureConfig, cfg_big: FeatureConfig, img: np.ndarray) -> float:
+    """Fraction of keypoints from ``img`` that reappear within 1 px when the extractor sees a
+    2x-enlarged copy and is told to resize it back down (max_size)."""
+    big = cv2.resize(img, None, fx=2, fy=2, interpolation=cv2.INTER_NEAREST)  # exact 2x2 blocks
+    a = create_extractor(name, cfg_small).extract(img)
+    b = create_extractor(name, cfg_big).extract(big)
+    assert b.image_size == (2 * img.shape[1], 2 * img.shape[0])
+    b_in_small = (b.keypoints + 0.5) / 2.0 - 0.5
+    d = np.linalg.norm(a.keypoints[:, None] - b_in_small[None], axis=2).min(axis=1)
+    return float(np.mean(d < 1.0))
+
+
+def test_keypoints_scale_back_to_original_pixels_sift(texture):
+    img = texture[:384, :512]
+    frac = _scale_back_agreement('sift', FeatureConfig(max_size=None), FeatureConfig(max_size=512), img)
+    assert frac > 0.9
+
+
+# --------------------------------------------------------------------------------------------
+# ONNX models (skip when they have not been exported)
+
+
+def _manifest():
+    try:
+        from anyvisloc_ros.core import onnx_models
+    except ImportError as e:
+        pytest.skip(f"core.onnx_models not available: {e}")
+    try:
+        return onnx_models.load_manifest()
+    except Exception as e:  # ModelError / FileNotFoundError: nothing exported
+        pytest.skip(f"no exported models (run `anyvisloc export-models`): {str(e).splitlines()[0]}")
+
+
+def _need(name: str):
+    specs = _manifest()
+    if name not in specs:
+        pytest.skip(f"model '{name}' is not in models/manifest.json")
+    return specs[name]
+
+
+def test_missing_model_says_how_to_export(tmp_path):
+    try:
+        from anyvisloc_ros.core.onnx_models import ModelError
+    except ImportError as e:
+        pytest.skip(f"core.onnx_models not available: {e}")
+    with pytest.raises(ModelError, match='export-models'):
+        create_extractor('xfeat', FeatureConfig(models_dir=tmp_path))
+
+
+EXTRACTOR_MODELS = [('xfeat', 2048, 'xfeat_2048', 64), ('xfeat', 4096, 'xfeat_4096', 64),
+                    ('aliked_n16rot', None, 'aliked_n16rot', 128), ('aliked_t16', None, 'aliked_t16', None)]
+
+
+@pytest.mark.parametrize('name, top_k, model, dim', EXTRACTOR_MODELS)
+def test_onnx_extractor_outputs_are_sane(texture, name, top_k, model, dim):
+    _need(model)
+    ex = create_extractor(name, FeatureConfig(top_k=top_k, threads=2))
+    f = ex.extract(texture)
+    assert ex.name == model
+    assert 500 < len(f) <= (top_k or 100_000)
+    if dim:
+        assert f.dim == dim
+    assert f.descriptors.dtype == np.float32 and np.all(np.isfinite(f.descriptors))
+    np.testing.assert_allclose(np.linalg.norm(f.descriptors, axis=1), 1.0, atol=1e-3)
+    w, h = f.image_size
+    assert (w, h) == (640, 480)
+    assert np.all((f.keypoints >= -0.5) & (f.keypoints <= [w - 0.5, h - 0.5]))
+    # 480 is padded to 512: no keypoint may come from the padding rows
+    assert f.keypoints[:, 1].max() < 480
+
+
+def test_onnx_keypoints_scale_back_to_original_pixels(texture):
+    _need('xfeat_4096')
+    img = texture[:384, :512]
+    frac = _scale_back_agreement('xfeat', FeatureConfig(max_size=None, threads=2),
+                                 FeatureConfig(max_size=512, threads=2), img)
+    assert frac > 0.8
+
+
+def test_onnx_bucketing_bounds_session_shapes(texture):
+    _need('xfeat_2048')
+    ex = create_extractor('xfeat', FeatureConfig(top_k=2048, threads=2, max_size=640))
+    for w, h in [(640, 480), (600, 470), (630, 420), (577, 455), (320, 240), (300, 230)]:
+        f = ex.extract(np.ascontiguousarray(texture[:h, :w]))
+        assert f.image_size == (w, h) and f.keypoints[:, 0].max() < w and f.keypoints[:, 1].max() < h
+    assert ex.shapes_seen <= {(1, 3, 512, 640), (1, 3, 256, 320), (1, 3, 512, 512), (1, 3, 256, 384)}
+    assert len(ex.shapes_seen) <= 3
+
+
+@pytest.mark.parametrize('extractor, matcher, model', [
+    ('xfeat', 'mnn', 'xfeat_2048'),
+    ('xfeat', 'lighterglue', 'lighterglue'),
+    ('aliked_n16rot', 'lightglue', 'aliked_lightglue'),
+])
+def test_onnx_matchers_match_rotated_copy(texture, extractor, matcher, model):
+    _need(model)
+    if extractor == 'xfeat':
+        _need('xfeat_2048')
+    else:
+        _need(extractor)
+    cfg = FeatureConfig(top_k=2048, threads=2)
+    ex, mt = create_extractor(extractor, cfg), create_matcher(matcher, cfg)
+    a = ex.extract(texture)
+    rot, M = rotated(texture, 15, 0.9)
+    b = ex.extract(rot)
+    m = mt.match(a, b)
+    good = correct_matches(a, b, m, M)
+    assert good >= 200, f"{extractor}+{matcher}: {good} correct of {len(m)}"
+    assert good >= 0.7 * len(m)
+    assert np.all((m.idx[:, 0] < len(a)) & (m.idx[:, 1] < len(b)))
+    assert len(np.unique(m.idx[:, 0])) == len(m) and len(np.unique(m.idx[:, 1])) == len(m)
+    if matcher != 'mnn':
+        assert np.all((m.scores > mt.filter_threshold) & (m.scores <= 1.0 + 1e-6))
+
+
+def test_lightglue_refuses_foreign_features(texture):
+    _need('lighterglue')
+    x = _feats(np.eye(64, dtype=np.float32)[:5], 'sift')
+    with pytest.raises(ValueError, match='lighterglue'):
+        create_matcher('lighterglue').match(x, x)
