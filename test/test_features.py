@@ -210,22 +210,25 @@ def test_orb_top_k_is_respected(texture):
     assert 0 < len(f) <= 500 and f.descriptors.dtype == np.uint8 and f.dim == 32
 
 
-def _scale_back_agreement(name: str, cfg_small: FeatureConfig, cfg_big: FeatureConfig, img: np.ndarray) -> float:
-    """Fraction of keypoints from ``img`` that reappear within 1 px when the extractor sees a
-    2x-enlarged copy and is told to resize it back down (max_size)."""
+def _scale_back_agreement(name: str, cfg_small: FeatureConfig, cfg_big: FeatureConfig, img: np.ndarray,
+                          tol: float) -> float:
+    """Fraction of keypoints from ``img`` that reappear within ``tol`` px when the extractor sees a
+    2x-enlarged copy and is told to resize it back down (max_size).  The 2x copy is made of exact
+    2x2 blocks, so the extractor's internal downscale reproduces ``img`` bit for bit."""
     big = cv2.resize(img, None, fx=2, fy=2, interpolation=cv2.INTER_NEAREST)  # exact 2x2 blocks
     a = create_extractor(name, cfg_small).extract(img)
     b = create_extractor(name, cfg_big).extract(big)
     assert b.image_size == (2 * img.shape[1], 2 * img.shape[0])
     b_in_small = (b.keypoints + 0.5) / 2.0 - 0.5
     d = np.linalg.norm(a.keypoints[:, None] - b_in_small[None], axis=2).min(axis=1)
-    return float(np.mean(d < 1.0))
+    return float(np.mean(d < tol))
 
 
 def test_keypoints_scale_back_to_original_pixels_sift(texture):
     img = texture[:384, :512]
-    frac = _scale_back_agreement('sift', FeatureConfig(max_size=None), FeatureConfig(max_size=512), img)
-    assert frac > 0.9
+    # tight: a half-pixel slip in the pixel-centre convention would be 0.25 px here
+    frac = _scale_back_agreement('sift', FeatureConfig(max_size=None), FeatureConfig(max_size=512), img, 0.05)
+    assert frac > 0.95
 
 
 # --------------------------------------------------------------------------------------------
@@ -285,8 +288,8 @@ def test_onnx_keypoints_scale_back_to_original_pixels(texture):
     _need('xfeat_4096')
     img = texture[:384, :512]
     frac = _scale_back_agreement('xfeat', FeatureConfig(max_size=None, threads=2),
-                                 FeatureConfig(max_size=512, threads=2), img)
-    assert frac > 0.8
+                                 FeatureConfig(max_size=512, threads=2), img, 0.05)
+    assert frac > 0.9
 
 
 def test_onnx_bucketing_bounds_session_shapes(texture):

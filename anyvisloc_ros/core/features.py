@@ -296,6 +296,12 @@ class OnnxExtractor:
     def spec(self):
         return self.model.spec
 
+    @property
+    def model_id(self) -> str:
+        """Changes whenever the features would (weights, resize cap, keypoint budget): a cache key."""
+        sha = (getattr(self.spec, 'sha256', '') or 'unknown')[:16]
+        return f"{self.name}:{sha}:max{self.cfg.max_size}:k{self.cfg.top_k}"
+
     def extract(self, image: np.ndarray) -> Features:
         prep = prepare(image, self.cfg.max_size, self.cfg.buckets)
         x = to_tensor(prep.canvas)
@@ -334,6 +340,10 @@ class SiftExtractor:
         self.top_k = int(self.cfg.top_k or 4096)
         self._sift = cv2.SIFT_create(nfeatures=self.top_k)
 
+    @property
+    def model_id(self) -> str:
+        return f"{self.name}:opencv{cv2.__version__}:max{self.cfg.max_size}:k{self.top_k}"
+
     def extract(self, image: np.ndarray) -> Features:
         img = validate_image(image)
         res, scale = resize_for(img, self.cfg.max_size)
@@ -360,6 +370,10 @@ class OrbExtractor:
         self.cfg = cfg or FeatureConfig()
         self.top_k = int(self.cfg.top_k or 4096)
         self._orb = cv2.ORB_create(nfeatures=self.top_k, fastThreshold=int(self.cfg.orb_fast_threshold))
+
+    @property
+    def model_id(self) -> str:
+        return f"{self.name}:opencv{cv2.__version__}:max{self.cfg.max_size}:k{self.top_k}"
 
     def extract(self, image: np.ndarray) -> Features:
         img = validate_image(image)
@@ -511,7 +525,8 @@ class OnnxLightGlueMatcher:
         self.name = name
         self.model = _open(model_name, self.cfg)
         spec = self.model.spec
-        served = tuple(getattr(spec, 'matcher_for', None) or ())
+        served = getattr(spec, 'matcher_for', None) or ()
+        served = (served,) if isinstance(served, str) else tuple(served)
         self.kinds = tuple(sorted({_family(k) for k in served})) or None
         thr = self.cfg.filter_threshold
         if thr is None:

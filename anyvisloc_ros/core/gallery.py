@@ -248,6 +248,24 @@ def read_tile(refmap: ReferenceMap, centre, level: TileLevel) -> np.ndarray:
     return img
 
 
+def _extractor_id(extractor) -> str:
+    top_k = getattr(getattr(extractor, 'cfg', None), 'top_k', None)
+    return f"{extractor.name}:{getattr(extractor, 'model_id', '')}:{top_k}"
+
+
+def _needs_codebook(descriptor) -> bool:
+    # VLAD learns its codebook from this map's tiles; the codebook then lives in the cache.
+    return hasattr(descriptor, 'fit') and getattr(descriptor, 'codebook', 'n/a') is None
+
+
+def _restore_codebook(descriptor, g: Gallery):
+    if _needs_codebook(descriptor):
+        if g.vlad_centroids is None:
+            raise GalleryCacheError("gallery cache has no VLAD codebook for a VLAD descriptor")
+        from anyvisloc_ros.core.retrieval import VladCodebook  # noqa: PLC0415
+        descriptor.codebook = VladCodebook(g.vlad_centroids)
+
+
 def default_cache_path(refmap: ReferenceMap, cfg: GalleryConfig, key: GalleryKey) -> Path:
     name = f"gallery_{refmap.name}_{refmap.mode}_{hashlib.sha256(key.to_json().encode()).hexdigest()[:12]}.npz"
     if cfg.cache_dir:
@@ -268,12 +286,13 @@ def build_gallery(refmap: ReferenceMap, cfg: GalleryConfig, descriptor, extracto
     levels = plan_levels(refmap, cfg)
     want_features = bool(cfg.cache_local_features and extractor is not None)
     key = GalleryKey(version=CACHE_VERSION, map_hash=refmap.content_hash(), descriptor_id=descriptor.model_id,
-                     extractor_id=getattr(extractor, 'model_id', extractor.name) if want_features else '',
+                     extractor_id=_extractor_id(extractor) if want_features else '',
                      tiling=tiling_hash(cfg, levels))
     path = Path(cache_path) if cache_path else default_cache_path(refmap, cfg, key)
     if path.exists():
         try:
             g = Gallery.load(path, expected=key)
+            _restore_codebook(descriptor, g)
             log.info("gallery cache %s: %d tiles, loaded", path, len(g))
             return g
         except GalleryCacheError as e:
@@ -289,7 +308,7 @@ def build_gallery(refmap: ReferenceMap, cfg: GalleryConfig, descriptor, extracto
     n = len(centres)
 
     codebook = None
-    if getattr(descriptor, 'needs_codebook', False):
+    if _needs_codebook(descriptor):
         sample = np.random.default_rng(0).choice(n, size=min(n, 64), replace=False)
         codebook = descriptor.fit([read_tile(refmap, centres[i], levels[level_of[i]]) for i in sample])
 

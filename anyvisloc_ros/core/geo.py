@@ -187,7 +187,7 @@ class GeoAnchor:
     def from_parameters(cls, crs: str, origin_easting: float, origin_northing: float,
                         height_offset: float = 0.0, geoid_undulation: float | None = None) -> GeoAnchor:
         """From node parameters; NaN ``geoid_undulation`` means unknown (ROS params have no None)."""
-        if geoid_undulation is not None and isinstance(geoid_undulation, float) and math.isnan(geoid_undulation):
+        if isinstance(geoid_undulation, float) and math.isnan(geoid_undulation):
             geoid_undulation = None
         return cls(crs=crs, origin_easting=origin_easting, origin_northing=origin_northing,
                    height_offset=height_offset, geoid_undulation=geoid_undulation, source='parameter')

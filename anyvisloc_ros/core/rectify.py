@@ -117,9 +117,11 @@ def rectify_query(image: np.ndarray, camera: Camera, R_wc: np.ndarray, height: f
                      height=float(height), affine=None)
     # Exact raw coordinates on a coarse lattice, bilinearly refined: distortion is smooth, and this
     # keeps the per-frame warp cost independent of the view size.
+    # cv2.resize aligns pixel centres: output pixel i samples input (i + 0.5) / step - 0.5, so the
+    # lattice sits at (j + 0.5) * step - 0.5 to make output pixel i land exactly on view pixel i.
     step = 8
-    gu = np.arange(0, w + step, step, dtype=np.float64)
-    gv = np.arange(0, h + step, step, dtype=np.float64)
+    gu = (np.arange(w // step + 1, dtype=np.float64) + 0.5) * step - 0.5
+    gv = (np.arange(h // step + 1, dtype=np.float64) + 0.5) * step - 0.5
     GU, GV = np.meshgrid(gu, gv)
     raw = view.to_raw(np.stack([GU.ravel(), GV.ravel()], axis=1))
     # Points behind the camera project to garbage: keep the ones in front only.
@@ -143,9 +145,10 @@ def rectify_query(image: np.ndarray, camera: Camera, R_wc: np.ndarray, height: f
     for _ in range(levels):
         src = cv2.pyrDown(src)
     if levels:
+        # pyrDown's output pixel i is the Gaussian centred on input pixel 2i.
         f = 2.0 ** levels
-        mx = (mx + 0.5) / f - 0.5
-        my = (my + 0.5) / f - 0.5
+        mx = mx / f
+        my = my / f
     img = cv2.remap(src, mx, my, interpolation=cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=0)
     img[~inside] = 0
     return QueryView(image=img, mask=inside, gsd=gsd, origin_xy=origin, kind='rectify', camera=camera,

@@ -42,6 +42,10 @@ log = logging.getLogger(__name__)
 DEFAULT_MEMMAP_THRESHOLD_PX = 64_000_000
 #: Refuse region reads whose output would exceed this many pixels (an accidental whole-map read).
 MAX_REGION_PX = 1 << 28
+#: A GeoTIFF DSM up to this size is decoded once for point queries (64 MB as float32).
+_DSM_IN_MEMORY_PX = 16_000_000
+#: Larger DSMs: point queries read their bounding window up to this size, else 512 px tiles.
+_GATHER_WINDOW_PX = 4_000_000
 _STRIP_BYTES = 32 << 20   # working-set size for strip-wise conversion and block averaging
 _GEOTIFF_SUFFIXES = ('.tif', '.tiff')
 
@@ -191,11 +195,13 @@ class _RasterioRaster:
         import rasterio  # noqa: F401  (kept local: rasterio pulls in GDAL)
         self.kind, self.path, self.files = kind, path, (path,)
         self._ds, self._lock = dataset, threading.Lock()
+        self._full, self._full_lock = None, threading.Lock()
         self.shape = (dataset.height, dataset.width)
         self.nodata = dataset.nodata
         if kind == 'ortho':
             if dataset.count not in (1, 3, 4):
-                raise RefMapError(f"{path}: an ortho needs 1, 3 or 4 bands (grey/RGB/RGBA), has {dataset.count}")
+                raise RefMapError(f"{path}: an ortho needs 1, 3 or 4 bands (grey/RGB/RGBA), "
+                                  f"has {dataset.count}")
             if dataset.dtypes[0] != 'uint8':
                 raise RefMapError(f"{path}: ortho must be 8-bit, is {dataset.dtypes[0]}; convert it, e.g. "
                                   "gdal_translate -ot Byte -scale")
@@ -228,11 +234,19 @@ class _RasterioRaster:
         return self._finish(a)
 
     def gather(self, rows: np.ndarray, cols: np.ndarray) -> np.ndarray:
+        if self.kind == 'dsm' and self.shape[0] * self.shape[1] <= _DSM_IN_MEMORY_PX:
+            # Point queries come every frame; decoding windows each time would dominate, and a
+            # DSM this size is a few tens of MB, so keep it decoded once.
+            if self._full is None:
+                with self._full_lock:
+                    if self._full is None:
+                        self._full = self.read(0, 0, *self.shape)
+            return self._full[rows, cols]
         out = np.empty(rows.shape, dtype=np.float32 if self.kind == 'dsm' else np.uint8)
         if rows.size == 0:
             return out
         r0, r1, c0, c1 = rows.min(), rows.max(), cols.min(), cols.max()
-        if (r1 - r0 + 1) * (c1 - c0 + 1) <= 4_000_000:
+        if (r1 - r0 + 1) * (c1 - c0 + 1) <= _GATHER_WINDOW_PX:
             win = self.read(int(r0), int(c0), int(r1 - r0 + 1), int(c1 - c0 + 1))
             return win[rows - r0, cols - c0]
         tile = 512  # scattered queries over a big raster: read only the tiles that are hit
@@ -439,7 +453,8 @@ class ReferenceMap:
         self._hash_lock = threading.Lock()
 
     def __repr__(self) -> str:
-        return (f"ReferenceMap(name={self.name!r}, mode={self.mode!r}, ortho={self.ortho.shape}@{self.ortho.res}, "
+        return (f"ReferenceMap(name={self.name!r}, mode={self.mode!r}, "
+                f"ortho={self.ortho.shape}@{self.ortho.res}, "
                 f"dsm={self.dsm.shape}@{self.dsm.res}, anchor={'yes' if self.anchor else 'none'})")
 
     # -- construction ---------------------------------------------------------------------
@@ -485,12 +500,14 @@ class ReferenceMap:
             try:
                 d = np.load(dsm_path, mmap_mode='r', allow_pickle=False)
             except (OSError, ValueError) as e:
-                raise AnyVisLocFormatError(ref.path, f"modes.{mode}.dsm_path", f"cannot read {dsm_path}: {e}") from None
+                raise AnyVisLocFormatError(ref.path, f"modes.{mode}.dsm_path",
+                                           f"cannot read {dsm_path}: {e}") from None
             if d.ndim == 3 and d.shape[2] == 1:
                 d = d[..., 0]
             if d.ndim != 2 or not np.issubdtype(d.dtype, np.number):
                 raise AnyVisLocFormatError(ref.path, f"modes.{mode}.dsm_path",
-                                           f"{dsm_path}: DSM must be a 2-D numeric array, got {d.dtype} {d.shape}")
+                                           f"{dsm_path}: DSM must be a 2-D numeric array, "
+                                           f"got {d.dtype} {d.shape}")
             dsrc = _ArrayRaster('dsm', d.shape, array=d, files=(dsm_path,))
         dsm = RasterGrid(dsrc.shape, m.dsm_resolution, (dx, dy))
         return cls(name=ref.scene_id, mode=mode, anchor=anchor, ortho=ortho, dsm=dsm, ortho_src=osrc,
@@ -544,7 +561,8 @@ class ReferenceMap:
 
     @classmethod
     def from_arrays(cls, ortho_rgb, dsm, ortho_res, dsm_res, dsm_origin=(0.0, 0.0),
-                    anchor: GeoAnchor | None = None, name: str = 'array', mode: str = 'aerial') -> ReferenceMap:
+                    anchor: GeoAnchor | None = None, name: str = 'array',
+                    mode: str = 'aerial') -> ReferenceMap:
         """In-memory map.  Ortho pixel (0, 0) centre is the map origin; ``dsm_origin`` is the
         map-frame (x, y) of DSM pixel (0, 0) centre.  Resolutions: a number or (rx, ry)."""
         o = np.asarray(ortho_rgb)
@@ -555,7 +573,10 @@ class ReferenceMap:
             raise ValueError(f"dsm must be a 2-D numeric array, got {d.dtype} {d.shape}")
 
         def pair(v, what):
-            v = np.broadcast_to(np.asarray(v, dtype=np.float64), (2,))
+            try:
+                v = np.broadcast_to(np.asarray(v, dtype=np.float64), (2,))
+            except (TypeError, ValueError):
+                raise ValueError(f"{what} must be a number or two numbers, got {v!r}") from None
             return float(v[0]), float(v[1])
         ortho = RasterGrid(o.shape[:2], pair(ortho_res, 'ortho_res'), (0.0, 0.0))
         dgrid = RasterGrid(d.shape, pair(dsm_res, 'dsm_res'), pair(dsm_origin, 'dsm_origin'))
@@ -615,7 +636,10 @@ class ReferenceMap:
         The output grid starts at (xmin, ymax) exactly (its pixel (0, 0) centre is at
         (xmin + gsd/2, ymax - gsd/2)) and spans round(extent / gsd) pixels, so xmin/ymax are
         honoured and xmax/ymin are snapped to whole output pixels.  Downsampling averages
-        source blocks (area averaging) before a bilinear step; pixels outside the map are 0."""
+        k x k source blocks (k = floor(gsd / res), blocks aligned to pixel (0, 0) like
+        overviews) before a bilinear step; pixels whose centre is outside the map are 0.
+        Within the last k-1 source pixels of the map edge (less than one output pixel) the
+        outermost block's value is held rather than averaging a partial block."""
         return self._read_region(self._ortho_src, self.ortho, xmin, ymin, xmax, ymax, gsd, ortho=True)
 
     def read_dsm_region(self, xmin, ymin, xmax, ymax, gsd) -> tuple[np.ndarray, RasterGrid]:

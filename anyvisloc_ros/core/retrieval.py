@@ -78,13 +78,14 @@ def _open(name: str, cfg: RetrievalConfig):
 
 @dataclass(frozen=True)
 class GlobalPreprocess:
-    """What a global model expects: ``input_size`` (H, W), ``mean``/``std`` per channel on the
-    [0, 1] scale, ``colour`` 'rgb' or 'bgr'."""
+    """What a global model expects (manifest ``preprocess``): ``input_size`` (H, W); pixel values
+    times ``scale`` (default 1/255), minus ``mean``, divided by ``std``; ``colour`` 'rgb' or 'bgr'."""
 
     input_size: tuple[int, int]
     mean: tuple[float, float, float] = (0.0, 0.0, 0.0)
     std: tuple[float, float, float] = (1.0, 1.0, 1.0)
     colour: str = 'rgb'
+    scale: float = 1.0 / 255.0
 
     @classmethod
     def from_spec(cls, spec) -> GlobalPreprocess:
@@ -101,11 +102,14 @@ class GlobalPreprocess:
             raise ValueError(f"global model '{name}': preprocess mean/std must be 3 values, std > 0")
         if colour not in ('rgb', 'bgr'):
             raise ValueError(f"global model '{name}': preprocess.colour must be 'rgb' or 'bgr', got {colour!r}")
-        # Accept 0-255 statistics too (a common way to write them); the tensor is on [0, 1].
-        if max(mean) > 1.5 or max(std) > 1.5:
-            mean = tuple(v / 255.0 for v in mean)
-            std = tuple(v / 255.0 for v in std)
-        return cls(input_size=(int(size[0]), int(size[1])), mean=mean, std=std, colour=colour)
+        scale = get('scale')
+        if scale is None:
+            # no declared scale: statistics written on the 0-255 scale mean raw pixel values
+            scale = 1.0 if max(mean) > 1.5 or max(std) > 1.5 else 1.0 / 255.0
+        if not float(scale) > 0:
+            raise ValueError(f"global model '{name}': preprocess.scale must be > 0, got {scale!r}")
+        return cls(input_size=(int(size[0]), int(size[1])), mean=mean, std=std, colour=colour,
+                   scale=float(scale))
 
     def __call__(self, image: np.ndarray) -> np.ndarray:
         img = validate_image(image)
@@ -115,7 +119,7 @@ class GlobalPreprocess:
             img = cv2.resize(img, (w, h), interpolation=cv2.INTER_AREA if shrink else cv2.INTER_LINEAR)
         if self.colour == 'bgr':
             img = img[:, :, ::-1]
-        x = to_tensor(img)
+        x = np.ascontiguousarray(img.transpose(2, 0, 1)[None], dtype=np.float32) * np.float32(self.scale)
         x -= np.asarray(self.mean, np.float32).reshape(1, 3, 1, 1)
         x /= np.asarray(self.std, np.float32).reshape(1, 3, 1, 1)
         return x

@@ -91,7 +91,7 @@ def procedural_texture(width: int, height: int, seed: int = 0) -> np.ndarray:
     img += rng.normal(0, 6, img.shape).astype(np.float32)  # grain
     img = np.clip(img, 0, 255).astype(np.uint8)
     area = width * height
-    for _ in range(area // 20000):  # roads
+    for _ in range((width + height) // 60):  # roads
         p = rng.integers(0, [width, height], size=(2, 2))
         cv2.line(img, (int(p[0, 0]), int(p[0, 1])), (int(p[1, 0]), int(p[1, 1])), (90, 90, 95),
                  int(rng.integers(2, 7)), cv2.LINE_AA)
@@ -247,7 +247,7 @@ def configure_models(p: argparse.ArgumentParser) -> None:
 _MATCHER_INPUTS = {
     'mnn': ('xfeat',),
     'lighterglue': ('xfeat',),
-    'lightglue': ('aliked_n16rot', 'aliked_t16'),
+    'lightglue': ('aliked_n16rot',),
     'ratio': ('sift',),
     'hamming': ('orb',),
 }

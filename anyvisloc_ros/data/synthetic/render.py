@@ -28,7 +28,7 @@ import cv2
 import numpy as np
 from scipy.ndimage import maximum_filter
 
-from ..anyvisloc import AnyVisLocFormatError
+from ..anyvisloc import AnyVisLocFormatError, read_reference
 from ...core.camera import Camera, Pose
 
 #: Per-pixel surface classes in :attr:`RenderResult.hit`.
@@ -86,17 +86,22 @@ class GridArray:
 
 
 def _bilinear(z: np.ndarray, c: np.ndarray, r: np.ndarray, grad: bool = False):
-    """Bilinear sample of a 2-D float array at fractional (col, row), clamped at the edges."""
+    """Bilinear sample of a 2-D float32 array at fractional (col, row), clamped at the edges.
+
+    float32 arithmetic (``take`` gathers): about twice as fast as float64 fancy indexing, and
+    1e-7 relative is far below any DSM's accuracy."""
     H, W = z.shape
     c = np.clip(c, 0.0, W - 1.0)
     r = np.clip(r, 0.0, H - 1.0)
     c0 = np.minimum(c.astype(np.intp), W - 2)
     r0 = np.minimum(r.astype(np.intp), H - 2)
-    fc = c - c0
-    fr = r - r0
+    fc = (c - c0).astype(np.float32)
+    fr = (r - r0).astype(np.float32)
     flat = z.ravel()
     i = r0 * W + c0
-    z00, z01, z10, z11 = flat[i], flat[i + 1], flat[i + W], flat[i + W + 1]
+    z00, z01 = flat.take(i), flat.take(i + 1)
+    i += W
+    z10, z11 = flat.take(i), flat.take(i + 1)
     top = z00 + (z01 - z00) * fc
     bot = z10 + (z11 - z10) * fc
     val = top + (bot - top) * fr
@@ -118,28 +123,29 @@ def _pad_to_2(z: np.ndarray) -> np.ndarray:
 
 @dataclass(frozen=True)
 class _Pyramid:
-    flat: np.ndarray      # all levels >= 1, concatenated
-    offset: np.ndarray    # (L+1,) start of each level in ``flat`` (index 0 unused)
-    width: np.ndarray     # (L+1,) blocks per row of each level
+    flat: np.ndarray      # all levels, concatenated
+    offset: np.ndarray    # (top+1,) start of each level in ``flat``
+    width: np.ndarray     # (top+1,) blocks per row of each level
     top: int              # coarsest level
 
 
 def _max_pyramid(z: np.ndarray) -> _Pyramid:
     """Conservative bounds: level L, block (i, j) bounds the bilinear surface over the 3x3
-    blocks of size 2^L around it, so a step of at most one block from block (i, j) is clear
-    when the ray stays above that bound."""
+    blocks of 2^L cells around it, so a step of at most 2^L cells from block (i, j) is clear
+    of the surface when the ray stays above that bound."""
     # Bilinear values inside cell (r, c) never exceed the max of its four corners.
     d = z.copy()
     d[:-1, :] = np.maximum(d[:-1, :], z[1:, :])
     d[:, :-1] = np.maximum(d[:, :-1], d[:, 1:])
-    levels, offsets, widths = [], [0], [0]
     top = max(1, min(8, int(math.ceil(math.log2(max(z.shape))))))
+    levels, offsets, widths = [], [], []
     cur, off = d, 0
-    for _ in range(1, top + 1):
-        h, w = cur.shape
-        if h % 2 or w % 2:
-            cur = np.pad(cur, ((0, h % 2), (0, w % 2)), mode='edge')
-        cur = cur.reshape(cur.shape[0] // 2, 2, cur.shape[1] // 2, 2).max(axis=(1, 3))
+    for level in range(top + 1):
+        if level:
+            h, w = cur.shape
+            if h % 2 or w % 2:
+                cur = np.pad(cur, ((0, h % 2), (0, w % 2)), mode='edge')
+            cur = cur.reshape(cur.shape[0] // 2, 2, cur.shape[1] // 2, 2).max(axis=(1, 3))
         bound = maximum_filter(cur, size=3, mode='nearest')
         levels.append(bound.ravel())
         offsets.append(off)
@@ -165,8 +171,35 @@ class RayCast:
     wall_top: np.ndarray
 
 
+def _refine_crossing(excess, lo: np.ndarray, hi: np.ndarray, f_lo: np.ndarray, f_hi: np.ndarray,
+                     steps: int = 3) -> np.ndarray:
+    """Root of ``excess`` in [lo, hi] (``f_lo`` > 0 >= ``f_hi``) by the Illinois variant of
+    regula falsi: the profile of a bilinear surface along a ray is piecewise quadratic, so it
+    converges superlinearly (and is exact after one step where the surface is planar)."""
+    lo, hi = lo.copy(), hi.copy()
+    f_lo, f_hi = np.asarray(f_lo, dtype=np.float64), np.asarray(f_hi, dtype=np.float64)
+    side = np.zeros(lo.shape, dtype=np.int8)
+    for _ in range(steps):
+        denom = f_lo - f_hi
+        with np.errstate(divide='ignore', invalid='ignore'):
+            frac = np.where(denom > 1e-15, f_lo / denom, 0.5)
+        mid = lo + (hi - lo) * np.clip(frac, 0.0, 1.0)
+        f = excess(mid)
+        neg = f <= 0.0
+        # Illinois: halve the value kept at an end that stays put twice in a row
+        f_lo = np.where(neg, np.where(side == -1, 0.5 * f_lo, f_lo), f)
+        f_hi = np.where(neg, f, np.where(side == 1, 0.5 * f_hi, f_hi))
+        lo = np.where(neg, lo, mid)
+        hi = np.where(neg, mid, hi)
+        side = np.where(neg, -1, 1).astype(np.int8)
+    denom = f_lo - f_hi
+    with np.errstate(divide='ignore', invalid='ignore'):
+        frac = np.where(denom > 1e-15, f_lo / denom, 1.0)
+    return lo + (hi - lo) * np.clip(frac, 0.0, 1.0)
+
+
 def cast_rays(dsm: GridArray, C: np.ndarray, dirs: np.ndarray, *, max_range: float | None = None,
-              fine_step: float = 0.5, wall_step: float = WALL_STEP_M) -> RayCast:
+              fine_step: float = 0.5, wall_step: float = WALL_STEP_M, refine_steps: int = 3) -> RayCast:
     """March unit rays ``C + t * dirs`` (map frame) through a DSM window.
 
     NaN cells (no data) are lowered below the window's lowest surface; a ray that reaches them,
@@ -176,7 +209,7 @@ def cast_rays(dsm: GridArray, C: np.ndarray, dirs: np.ndarray, *, max_range: flo
     C = np.asarray(C, dtype=np.float64).reshape(3)
     dirs = np.asarray(dirs, dtype=np.float64).reshape(-1, 3)
     n = len(dirs)
-    z = _pad_to_2(np.asarray(dsm.data, dtype=np.float32))
+    z = np.ascontiguousarray(_pad_to_2(np.asarray(dsm.data, dtype=np.float32)))
     nodata = np.isnan(z)
     if nodata.all():
         kind = np.where(dirs[:, 2] < 0, HIT_OFFMAP, HIT_SKY).astype(np.uint8)
@@ -215,9 +248,13 @@ def cast_rays(dsm: GridArray, C: np.ndarray, dirs: np.ndarray, *, max_range: flo
             t1 = np.minimum(t1, tb)
     stopped_by_range = np.zeros(n, dtype=bool) if max_range is None else (t1 >= float(max_range) - 1e-9)
 
+    import time as _tm; _T=[_tm.process_time()]
     pyr = _max_pyramid(z)
+    _T.append(_tm.process_time())
     flat = pyr.flat
-    scale = (2.0 ** np.arange(pyr.top + 1))
+    # level L steps 2^L cells; level 0 (the surface test) steps half a cell
+    scale = 2.0 ** np.arange(pyr.top + 1)
+    scale[0] = fine_step
     inv_v = 1.0 / np.maximum(np.maximum(np.abs(dc), np.abs(dr)), 1e-12)
 
     act = np.nonzero(t0 < t1)[0]
@@ -226,54 +263,42 @@ def cast_rays(dsm: GridArray, C: np.ndarray, dirs: np.ndarray, *, max_range: flo
     a_dc, a_dr, a_dz, a_t1, a_inv = dc[act], dr[act], dz[act], t1[act], inv_v[act]
     hit_idx, hit_ta, hit_tb = [], [], []
 
-    def bound_at(c, r, L):
-        ci = np.clip(c, 0, W - 1).astype(np.intp) >> L
-        ri = np.clip(r, 0, H - 1).astype(np.intp) >> L
-        return flat[pyr.offset[L] + ri * pyr.width[L] + ci]
-
     while act.size:
         c = c0 + t * a_dc
         r = r0 + t * a_dr
-        zz = C[2] + t * a_dz
-        done = np.zeros(act.size, dtype=bool)
-
-        k = np.nonzero(lev > 0)[0]
-        if k.size:
-            L = lev[k]
-            dt = np.minimum(scale[L] * a_inv[k], a_t1[k] - t[k])
-            z_lo = np.minimum(zz[k], zz[k] + a_dz[k] * dt)
-            safe = z_lo > bound_at(c[k], r[k], L)
-            ks = k[safe]
-            t[ks] += dt[safe]
-            lev[ks] = np.minimum(L[safe] + 1, pyr.top)
-            lev[k[~safe]] -= 1
-            done[ks] = t[ks] >= a_t1[ks] - 1e-9
-
-        f = np.nonzero(lev == 0)[0]
-        f = f[~done[f]]
-        if f.size:
-            dt = np.minimum(fine_step * a_inv[f], a_t1[f] - t[f])
-            tn = t[f] + dt
-            cn, rn = c0 + tn * a_dc[f], r0 + tn * a_dr[f]
-            below = C[2] + tn * a_dz[f] <= _bilinear(z, cn, rn)
-            fh = f[below]
+        ci = np.clip(c, 0, W - 1).astype(np.intp) >> lev
+        ri = np.clip(r, 0, H - 1).astype(np.intp) >> lev
+        above = (C[2] + t * a_dz) - flat.take(pyr.offset[lev] + ri * pyr.width[lev] + ci)
+        dt = np.minimum(scale[lev] * a_inv, a_t1 - t)
+        # A descending ray is clear of the block bound until it sinks to it: it goes that far
+        # even when the whole block step is not clear, then looks closer (one level down).
+        with np.errstate(divide='ignore', invalid='ignore'):
+            reach = np.where(a_dz < 0, above / -a_dz, np.inf)
+        reach = np.where(above > 0, reach, 0.0)
+        safe = reach >= dt
+        fine = np.nonzero(~safe & (lev == 0))[0]
+        t_new = t + np.minimum(reach, dt)
+        lev = np.where(safe, np.minimum(lev + 1, pyr.top), np.maximum(lev - 1, 0))
+        done = safe & (t_new >= a_t1 - 1e-9)
+        if fine.size:
+            # next to the surface: test the real (bilinear) surface half a cell ahead
+            tn = t[fine] + dt[fine]
+            below = C[2] + tn * a_dz[fine] <= _bilinear(z, c0 + tn * a_dc[fine], r0 + tn * a_dr[fine])
+            fh = fine[below]
             hit_idx.append(act[fh])
             hit_ta.append(t[fh])
             hit_tb.append(tn[below])
             done[fh] = True
-            fm, tm = f[~below], tn[~below]
-            t[fm] = tm
-            done[fm] = tm >= a_t1[fm] - 1e-9
-            # climb back to the block level as soon as the next block step is clear
-            dt1 = np.minimum(2.0 * a_inv[fm], a_t1[fm] - tm)
-            zm = C[2] + tm * a_dz[fm]
-            clear = np.minimum(zm, zm + a_dz[fm] * dt1) > bound_at(cn[~below], rn[~below], 1)
-            lev[fm[clear]] = 1
+            fm = fine[~below]
+            t_new[fm] = tn[~below]
+            done[fm] = tn[~below] >= a_t1[fm] - 1e-9
+        t = t_new
+        if done.any():
+            keep = ~done
+            act, t, lev = act[keep], t[keep], lev[keep]
+            a_dc, a_dr, a_dz, a_t1, a_inv = a_dc[keep], a_dr[keep], a_dz[keep], a_t1[keep], a_inv[keep]
 
-        keep = ~done
-        act, t, lev = act[keep], t[keep], lev[keep]
-        a_dc, a_dr, a_dz, a_t1, a_inv = a_dc[keep], a_dr[keep], a_dz[keep], a_t1[keep], a_inv[keep]
-
+    _T.append(_tm.process_time())
     t_hit = np.full(n, np.nan)
     kind = np.where(down & ~stopped_by_range, HIT_OFFMAP, HIT_SKY).astype(np.uint8)
     normal = np.full((n, 2), np.nan)
@@ -288,24 +313,19 @@ def cast_rays(dsm: GridArray, C: np.ndarray, dirs: np.ndarray, *, max_range: flo
     def excess(tt):  # ray height above the surface
         return C[2] + tt * hdz - _bilinear(z, c0 + tt * hdc, r0 + tt * hdr)
 
+    _T.append(_tm.process_time())
     h_a = _bilinear(z, c0 + ta * hdc, r0 + ta * hdr)
     h_b = _bilinear(z, c0 + tb * hdc, r0 + tb * hdr)
-    lo, hi = ta.copy(), tb.copy()
-    for _ in range(14):
-        mid = 0.5 * (lo + hi)
-        neg = excess(mid) <= 0.0
-        hi = np.where(neg, mid, hi)
-        lo = np.where(neg, lo, mid)
-    e_lo, e_hi = excess(lo), excess(hi)
-    with np.errstate(divide='ignore', invalid='ignore'):
-        frac = np.where(e_lo - e_hi > 1e-12, e_lo / (e_lo - e_hi), 1.0)
-    th = lo + (hi - lo) * np.clip(frac, 0.0, 1.0)
+    _T.append(_tm.process_time())
+    th = _refine_crossing(excess, ta, tb, C[2] + ta * hdz - h_a, C[2] + tb * hdz - h_b,
+                          steps=refine_steps)
     ch, rh = c0 + th * hdc, r0 + th * hdr
     _, gc, gr = _bilinear(z, ch, rh, grad=True)
     # gradient in metres of height per metre of map; the step across one cell decides "wall"
     gx, gy = gc / rx, -gr / ry
     step = np.hypot(gc, gr)
     wall = (step > wall_step) | (h_b - h_a > wall_step)
+    _T.append(_tm.process_time())
     ci = np.clip(np.rint(ch), 0, W - 1).astype(np.intp)
     ri = np.clip(np.rint(rh), 0, H - 1).astype(np.intp)
     on_nodata = nodata[ri, ci]
@@ -313,12 +333,12 @@ def cast_rays(dsm: GridArray, C: np.ndarray, dirs: np.ndarray, *, max_range: flo
     kind[idx] = np.where(on_nodata, HIT_OFFMAP, np.where(wall, HIT_WALL, HIT_GROUND))
     t_hit[idx[on_nodata]] = np.nan
 
+    _T.append(_tm.process_time())
     w = np.nonzero(wall & ~on_nodata)[0]
     if w.size:
         g = np.stack([gx[w], gy[w]], axis=1)
         nrm = -g / np.maximum(np.linalg.norm(g, axis=1, keepdims=True), 1e-12)
-        # a wall whose up-slope points away from the camera is seen from behind: the jump the
-        # ray crossed tells the outward side better than the local slope there
+        # the surface one cell outwards / inwards gives the wall's foot and top
         xh = C[0] + th[w] * dirs[idx[w], 0]
         yh = C[1] + th[w] * dirs[idx[w], 1]
         cell = 0.5 * (rx + ry)
@@ -327,6 +347,7 @@ def cast_rays(dsm: GridArray, C: np.ndarray, dirs: np.ndarray, *, max_range: flo
         normal[idx[w]] = nrm
         wall_base[idx[w]] = _bilinear(z, base_c, base_r)
         wall_top[idx[w]] = _bilinear(z, top_c, top_r)
+    _T.append(_tm.process_time()); print('T', np.diff(_T))
     return RayCast(t_hit, kind, normal, wall_base, wall_top)
 
 
@@ -519,31 +540,57 @@ def _capped_gsd(window, gsd: float, cap: int) -> float:
     return max(gsd, side / (cap - 4))
 
 
-def _read_dsm_window(refmap, C, dirs, camera_f, max_range):
-    """Read the DSM under the frustum, growing the height slab until it holds the window's range."""
+def _read_aligned(read, grid, window, gsd: float, read_native=None) -> GridArray:
+    """``read(xmin, ymin, xmax, ymax, gsd)`` for ``window``; at the raster's own (square)
+    resolution the window is snapped to its pixel edges, so the read returns the stored pixels
+    unresampled (a half-pixel-shifted resample would blur the DSM surface and the texture).
+    ``read_native(col0, row0, w, h)``, where the map offers one, reads those pixels directly."""
+    (rx, ry), (x0, y0) = grid.res, grid.origin
+    xmin, ymin, xmax, ymax = window
+    if abs(rx - ry) < 1e-9 * rx and abs(gsd - rx) < 1e-9 * rx:
+        c_lo = math.floor((xmin - x0) / rx + 1e-9)
+        c_hi = math.ceil((xmax - x0) / rx - 1e-9)
+        r_lo = math.floor((y0 - ymax) / ry + 1e-9)
+        r_hi = math.ceil((y0 - ymin) / ry - 1e-9)
+        xmin, xmax = x0 + (c_lo - 0.5) * rx, x0 + (max(c_hi, c_lo + 1) + 0.5) * rx
+        ymax, ymin = y0 - (r_lo - 0.5) * ry, y0 - (max(r_hi, r_lo + 1) + 0.5) * ry
+        if read_native is not None:   # the stored pixels themselves, no resampling pass
+            c_hi, r_hi = max(c_hi, c_lo + 1), max(r_hi, r_lo + 1)
+            data = read_native(c_lo, r_lo, c_hi - c_lo + 1, r_hi - r_lo + 1)
+            return GridArray(data=np.asarray(data), origin=(x0 + c_lo * rx, y0 - r_lo * ry), res=(rx, ry))
+    data, g = read(xmin, ymin, xmax, ymax, gsd)
+    return GridArray.from_grid(np.asarray(data), g)
+
+
+def _read_dsm_window(refmap, C, dirs, max_range) -> GridArray | None:
+    """Read the DSM under the frustum, growing the height slab until it holds the window's range.
+
+    The DSM is read at its own resolution (the surface the renderer draws is then exactly the
+    surface ``dsm_height`` samples), coarser only when the window would exceed the size cap.
+    """
     bounds = _map_bounds(refmap)
     z_lo, z_hi = _initial_height_range(refmap, bounds)
     z_lo, z_hi = z_lo - 2.0, z_hi + 2.0
     native = _grid_res(refmap.dsm)
+    dsm = None
     for _ in range(4):
         win = _ray_window(C, dirs, z_lo, z_hi, bounds, max_range)
         if win is None:
             return None
-        # the nearest surface cannot be closer than the top of the slab
-        near_fp = max(C[2] - z_hi, 0.0) / camera_f
-        gsd = _capped_gsd(win, max(native, near_fp), MAX_DSM_WINDOW)
+        gsd = _capped_gsd(win, native, MAX_DSM_WINDOW)
         pad = 2.0 * gsd
         win = (max(bounds[0], win[0] - pad), max(bounds[1], win[1] - pad),
                min(bounds[2], win[2] + pad), min(bounds[3], win[3] + pad))
-        data, grid = refmap.read_dsm_region(*win, gsd)
-        data = np.asarray(data, dtype=np.float32)
+        dsm = _read_aligned(refmap.read_dsm_region, refmap.dsm, win, gsd)
+        data = dsm.data.astype(np.float32, copy=False)
+        dsm = GridArray(data=data, origin=dsm.origin, res=dsm.res)
         if not np.any(np.isfinite(data)):
-            return GridArray.from_grid(data, grid)
+            return dsm
         lo, hi = float(np.nanmin(data)), float(np.nanmax(data))
         if lo - 1.0 >= z_lo and hi <= z_hi:
-            return GridArray.from_grid(data, grid)
+            return dsm
         z_lo, z_hi = min(z_lo, lo - 2.0), max(z_hi, hi + 2.0)
-    return GridArray.from_grid(data, grid)
+    return dsm
 
 
 @functools.lru_cache(maxsize=4)
@@ -562,31 +609,34 @@ def _load_facade_raster(path: str) -> np.ndarray:
 
 
 def _auto_facade(refmap) -> np.ndarray | None:
-    """The facade raster the scene declares (``facade_path`` in its map mode), if any."""
-    for attr in ('facade', 'facade_rgb'):
-        arr = getattr(refmap, attr, None)
-        if isinstance(arr, np.ndarray):
-            return arr
-    candidates = []
-    for attr in ('mode', 'map_mode'):
-        m = getattr(refmap, attr, None)
-        if m is not None and isinstance(getattr(m, 'extra', None), dict):
-            candidates.append((getattr(m, 'map_path', None), m.extra))
-    extra = getattr(refmap, 'extra', None)
-    if isinstance(extra, dict):
-        candidates.append((None, extra))
-    for map_path, ex in candidates:
-        rel = ex.get('facade_path')
-        if not rel:
-            continue
-        p = Path(rel)
-        if not p.is_absolute():
-            base = getattr(refmap, 'scene_dir', None) or (Path(map_path).parent if map_path else None)
-            if base is None:
-                continue
-            p = Path(base) / p
-        return _load_facade_raster(str(p))
-    return None
+    """The facade raster the scene declares (``facade_path`` of its map mode), if any.
+
+    A ReferenceMap opened from an AnyVisLoc scene knows its map file and mode name; the scene's
+    reference JSON next to the map file says whether a facade raster exists.
+    """
+    arr = getattr(refmap, 'facade', None)
+    if isinstance(arr, np.ndarray):
+        return arr
+    map_path = getattr(refmap, 'ortho_path', None)
+    mode = getattr(refmap, 'mode', None)
+    if map_path is None or not isinstance(mode, str):
+        return None
+    try:
+        ref = read_reference(Path(map_path).parent)
+        m = ref.mode(mode)
+    except AnyVisLocFormatError:
+        return None   # a GeoTIFF pair, or a folder that is not a scene: no facade raster
+    rel = m.extra.get('facade_path')
+    if not rel:
+        return None
+    p = Path(rel) if Path(rel).is_absolute() else ref.folder / rel
+    if not p.exists():
+        raise AnyVisLocFormatError(ref.path, f"modes.{mode}.facade_path", f"file not found: {p}")
+    arr = _load_facade_raster(str(p))
+    if arr.shape[:2] != tuple(refmap.ortho.shape):
+        raise AnyVisLocFormatError(ref.path, f"modes.{mode}.facade_path",
+                                   f"facade raster is {arr.shape[:2]} but the map is {tuple(refmap.ortho.shape)}")
+    return arr
 
 
 def render_view(refmap, camera: Camera, pose: Pose, *, facade='auto', supersample: int = 1,
@@ -639,7 +689,7 @@ def _render_rays(refmap, camera: Camera, pose: Pose, facade, max_range, mipmap, 
     dirs = rays_cam @ pose.R.T
     C = pose.C
     n = len(dirs)
-    dsm = _read_dsm_window(refmap, C, dirs, camera.fx, max_range)
+    dsm = _read_dsm_window(refmap, C, dirs, max_range)
     if dsm is None:   # the frustum misses the map entirely
         kind = np.where(dirs[:, 2] < 0, HIT_OFFMAP, HIT_SKY).astype(np.uint8)
         cast = RayCast(np.full(n, np.nan), kind, np.full((n, 2), np.nan), np.full(n, np.nan), np.full(n, np.nan))
@@ -688,8 +738,8 @@ def _shade(refmap, camera, dirs, pts, t, cast: RayCast, facade, mipmap) -> np.nd
     win = (max(bounds[0], float(xa.min()) - pad), max(bounds[1], float(ya.min()) - pad),
            min(bounds[2], float(xa.max()) + pad), min(bounds[3], float(ya.max()) + pad))
     gsd = _capped_gsd(win, max(native, float(np.min(footprint))), MAX_ORTHO_WINDOW)
-    img, grid = refmap.read_ortho_region(*win, gsd)
-    ortho = GridArray.from_grid(np.asarray(img), grid)
+    ortho = _read_aligned(refmap.read_ortho_region, refmap.ortho, win, gsd, refmap.read_ortho)
+    grid = ortho
     n_levels = 1 + max(0, int(math.ceil(math.log2(max(1.0, float(footprint.max()) / grid.res[0])))))
     tex = _Texture.build(ortho.data, ortho, n_levels if mipmap else 1)
     level = np.log2(np.maximum(footprint / float(max(grid.res)), 1.0)) if mipmap else None

@@ -4,6 +4,7 @@ from __future__ import annotations
 import dataclasses
 import math
 import time
+import traceback
 from pathlib import Path
 
 import numpy as np
@@ -63,19 +64,50 @@ def export_onnx(module: torch.nn.Module, args: tuple, path: Path, input_names: l
     module.eval()
     t0 = time.perf_counter()
     try:
-        prog = torch.onnx.export(module, args, None, dynamo=True, opset_version=OPSET,
+        # the dynamo exporter's native opset is 18; its own down-conversion trips over Reduce*
+        # axes inputs before constant folding, so we convert the optimized graph ourselves
+        prog = torch.onnx.export(module, args, None, dynamo=True, opset_version=18,
                                  input_names=input_names, output_names=output_names,
                                  dynamic_shapes=dynamic_shapes, external_data=False, optimize=True)
         prog.save(str(path), external_data=False)
+        to_opset(path, OPSET)
         return ExportResult('dynamo', time.perf_counter() - t0)
     except Exception as e:  # noqa: BLE001 -- any dynamo failure means: try the other exporter
         err = f'{type(e).__name__}: {str(e).splitlines()[0] if str(e) else ""}'
+        cause = e.__cause__
+        while cause is not None and cause.__cause__ is not None:
+            cause = cause.__cause__
+        if cause is not None:
+            err += f' (cause: {type(cause).__name__}: {str(cause)[:300]})'
+            tb = traceback.format_exception(type(cause), cause, cause.__traceback__)
+            print(''.join(tb[-6:]), flush=True)
         print(f'    dynamo export failed ({err}); falling back to TorchScript', flush=True)
     t0 = time.perf_counter()
     torch.onnx.export(module, args, str(path), dynamo=False, opset_version=OPSET,
                       input_names=input_names, output_names=output_names,
                       dynamic_axes=dynamic_axes, do_constant_folding=True)
     return ExportResult('torchscript', time.perf_counter() - t0, dynamo_error=err)
+
+
+def to_opset(path: Path, opset: int) -> None:
+    """Convert an ONNX file to ``opset`` in place and validate it."""
+    import onnx
+    from onnx import version_converter
+    model = onnx.load(str(path))
+    if model.opset_import[0].version != opset:
+        model = version_converter.convert_version(model, opset)
+        # onnx's 18->17 adapter leaves ReduceMean/Max/L2's 'noop_with_empty_axes' behind (only
+        # ReduceSum has it before 18); it is inert at its default 0, anything else is an error
+        for node in model.graph.node:
+            if node.op_type.startswith('Reduce') and node.op_type != 'ReduceSum':
+                attrs = [a for a in node.attribute if a.name == 'noop_with_empty_axes']
+                if any(a.i != 0 for a in attrs):
+                    raise RuntimeError(f'{path.name}: {node.name} needs noop_with_empty_axes')
+                keep = [a for a in node.attribute if a.name != 'noop_with_empty_axes']
+                del node.attribute[:]
+                node.attribute.extend(keep)
+    onnx.checker.check_model(model, full_check=True)
+    onnx.save(model, str(path))
 
 
 def ort_session(path: Path, threads: int = 0):

@@ -121,10 +121,25 @@ def self_check(tol: float = 1e-5) -> float:
     return worst
 
 
-def install_torchvision_shim() -> None:
+def import_with_torchvision_shim(module_name: str):
+    """Import ``module_name`` while a minimal ``torchvision`` is registered, then unregister it.
+
+    The imported module keeps its reference to the stand-in; removing it from sys.modules
+    afterwards keeps torch.onnx from mistaking it for the real torchvision.
+    """
+    import importlib
+    names = install_torchvision_shim()
+    try:
+        return importlib.import_module(module_name)
+    finally:
+        for n in names:
+            sys.modules.pop(n, None)
+
+
+def install_torchvision_shim() -> list[str]:
     """Register a minimal ``torchvision`` (ops.deform_conv2d, models.resnet.conv1x1/3x3)."""
-    if 'torchvision' in sys.modules and getattr(sys.modules['torchvision'], '_anyvisloc_shim', False):
-        return
+    if 'torchvision' in sys.modules:
+        raise RuntimeError('a torchvision module is already imported; refusing to shadow it')
 
     def conv3x3(in_planes, out_planes, stride=1, groups=1, dilation=1):
         return nn.Conv2d(in_planes, out_planes, kernel_size=3, stride=stride, padding=dilation,
@@ -141,5 +156,7 @@ def install_torchvision_shim() -> None:
     resnet = types.ModuleType('torchvision.models.resnet')
     resnet.conv1x1, resnet.conv3x3 = conv1x1, conv3x3
     tv.ops, tv.models, models.resnet = ops, models, resnet
-    sys.modules.update({'torchvision': tv, 'torchvision.ops': ops,
-                        'torchvision.models': models, 'torchvision.models.resnet': resnet})
+    mods = {'torchvision': tv, 'torchvision.ops': ops,
+            'torchvision.models': models, 'torchvision.models.resnet': resnet}
+    sys.modules.update(mods)
+    return list(mods)

@@ -12,14 +12,35 @@ from torch import nn
 
 
 # ----------------------------------------------------------------------------- XFeat
+def _wh(ref: torch.Tensor, w, h) -> torch.Tensor:
+    """[w-1, h-1] as a tensor that stays symbolic under torch.export (torch.tensor(SymInt)
+    would freeze the export-time image size into the graph)."""
+    one = ref.new_ones(1)
+    return torch.cat([one * (w - 1), one * (h - 1)])
+
+
 def _sample(x: torch.Tensor, xy: torch.Tensor, h, w, mode: str) -> torch.Tensor:
     """XFeat's InterpolateSparse2d for one image: x [1,C,h',w'], xy [N,2] -> [N,C].
 
     Kept bit-for-bit, including its (W-1)-normalisation with align_corners=False.
     """
-    scale = torch.stack([torch.as_tensor(w - 1), torch.as_tensor(h - 1)]).to(xy.dtype)
-    grid = (2.0 * (xy / scale) - 1.0)[None, :, None, :]
+    grid = (2.0 * (xy / _wh(xy, w, h)) - 1.0)[None, :, None, :]
     return F.grid_sample(x, grid, mode=mode, align_corners=False)[0, :, :, 0].t()
+
+
+def _max_offset(ref: torch.Tensor, h, w) -> torch.Tensor:
+    """max(h, w) / 4 as a 0-d tensor: symbolic under torch.export (a SymFloat clamp bound
+    does not translate to ONNX) and traceable for TorchScript."""
+    if isinstance(h, torch.Tensor) or isinstance(w, torch.Tensor):
+        return torch.max(torch.as_tensor(h), torch.as_tensor(w)).to(ref.dtype) / 4.0
+    return ref.new_ones(()) * torch.sym_max(h, w) / 4.0
+
+
+def _kmin(top_k: int, n):
+    """min(top_k, n) for torch.topk, symbolic under torch.export, traceable for TorchScript."""
+    if isinstance(n, torch.Tensor):
+        return torch.clamp(n, max=top_k)
+    return torch.sym_min(top_k, n)
 
 
 def _kpts_heatmap(kpts: torch.Tensor) -> torch.Tensor:
@@ -51,8 +72,12 @@ class XFeatSparse(nn.Module):
         yx = torch.nonzero((pos & not_origin)[0, 0])
         xy = yx.flip(-1).to(image.dtype)
         scores = (_sample(heat, xy, h, w, 'nearest') * _sample(h1, xy, h, w, 'bilinear'))[:, 0]
-        k = torch.sym_min(self.top_k, scores.shape[0])
+        k = _kmin(self.top_k, scores.shape[0])
         scores, idx = torch.topk(scores, k)
+        # upstream keeps scores > 0 only: 'nearest' on its (W-1)-normalised grid reads outside
+        # the map on the last row/column, so those keypoints score 0 and are dropped
+        idx = idx[scores > 0]
+        scores = scores[scores > 0]
         xy = xy[idx]
         desc = F.normalize(_sample(m1, xy, h, w, 'bicubic'), dim=-1)
         return xy, scores, desc
@@ -121,18 +146,22 @@ class AlikedONNX(nn.Module):
         th = torch.where((nms > self.th).any(), torch.tensor(self.th, dtype=nms.dtype),
                          scores_flat.mean())
         cand = torch.where(nms > th, scores_flat, torch.zeros_like(scores_flat) - 1.0)
-        vals, idx = torch.topk(cand, self.top_k)
+        vals, idx = torch.topk(cand, _kmin(self.top_k, cand.shape[0]))
         idx = idx[vals > th]
-        # soft-argmax refinement over the (2r+1)^2 window, gathered from a zero-padded map
+        # soft-argmax refinement over the (2r+1)^2 window. Keypoints keep r pixels from the
+        # border, so the window never leaves the map and upstream's zero padding never shows
+        # (no Pad op: onnx has no Pad adapter from opset 18 down to 17)
         ks = 2 * r + 1
-        padded = F.pad(score_map, (r, r, r, r))[0]                       # [1,H+2r,W+2r]
-        yx = torch.stack([torch.div(idx, w, rounding_mode='trunc'), idx % w], dim=1)
-        patch = _gather_patches(padded, yx.flip(-1), ks)[:, 0].reshape(-1, ks * ks)
+        # a 0-d tensor width: the ONNX translation of 'int % SymInt' fails
+        wt = idx.new_ones(()) * w
+        row = torch.div(idx, wt, rounding_mode='trunc')
+        yx = torch.stack([row, idx - row * wt], dim=1)
+        patch = _gather_patches(score_map[0], yx.flip(-1) - r, ks)[:, 0].reshape(-1, ks * ks)
         max_v = patch.max(dim=1).values[:, None]
         x_exp = ((patch - max_v) / self.temperature).exp()
         xy_res = (x_exp @ self.hw_grid) / x_exp.sum(dim=1)[:, None]
         xy = yx.flip(-1).to(image.dtype) + xy_res
-        wh = torch.stack([torch.as_tensor(w - 1), torch.as_tensor(h - 1)]).to(image.dtype)
+        wh = _wh(xy, w, h)
         xy_n = xy / wh * 2 - 1
         kscore = F.grid_sample(score_map, xy_n.view(1, 1, -1, 2), mode='bilinear',
                                align_corners=True)[0, 0, 0, :]
@@ -144,12 +173,12 @@ class AlikedONNX(nn.Module):
         sddh = self.m.desc_head
         c = xi.shape[0]
         ps = sddh.kernel_size
-        max_offset = torch.sym_max(h, w) / 4.0
+        max_offset = _max_offset(xi, h, w)
         corner = (kpts_wh.long() - ps / 2 + 1).long()
-        corner = torch.stack([corner[:, 0].clamp(min=0, max=w - 1 - ps),
-                              corner[:, 1].clamp(min=0, max=h - 1 - ps)], dim=1)
+        hi = torch.cat([corner.new_ones(1) * (w - 1 - ps), corner.new_ones(1) * (h - 1 - ps)])
+        corner = torch.minimum(corner.clamp(min=0), hi)
         patch = _gather_patches(xi, corner, ps)                           # [N,C,ps,ps]
-        offset = sddh.offset_conv(patch).clamp(-max_offset, max_offset)   # [N,2P,1,1]
+        offset = torch.clamp(sddh.offset_conv(patch), -max_offset, max_offset)   # [N,2P,1,1]
         n = patch.shape[0]
         offset = offset[:, :, 0, 0].view(n, 2, sddh.n_pos).permute(0, 2, 1)
         pos = kpts_wh[:, None, :] + offset
@@ -159,7 +188,8 @@ class AlikedONNX(nn.Module):
         feats = feats.reshape(c, n, sddh.n_pos, 1).permute(1, 0, 2, 3)
         feats = torch.selu(sddh.sf_conv(feats))[..., 0]                   # [N,C,P]
         agg = sddh.agg_weights                                            # [P,C,D]
-        descs = feats.permute(0, 2, 1).reshape(n, -1) @ agg.reshape(-1, agg.shape[-1])
+        # -1 on the keypoint axis: torch.export cannot divide by a data-dependent size
+        descs = feats.permute(0, 2, 1).reshape(-1, sddh.n_pos * c) @ agg.reshape(-1, agg.shape[-1])
         return F.normalize(descs, p=2.0, dim=1)
 
 
@@ -167,9 +197,10 @@ def patch_deformable_conv(aliked_module) -> None:
     """Make DeformableConv2d.forward export-safe (symbolic max) and use our deform_conv2d."""
     from deform_conv import deform_conv2d
 
+
     def forward(self, x):
         h, w = x.shape[2:]
-        max_offset = torch.sym_max(h, w) / 4.0
+        max_offset = _max_offset(x, h, w)
         out = self.offset_conv(x)
         if self.mask:
             o1, o2, mask = torch.chunk(out, 3, dim=1)
@@ -177,7 +208,7 @@ def patch_deformable_conv(aliked_module) -> None:
             mask = torch.sigmoid(mask)
         else:
             offset, mask = out, None
-        offset = offset.clamp(-max_offset, max_offset)
+        offset = torch.clamp(offset, -max_offset, max_offset)
         return deform_conv2d(x, offset, self.regular_conv.weight, self.regular_conv.bias,
                              padding=self.padding, mask=mask)
 

@@ -1,0 +1,60 @@
+"""Build the parts of the localization pipeline from one :class:`~anyvisloc_ros.config.Config`.
+
+The evaluator, the benchmarks and both ROS nodes go through these functions, so a config means
+the same thing everywhere.
+"""
+from __future__ import annotations
+
+from pathlib import Path
+
+from anyvisloc_ros.config import Config
+from anyvisloc_ros.core.features import FeatureConfig, create_extractor, create_matcher
+from anyvisloc_ros.core.gallery import Gallery, build_gallery
+from anyvisloc_ros.core.localizer import Localizer
+from anyvisloc_ros.core.refmap import ReferenceMap
+from anyvisloc_ros.core.retrieval import RetrievalConfig, create_descriptor
+
+
+def _models_dir(cfg: Config):
+    return cfg.models.models_dir or None
+
+
+def feature_config(cfg: Config) -> FeatureConfig:
+    # Tiles and rectified queries are already at the working resolution: never resize them again.
+    return FeatureConfig(provider=cfg.models.provider, threads=cfg.models.threads, models_dir=_models_dir(cfg),
+                         top_k=cfg.localizer.top_k, max_size=None)
+
+
+def make_descriptor(cfg: Config):
+    rc = RetrievalConfig(provider=cfg.models.provider, threads=cfg.models.threads, models_dir=_models_dir(cfg))
+    return create_descriptor(cfg.gallery.descriptor, rc)
+
+
+def make_extractor(cfg: Config):
+    return create_extractor(cfg.localizer.extractor, feature_config(cfg))
+
+
+def make_matcher(cfg: Config):
+    return create_matcher(cfg.localizer.matcher, feature_config(cfg))
+
+
+def open_map(map_path, mode: str = 'aerial') -> ReferenceMap:
+    return ReferenceMap.open(Path(map_path), mode=mode)
+
+
+def make_gallery(refmap: ReferenceMap, cfg: Config, descriptor=None, extractor=None, *, cache_path=None,
+                 progress: bool = True) -> Gallery:
+    descriptor = descriptor or make_descriptor(cfg)
+    if cfg.gallery.cache_local_features and extractor is None:
+        extractor = make_extractor(cfg)
+    return build_gallery(refmap, cfg.gallery, descriptor, extractor, cache_path=cache_path, progress=progress)
+
+
+def make_localizer(refmap: ReferenceMap, cfg: Config, *, gallery: Gallery | None = None, progress: bool = True,
+                   cache_path=None) -> Localizer:
+    descriptor = make_descriptor(cfg)
+    extractor = make_extractor(cfg)
+    matcher = make_matcher(cfg)
+    if gallery is None:
+        gallery = make_gallery(refmap, cfg, descriptor, extractor, cache_path=cache_path, progress=progress)
+    return Localizer(refmap, gallery, descriptor, extractor, matcher, cfg.localizer)
