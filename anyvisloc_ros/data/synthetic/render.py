@@ -199,7 +199,7 @@ def _refine_crossing(excess, lo: np.ndarray, hi: np.ndarray, f_lo: np.ndarray, f
 
 
 def cast_rays(dsm: GridArray, C: np.ndarray, dirs: np.ndarray, *, max_range: float | None = None,
-              fine_step: float = 0.5, wall_step: float = WALL_STEP_M, refine_steps: int = 3) -> RayCast:
+              fine_step: float = 0.5, wall_step: float = WALL_STEP_M, refine_steps: int = 5) -> RayCast:
     """March unit rays ``C + t * dirs`` (map frame) through a DSM window.
 
     NaN cells (no data) are lowered below the window's lowest surface; a ray that reaches them,
@@ -248,9 +248,7 @@ def cast_rays(dsm: GridArray, C: np.ndarray, dirs: np.ndarray, *, max_range: flo
             t1 = np.minimum(t1, tb)
     stopped_by_range = np.zeros(n, dtype=bool) if max_range is None else (t1 >= float(max_range) - 1e-9)
 
-    import time as _tm; _T=[_tm.process_time()]
     pyr = _max_pyramid(z)
-    _T.append(_tm.process_time())
     flat = pyr.flat
     # level L steps 2^L cells; level 0 (the surface test) steps half a cell
     scale = 2.0 ** np.arange(pyr.top + 1)
@@ -298,7 +296,6 @@ def cast_rays(dsm: GridArray, C: np.ndarray, dirs: np.ndarray, *, max_range: flo
             act, t, lev = act[keep], t[keep], lev[keep]
             a_dc, a_dr, a_dz, a_t1, a_inv = a_dc[keep], a_dr[keep], a_dz[keep], a_t1[keep], a_inv[keep]
 
-    _T.append(_tm.process_time())
     t_hit = np.full(n, np.nan)
     kind = np.where(down & ~stopped_by_range, HIT_OFFMAP, HIT_SKY).astype(np.uint8)
     normal = np.full((n, 2), np.nan)
@@ -313,10 +310,8 @@ def cast_rays(dsm: GridArray, C: np.ndarray, dirs: np.ndarray, *, max_range: flo
     def excess(tt):  # ray height above the surface
         return C[2] + tt * hdz - _bilinear(z, c0 + tt * hdc, r0 + tt * hdr)
 
-    _T.append(_tm.process_time())
     h_a = _bilinear(z, c0 + ta * hdc, r0 + ta * hdr)
     h_b = _bilinear(z, c0 + tb * hdc, r0 + tb * hdr)
-    _T.append(_tm.process_time())
     th = _refine_crossing(excess, ta, tb, C[2] + ta * hdz - h_a, C[2] + tb * hdz - h_b,
                           steps=refine_steps)
     ch, rh = c0 + th * hdc, r0 + th * hdr
@@ -325,7 +320,6 @@ def cast_rays(dsm: GridArray, C: np.ndarray, dirs: np.ndarray, *, max_range: flo
     gx, gy = gc / rx, -gr / ry
     step = np.hypot(gc, gr)
     wall = (step > wall_step) | (h_b - h_a > wall_step)
-    _T.append(_tm.process_time())
     ci = np.clip(np.rint(ch), 0, W - 1).astype(np.intp)
     ri = np.clip(np.rint(rh), 0, H - 1).astype(np.intp)
     on_nodata = nodata[ri, ci]
@@ -333,7 +327,6 @@ def cast_rays(dsm: GridArray, C: np.ndarray, dirs: np.ndarray, *, max_range: flo
     kind[idx] = np.where(on_nodata, HIT_OFFMAP, np.where(wall, HIT_WALL, HIT_GROUND))
     t_hit[idx[on_nodata]] = np.nan
 
-    _T.append(_tm.process_time())
     w = np.nonzero(wall & ~on_nodata)[0]
     if w.size:
         g = np.stack([gx[w], gy[w]], axis=1)
@@ -347,7 +340,6 @@ def cast_rays(dsm: GridArray, C: np.ndarray, dirs: np.ndarray, *, max_range: flo
         normal[idx[w]] = nrm
         wall_base[idx[w]] = _bilinear(z, base_c, base_r)
         wall_top[idx[w]] = _bilinear(z, top_c, top_r)
-    _T.append(_tm.process_time()); print('T', np.diff(_T))
     return RayCast(t_hit, kind, normal, wall_base, wall_top)
 
 

@@ -13,6 +13,7 @@ import torch.nn.functional as F
 
 OPSET = 17
 TOL = 1e-3
+LOG_FLOOR = -50.0
 
 
 @dataclasses.dataclass

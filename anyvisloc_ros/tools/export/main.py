@@ -179,7 +179,9 @@ def _matcher_entry(out: Path, name: str, glue, reference, feats: dict, dim: int,
     for feed in inputs:
         ref = reference(feed)
         got = C.run_ort(sess, feed)['log_assignment']
-        worst = max(worst, C.max_abs(got, ref))
+        # log-probabilities below LOG_FLOOR (p < 2e-22) carry no match information, and one side
+        # may round them to -inf; compare above the floor
+        worst = max(worst, C.max_abs(np.maximum(got, C.LOG_FLOOR), np.maximum(ref, C.LOG_FLOOR)))
         n_matches.append(_count_matches(got, threshold))
         shapes.append([int(feed['kpts0'].shape[1]), int(feed['kpts1'].shape[1])])
     C.require(name, worst)

@@ -1,0 +1,343 @@
+"""Load and validate the exported ONNX models at run time (onnxruntime only, never torch).
+
+The manifest written by ``anyvisloc export-models`` (``models/manifest.json``) is the contract:
+each entry names the file, its sha256, its kind and its exact input/output signature.  This
+module checks all of that once per file and turns every problem into one :class:`ModelError`
+that says what is wrong and how to fix it.
+"""
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import json
+import logging
+import os
+import sys
+import threading
+from pathlib import Path
+from typing import Any, Mapping
+
+import numpy as np
+
+log = logging.getLogger(__name__)
+
+MANIFEST_NAME = 'manifest.json'
+MANIFEST_VERSION = 1
+KINDS = ('extractor', 'dense', 'matcher', 'global')
+FIX_HINT = 'run `anyvisloc export-models` (add --force to rebuild)'
+
+# config name -> onnxruntime providers, best first; CPU always last as the fallback
+PROVIDERS = {
+    'cpu': ['CPUExecutionProvider'],
+    'cuda': ['CUDAExecutionProvider', 'CPUExecutionProvider'],
+    'tensorrt': ['TensorrtExecutionProvider', 'CUDAExecutionProvider', 'CPUExecutionProvider'],
+}
+_NP_DTYPES = {'float32': np.float32, 'float16': np.float16, 'int64': np.int64, 'int32': np.int32,
+              'uint8': np.uint8, 'bool': np.bool_}
+
+
+class ModelError(RuntimeError):
+    """A model or the manifest is missing, corrupt, stale or does not match its contract."""
+
+
+@dataclasses.dataclass(frozen=True)
+class TensorSpec:
+    """One graph input/output. ``shape`` entries are ints (fixed) or names (dynamic)."""
+    name: str
+    shape: tuple[int | str, ...]
+    dtype: str
+
+    @property
+    def rank(self) -> int:
+        return len(self.shape)
+
+
+@dataclasses.dataclass(frozen=True)
+class Preprocess:
+    """How to turn an 8-bit image into the model input: ((px * scale) - mean) / std."""
+    color: str
+    scale: float
+    mean: tuple[float, float, float]
+    std: tuple[float, float, float]
+    size_multiple: int
+    input_size: tuple[int, int] | None   # (H, W) when the model takes one fixed size
+
+
+@dataclasses.dataclass(frozen=True)
+class ModelSpec:
+    """A parsed manifest entry."""
+    name: str
+    path: Path
+    sha256: str
+    kind: str
+    inputs: tuple[TensorSpec, ...]
+    outputs: tuple[TensorSpec, ...]
+    preprocess: Preprocess | None
+    descriptor_dim: int | None
+    top_k: int | None
+    matcher_for: str | None
+    filter_threshold: float | None
+    exporter: str
+    opset: int
+    max_abs_diff: float
+    checked_shapes: tuple[tuple[int, ...], ...]
+    license: str
+    source: Mapping[str, Any]
+    extra: Mapping[str, Any] = dataclasses.field(default_factory=dict)   # other manifest keys
+
+    def input(self, name: str) -> TensorSpec:
+        for t in self.inputs:
+            if t.name == name:
+                return t
+        raise KeyError(f'model {self.name!r} has no input {name!r}')
+
+
+# --------------------------------------------------------------------------- locating models
+def _repo_root() -> Path | None:
+    root = Path(__file__).resolve().parents[2]
+    return root if (root / 'package.xml').is_file() and (root / 'setup.py').is_file() else None
+
+
+def _share_models_dir() -> Path:
+    try:
+        from ament_index_python.packages import get_package_share_directory
+        return Path(get_package_share_directory('anyvisloc_ros')) / 'models'
+    except Exception:  # noqa: BLE001 -- no ament index outside a ROS install
+        return Path(sys.prefix) / 'share' / 'anyvisloc_ros' / 'models'
+
+
+def default_models_dir() -> Path:
+    """$ANYVISLOC_MODELS, else <repo>/models in a source checkout, else share/anyvisloc_ros/models."""
+    env = os.environ.get('ANYVISLOC_MODELS')
+    if env:
+        return Path(env).expanduser()
+    root = _repo_root()
+    share = _share_models_dir()
+    if root is not None and ((root / 'models' / MANIFEST_NAME).is_file()
+                             or not (share / MANIFEST_NAME).is_file()):
+        return root / 'models'
+    return share
+
+
+# --------------------------------------------------------------------------- manifest
+def _tensor(entry: Mapping, where: str) -> TensorSpec:
+    try:
+        shape = tuple(d if isinstance(d, str) else int(d) for d in entry['shape'])
+        dtype = str(entry['dtype'])
+        if dtype not in _NP_DTYPES:
+            raise ValueError(f'unknown dtype {dtype!r}')
+        return TensorSpec(str(entry['name']), shape, dtype)
+    except (KeyError, TypeError, ValueError) as e:
+        raise ModelError(f'{where}: bad tensor spec {entry!r} ({e}); {FIX_HINT}') from None
+
+
+def _preprocess(p: Mapping | None, where: str) -> Preprocess | None:
+    if p is None:
+        return None
+    try:
+        size = p.get('input_size')
+        return Preprocess(color=str(p['color']), scale=float(p['scale']),
+                          mean=tuple(float(v) for v in p['mean']), std=tuple(float(v) for v in p['std']),
+                          size_multiple=int(p.get('size_multiple') or 1),
+                          input_size=None if size is None else (int(size[0]), int(size[1])))
+    except (KeyError, TypeError, ValueError, IndexError) as e:
+        raise ModelError(f'{where}: bad "preprocess" block ({e}); {FIX_HINT}') from None
+
+
+_KNOWN = {'file', 'sha256', 'kind', 'inputs', 'outputs', 'preprocess', 'descriptor_dim', 'top_k',
+          'matcher_for', 'filter_threshold', 'exporter', 'opset', 'max_abs_diff', 'checked_shapes',
+          'license', 'source'}
+
+
+def _spec(name: str, e: Mapping, models_dir: Path, manifest: Path) -> ModelSpec:
+    where = f'{manifest}: model {name!r}'
+    try:
+        kind = str(e['kind'])
+        if kind not in KINDS:
+            raise ValueError(f'kind {kind!r} is not one of {KINDS}')
+        opt = lambda k, f: None if e.get(k) is None else f(e[k])  # noqa: E731
+        return ModelSpec(
+            name=name, path=models_dir / str(e['file']), sha256=str(e['sha256']).lower(), kind=kind,
+            inputs=tuple(_tensor(t, where) for t in e['inputs']),
+            outputs=tuple(_tensor(t, where) for t in e['outputs']),
+            preprocess=_preprocess(e.get('preprocess'), where),
+            descriptor_dim=opt('descriptor_dim', int), top_k=opt('top_k', int),
+            matcher_for=opt('matcher_for', str), filter_threshold=opt('filter_threshold', float),
+            exporter=str(e.get('exporter', 'unknown')), opset=int(e.get('opset', 0)),
+            max_abs_diff=float(e['max_abs_diff']),
+            checked_shapes=tuple(tuple(int(v) for v in s) for s in e.get('checked_shapes', ())),
+            license=str(e.get('license', 'unknown')), source=dict(e.get('source') or {}),
+            extra={k: v for k, v in e.items() if k not in _KNOWN})
+    except ModelError:
+        raise
+    except (KeyError, TypeError, ValueError) as ex:
+        raise ModelError(f'{where}: bad entry ({type(ex).__name__}: {ex}); {FIX_HINT}') from None
+
+
+def read_manifest(models_dir: Path | str | None = None) -> dict:
+    """The raw manifest JSON of ``models_dir`` (default: :func:`default_models_dir`)."""
+    models_dir = Path(models_dir) if models_dir is not None else default_models_dir()
+    path = models_dir / MANIFEST_NAME
+    if not path.is_file():
+        raise ModelError(f'no model manifest at {path}; {FIX_HINT} '
+                         f'(or point $ANYVISLOC_MODELS at a folder that has one)')
+    try:
+        data = json.loads(path.read_text())
+    except (OSError, ValueError) as e:
+        raise ModelError(f'cannot read {path}: {e}; {FIX_HINT}') from None
+    if not isinstance(data, dict) or data.get('version') != MANIFEST_VERSION \
+            or not isinstance(data.get('models'), dict):
+        raise ModelError(f'{path}: not a version-{MANIFEST_VERSION} model manifest; {FIX_HINT}')
+    return data
+
+
+def load_manifest(models_dir: Path | str | None = None) -> dict[str, ModelSpec]:
+    """Parse ``models_dir/manifest.json`` into specs (files are checked when opened)."""
+    models_dir = Path(models_dir) if models_dir is not None else default_models_dir()
+    data = read_manifest(models_dir)
+    manifest = models_dir / MANIFEST_NAME
+    return {name: _spec(name, e, models_dir, manifest) for name, e in data['models'].items()}
+
+
+# --------------------------------------------------------------------------- files
+_SHA_CACHE: dict[tuple[str, int, int], str] = {}
+_SHA_LOCK = threading.Lock()
+
+
+def file_sha256(path: Path) -> str:
+    """sha256 of a file, cached by (path, mtime, size): big models are hashed once a process."""
+    st = path.stat()
+    key = (str(path.resolve()), st.st_mtime_ns, st.st_size)
+    with _SHA_LOCK:
+        if key in _SHA_CACHE:
+            return _SHA_CACHE[key]
+    h = hashlib.sha256()
+    with open(path, 'rb') as f:
+        for chunk in iter(lambda: f.read(1 << 20), b''):
+            h.update(chunk)
+    digest = h.hexdigest()
+    with _SHA_LOCK:
+        _SHA_CACHE[key] = digest
+    return digest
+
+
+def verify_file(spec: ModelSpec) -> None:
+    if not spec.path.is_file():
+        raise ModelError(f'model {spec.name!r}: file {spec.path} is missing; {FIX_HINT}')
+    digest = file_sha256(spec.path)
+    if digest != spec.sha256:
+        raise ModelError(f'model {spec.name!r}: {spec.path} has sha256 {digest[:12]}..., the manifest '
+                         f'says {spec.sha256[:12]}... (changed or corrupt file); {FIX_HINT}')
+
+
+# --------------------------------------------------------------------------- sessions
+def resolve_providers(provider: str, name: str = '') -> list[str]:
+    """onnxruntime providers for a config value; unavailable ones fall back to CPU with a WARNING."""
+    import onnxruntime as ort
+    key = str(provider).lower()
+    if key not in PROVIDERS:
+        raise ModelError(f'unknown provider {provider!r} for model {name!r}: use one of {sorted(PROVIDERS)}')
+    wanted = PROVIDERS[key]
+    available = set(ort.get_available_providers())
+    chosen = [p for p in wanted if p in available]
+    if wanted[0] not in available:
+        log.warning('model %r: provider %r (%s) is not available in this onnxruntime build '
+                    '(available: %s); falling back to %s', name, provider, wanted[0],
+                    ', '.join(sorted(available)), chosen[0] if chosen else 'CPUExecutionProvider')
+    return chosen or ['CPUExecutionProvider']
+
+
+class OnnxModel:
+    """One verified onnxruntime session for a manifest entry."""
+
+    def __init__(self, spec: ModelSpec, provider: str = 'cpu', threads: int = 0):
+        import onnxruntime as ort
+        self.spec = spec
+        verify_file(spec)
+        providers = resolve_providers(provider, spec.name)
+        so = ort.SessionOptions()
+        so.intra_op_num_threads = int(threads)
+        # DESIGN §6: the default CPU arena kept a block per new input shape and grew until the
+        # process was killed; without it memory stays flat over varying sizes
+        so.enable_cpu_mem_arena = False
+        so.log_severity_level = 3
+        provider_options = [{'arena_extend_strategy': 'kSameAsRequested'} if p == 'CUDAExecutionProvider'
+                            else {} for p in providers]
+        try:
+            self.session = ort.InferenceSession(str(spec.path), so, providers=providers,
+                                                provider_options=provider_options)
+        except Exception as e:  # noqa: BLE001 -- ORT raises several unrelated types
+            raise ModelError(f'model {spec.name!r}: onnxruntime cannot load {spec.path} '
+                             f'({type(e).__name__}: {str(e).splitlines()[0][:200]}); {FIX_HINT}') from None
+        self.providers = self.session.get_providers()
+        if providers[0] not in self.providers:
+            log.warning('model %r: onnxruntime did not start %s; running on %s',
+                        spec.name, providers[0], self.providers[0])
+        self._check_signature()
+
+    @property
+    def name(self) -> str:
+        return self.spec.name
+
+    def _check_signature(self) -> None:
+        def compare(kind, graph, declared):
+            g = {a.name: a for a in graph}
+            d = {t.name: t for t in declared}
+            if set(g) != set(d):
+                raise ModelError(f'model {self.spec.name!r}: graph {kind}s {sorted(g)} do not match the '
+                                 f'manifest {sorted(d)} (wrong model file for this entry); {FIX_HINT}')
+            for n, t in d.items():
+                shape = g[n].shape
+                if len(shape) != t.rank or any(isinstance(a, int) and isinstance(b, int) and a != b
+                                               for a, b in zip(shape, t.shape)):
+                    raise ModelError(f'model {self.spec.name!r}: {kind} {n!r} has shape {shape} in the '
+                                     f'graph, the manifest says {list(t.shape)}; {FIX_HINT}')
+        compare('input', self.session.get_inputs(), self.spec.inputs)
+        compare('output', self.session.get_outputs(), self.spec.outputs)
+
+    def _check_feeds(self, feeds: Mapping[str, np.ndarray]) -> dict[str, np.ndarray]:
+        names = {t.name for t in self.spec.inputs}
+        if set(feeds) != names:
+            raise ValueError(f'model {self.spec.name!r} takes inputs {sorted(names)}, got {sorted(feeds)}')
+        out = {}
+        for t in self.spec.inputs:
+            a = feeds[t.name]
+            if not isinstance(a, np.ndarray):
+                raise ValueError(f'model {self.spec.name!r}: input {t.name!r} must be a numpy array, '
+                                 f'got {type(a).__name__}')
+            if a.dtype != _NP_DTYPES[t.dtype]:
+                raise ValueError(f'model {self.spec.name!r}: input {t.name!r} must be {t.dtype}, got {a.dtype}')
+            if a.ndim != t.rank or any(isinstance(d, int) and d != s for d, s in zip(t.shape, a.shape)):
+                raise ValueError(f'model {self.spec.name!r}: input {t.name!r} must have shape '
+                                 f'{list(t.shape)}, got {list(a.shape)}')
+            if t.name == 'image' and self.spec.preprocess is not None and a.ndim == 4:
+                self._check_image_size(a.shape[2], a.shape[3])
+            out[t.name] = np.ascontiguousarray(a)
+        return out
+
+    def _check_image_size(self, h: int, w: int) -> None:
+        p = self.spec.preprocess
+        if p.input_size is not None and (h, w) != p.input_size:
+            raise ValueError(f'model {self.spec.name!r} takes {p.input_size[0]}x{p.input_size[1]} images, '
+                             f'got {h}x{w}')
+        m = p.size_multiple
+        if m > 1 and (h % m or w % m):
+            raise ValueError(f'model {self.spec.name!r}: image height and width must be multiples of {m}, '
+                             f'got {h}x{w} (pad or resize first)')
+
+    def run(self, feeds: Mapping[str, np.ndarray]) -> dict[str, np.ndarray]:
+        """Run the graph; feeds are validated against the manifest first."""
+        checked = self._check_feeds(feeds)
+        names = [t.name for t in self.spec.outputs]
+        return dict(zip(names, self.session.run(names, checked)))
+
+
+def open_model(name: str, models_dir: Path | str | None = None, provider: str = 'cpu',
+               threads: int = 0) -> OnnxModel:
+    """Open model ``name`` from the manifest in ``models_dir`` (default :func:`default_models_dir`)."""
+    specs = load_manifest(models_dir)
+    if name not in specs:
+        where = Path(models_dir) if models_dir is not None else default_models_dir()
+        raise ModelError(f'no model {name!r} in {where / MANIFEST_NAME} (has: {", ".join(sorted(specs))}); '
+                         f'{FIX_HINT}')
+    return OnnxModel(specs[name], provider=provider, threads=threads)
