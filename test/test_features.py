@@ -333,3 +333,18 @@ def test_lightglue_refuses_foreign_features(texture):
     x = _feats(np.eye(64, dtype=np.float32)[:5], 'sift')
     with pytest.raises(ValueError, match='lighterglue'):
         create_matcher('lighterglue').match(x, x)
+
+
+def test_lighterglue_keypoint_truncation_bounds_shapes(texture):
+    _need('xfeat_2048')
+    _need('lighterglue')
+    cfg = FeatureConfig(top_k=2048, threads=2, match_multiple=256)
+    ex, mt = create_extractor('xfeat', cfg), create_matcher('lighterglue', cfg)
+    a = ex.extract(texture)
+    b = ex.extract(rotated(texture, 10)[0]).subset(np.arange(1000))  # 1000 -> fed as 768
+    m = mt.match(a, b)
+    assert mt.shapes_seen == {(len(a) - len(a) % 256, 768)}
+    # indices refer to the caller's features, not to the truncated copies
+    assert len(m) > 100 and m.idx[:, 1].max() < 1000
+    kept_b = np.sort(np.argsort(-b.scores, kind='stable')[:768])
+    assert np.all(np.isin(m.idx[:, 1], kept_b))

@@ -97,12 +97,9 @@ def _texture_map() -> ReferenceMap:
 
 
 def _town_map(tmp_path_factory) -> ReferenceMap:
+    """The project's synthetic town (buildings, trees, cars; 0.25 m/px, 400 m square)."""
     town = pytest.importorskip('anyvisloc_ros.data.synthetic.town', reason='the synthetic town generator is not available')
-    out = tmp_path_factory.mktemp('town')
-    result = town.generate_town(town.TownSpec(seed=3, size_px=2048, gsd=0.2), out)
-    scene_dir = getattr(result, 'scene_dir', None) or getattr(result, 'path', None) or result
-    if not isinstance(scene_dir, (str, bytes)) and not hasattr(scene_dir, '__fspath__'):
-        scene_dir = out
+    scene_dir = town.generate_town(town.TownSpec(seed=3, size_px=1600), tmp_path_factory.mktemp('town'))
     return ReferenceMap.open_anyvisloc(scene_dir)
 
 

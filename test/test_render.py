@@ -8,6 +8,7 @@ a closed-form ray-box intersection (occlusion); (d) walls are shaded as facades.
 """
 from pathlib import Path
 
+import cv2
 import numpy as np
 import pytest
 
@@ -135,7 +136,6 @@ def test_flat_map_equals_ray_plane_intersection():
         res = render_view(refmap, cam, pose)
         uu, vv = np.meshgrid(np.arange(cam.width, dtype=float), np.arange(cam.height, dtype=float))
         uv = np.stack([uu.ravel(), vv.ravel()], axis=1)
-        import cv2
         xy = cv2.undistortPoints(uv.reshape(-1, 1, 2), cam.K, cam.dist).reshape(-1, 2)
         d = np.concatenate([xy, np.ones((len(xy), 1))], axis=1) @ pose.R.T
         t = (7.5 - pose.C[2]) / d[:, 2]
@@ -152,13 +152,15 @@ def test_flat_map_equals_ray_plane_intersection():
 
 
 def _ray_box(C, d, lo, hi):
-    """Closed-form slab test: entry range of rays into an axis-aligned box (inf if missed)."""
+    """Closed-form slab test: (entry, exit) range of rays through an axis-aligned box
+    (inf, inf where missed)."""
     with np.errstate(divide='ignore', invalid='ignore'):
         ta = (lo - C) / d
         tb = (hi - C) / d
     t_in = np.nanmax(np.minimum(ta, tb), axis=1)
     t_out = np.nanmin(np.maximum(ta, tb), axis=1)
-    return np.where((t_out >= t_in) & (t_out > 0), t_in, np.inf)
+    met = (t_out >= t_in) & (t_out > 0)
+    return np.where(met, t_in, np.inf), np.where(met, t_out, np.inf)
 
 
 def test_box_occludes_what_lies_behind_it():
@@ -178,11 +180,15 @@ def test_box_occludes_what_lies_behind_it():
     top = 2.0 + BOX['height']
     # The bilinear DSM surface of the box lies between the box through the inner cell centres
     # and the box through the neighbouring (ground) cell centres.
-    inner = _ray_box(pose.C, d, np.array([bx0, by1, 0.0]), np.array([bx1, by0, top]))
-    outer = _ray_box(pose.C, d, np.array([bx0 - DSM_RES, by1 - DSM_RES, 0.0]),
-                     np.array([bx1 + DSM_RES, by0 + DSM_RES, top]))
+    inner, inner_out = _ray_box(pose.C, d, np.array([bx0, by1, 2.0]), np.array([bx1, by0, top]))
+    outer, _ = _ray_box(pose.C, d, np.array([bx0 - DSM_RES, by1 - DSM_RES, 2.0]),
+                        np.array([bx1 + DSM_RES, by0 + DSM_RES, top]))
     t = np.linalg.norm(res.xyz.reshape(-1, 3).astype(np.float64) - pose.C, axis=1)
-    through = np.isfinite(inner)
+    # The marcher samples the surface every half cell, so a ray that only grazes a roof edge
+    # (inside the building for less than that) may slip past; any deeper one must stop.
+    horizontal = np.linalg.norm(d[:, :2], axis=1)
+    with np.errstate(invalid='ignore'):
+        through = np.isfinite(inner) & ((inner_out - inner) * horizontal > 0.5 * DSM_RES)
     assert through.sum() > 1000
     assert np.all(t[through] <= inner[through] + 1e-3), "a ray that meets the building must stop there"
     assert np.all(t[through] >= outer[through] - 1e-3)
@@ -342,3 +348,23 @@ def test_autzen_views_are_mostly_valid():
             assert np.nanmax(np.abs(X[:, 2] - refmap.dsm_height(X[:, :2]))) < 0.02
             # it draws the real photo: not one flat colour
             assert res.image[ok].std(axis=0).min() > 10.0
+
+
+def test_generated_town_facades_come_from_its_facade_raster(tmp_path):
+    from anyvisloc_ros.data.synthetic.town import TownSpec, generate_town
+    scene = generate_town(TownSpec(seed=4, size_px=384, gsd=0.5, dsm_gsd=0.5), tmp_path / 'town')
+    with ReferenceMap.open_anyvisloc(scene, 'aerial') as refmap:
+        facade = R._auto_facade(refmap)
+        assert facade is not None and facade.shape[:2] == refmap.ortho.shape
+        cam = camera(w=240, h=180)
+        xmin, ymin, xmax, ymax = refmap.bounds
+        cx, cy = 0.5 * (xmin + xmax), 0.5 * (ymin + ymax)
+        ground = float(refmap.dsm_height(np.array([[cx, cy]]))[0])
+        walls = 0
+        for yaw in (0.0, 120.0, 240.0):
+            off = 40.0 * np.tan(np.radians(60.0))
+            C = [cx - off * np.sin(np.radians(yaw)), cy - off * np.cos(np.radians(yaw)), ground + 40.0]
+            res = render_view(refmap, cam, Pose.from_attitude(C, 0.0, 60.0, yaw))
+            assert res.valid_fraction > 0.5
+            walls += int((res.hit == HIT_WALL).sum())
+        assert walls > 100, "an oblique view over a town sees walls"

@@ -132,6 +132,8 @@ class FeatureConfig:
     * ``filter_threshold``: LightGlue match confidence; None takes the manifest's value.
     * ``match_multiple``: LightGlue-family matchers get keypoint counts truncated to a multiple
       of this (lowest scores dropped), which bounds the number of distinct matcher input shapes.
+      1 (default) feeds every keypoint: core.onnx_models runs without the CPU arena, so varying
+      keypoint counts do not grow memory; raise it for providers that keep per-shape state (TensorRT).
     """
 
     provider: str = 'cpu'
@@ -143,7 +145,7 @@ class FeatureConfig:
     min_similarity: float = 0.0
     ratio: float = 0.8
     filter_threshold: float | None = None
-    match_multiple: int = 64
+    match_multiple: int = 1
     orb_fast_threshold: int = 10
 
     def __post_init__(self):

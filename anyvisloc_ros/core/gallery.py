@@ -176,6 +176,10 @@ class Gallery:
                     local_desc=data.get('local_desc'), vlad_centroids=data.get('vlad_centroids'))
         except (KeyError, TypeError, ValueError, IndexError) as e:
             raise GalleryCacheError(f"gallery cache {path} is missing or has malformed fields ({e})") from None
+        feats = (g.kp_offsets, g.keypoints, g.scores, g.local_desc)
+        # The local-feature arrays come all together, and exactly when the key says they were cached.
+        if any(a is None for a in feats) and (any(a is not None for a in feats) or key.extractor_id):
+            raise GalleryCacheError(f"gallery cache {path} has incomplete local-feature arrays")
         n = len(g.centres)
         shapes_ok = (g.centres.shape == (n, 2) and g.heights.shape == (n,) and g.level_of.shape == (n,)
                      and g.descriptors.ndim == 2 and g.descriptors.shape[0] == n

@@ -85,24 +85,36 @@ def solve(uv: np.ndarray, X: np.ndarray, camera: Camera, *, solver: str = 'p3p',
     best = Pose(R=best.R, C=best.C + centre)
     err = reprojection_errors(best, camera, uv, X)
     inliers = np.flatnonzero(err <= reproj_px)
+    # OpenCV refits RANSAC's consensus set with EPnP before returning, and on near-planar ground
+    # that refit can flip to a mirror pose explaining only a handful of points (DESIGN.md
+    # section 6): refit from the consensus set itself when it is the larger.
+    seed = inl if len(inl) > len(inliers) else inliers
     used = 'ransac'
-    if refine != 'none' and len(inliers) >= 6:
+    if refine != 'none' and len(seed) >= 6:
         cands = []
         if refine == 'sqpnp':
-            ok2, r2, t2 = cv2.solvePnP(Xc[inliers], uv[inliers], camera.K, camera.dist, flags=cv2.SOLVEPNP_SQPNP)
+            ok2, r2, t2 = cv2.solvePnP(Xc[seed], uv[seed], camera.K, camera.dist, flags=cv2.SOLVEPNP_SQPNP)
             if ok2:
                 cands.append(('sqpnp', r2, t2))
         r0, t0 = Pose(R=best.R, C=best.C - centre).rvec_tvec()
         cands.append(('lm', r0.reshape(3, 1).copy(), t0.reshape(3, 1).copy()))
         for name, r, t in cands:
-            r, t = cv2.solvePnPRefineLM(Xc[inliers], uv[inliers], camera.K, camera.dist, r, t)
-            p = Pose.from_rvec_tvec(r, t)
-            p = Pose(R=p.R, C=p.C + centre)
-            e = reprojection_errors(p, camera, uv, X)
-            n_in = int(np.sum(e <= reproj_px))
+            fit = seed
+            for _ in range(3):
+                # A fit to a small consensus set is only roughly right: refit on the inliers it
+                # gained until the set stops growing (a local-optimisation step).
+                r, t = cv2.solvePnPRefineLM(Xc[fit], uv[fit], camera.K, camera.dist, r, t)
+                p = Pose.from_rvec_tvec(r, t)
+                p = Pose(R=p.R, C=p.C + centre)
+                e = reprojection_errors(p, camera, uv, X)
+                gained = np.flatnonzero(e <= reproj_px)
+                if len(gained) <= len(fit):
+                    break
+                fit = gained
             # Keep a refit only if it explains at least as many correspondences, more tightly.
-            if n_in >= len(inliers) and np.mean(e[e <= reproj_px] ** 2) <= np.mean(err[inliers] ** 2) + 1e-9:
-                best, err, inliers, used = p, e, np.flatnonzero(e <= reproj_px), name
+            old_mse = np.mean(err[inliers] ** 2) if len(inliers) else np.inf
+            if len(gained) >= max(len(inliers), 1) and np.mean(e[gained] ** 2) <= old_mse + 1e-9:
+                best, err, inliers, used = p, e, gained, name
     if len(inliers) < 4:
         return None
     rms = float(np.sqrt(np.mean(err[inliers] ** 2)))

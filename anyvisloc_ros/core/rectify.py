@@ -119,9 +119,12 @@ def rectify_query(image: np.ndarray, camera: Camera, R_wc: np.ndarray, height: f
     # keeps the per-frame warp cost independent of the view size.
     # cv2.resize aligns pixel centres: output pixel i samples input (i + 0.5) / step - 0.5, so the
     # lattice sits at (j + 0.5) * step - 0.5 to make output pixel i land exactly on view pixel i.
+    # resize holds the edge node's value beyond the lattice, so one extra node on each side
+    # (j = -1 and the far end) keeps the first and last half-step of view pixels exact too;
+    # output pixel i + step is then view pixel i.
     step = 8
-    gu = (np.arange(w // step + 1, dtype=np.float64) + 0.5) * step - 0.5
-    gv = (np.arange(h // step + 1, dtype=np.float64) + 0.5) * step - 0.5
+    gu = (np.arange(-1, w // step + 2, dtype=np.float64) + 0.5) * step - 0.5
+    gv = (np.arange(-1, h // step + 2, dtype=np.float64) + 0.5) * step - 0.5
     GU, GV = np.meshgrid(gu, gv)
     raw = view.to_raw(np.stack([GU.ravel(), GV.ravel()], axis=1))
     # Points behind the camera project to garbage: keep the ones in front only.
@@ -129,9 +132,9 @@ def rectify_query(image: np.ndarray, camera: Camera, R_wc: np.ndarray, height: f
     Xc = np.concatenate([ground, np.full((len(ground), 1), -height)], axis=1) @ view.R_wc
     raw[Xc[:, 2] <= 1e-3] = -1e6
     mx = cv2.resize(raw[:, 0].reshape(GV.shape).astype(np.float32), None,
-                    fx=step, fy=step, interpolation=cv2.INTER_LINEAR)[:h, :w]
+                    fx=step, fy=step, interpolation=cv2.INTER_LINEAR)[step:step + h, step:step + w]
     my = cv2.resize(raw[:, 1].reshape(GV.shape).astype(np.float32), None,
-                    fx=step, fy=step, interpolation=cv2.INTER_LINEAR)[:h, :w]
+                    fx=step, fy=step, interpolation=cv2.INTER_LINEAR)[step:step + h, step:step + w]
     inside = (mx >= 0) & (my >= 0) & (mx <= camera.width - 1) & (my <= camera.height - 1)
     # Pixels outside the allowed footprint (too oblique) are masked too.
     gx = origin[0] + np.arange(w)[None, :] * gsd

@@ -115,38 +115,24 @@ def procedural_texture(width: int, height: int, seed: int = 0) -> np.ndarray:
 
 
 def town_image(width: int, height: int, seed: int = 0) -> np.ndarray | None:
-    """A crop of the synthetic town orthophoto, or None when the generator is not installed."""
+    """The centre of a synthetic town's aerial orthophoto, or None when the generator is absent."""
     try:
         from anyvisloc_ros.data.synthetic import town
     except ImportError:
         return None
+    side = int(max(width, height) * 1.25) // 32 * 32 + 32
     try:
-        side = int(max(width, height) * 1.25)
         with tempfile.TemporaryDirectory(prefix='anyvisloc_bench_') as tmp:
-            result = town.generate_town(town.TownSpec(seed=seed, size_px=side, gsd=0.3), Path(tmp))
-            ortho = _find_ortho(result, Path(tmp))
-            if ortho is None:
-                return None
+            scene = Path(town.generate_town(town.TownSpec(seed=seed, size_px=side), Path(tmp)))
+            bgr = cv2.imread(str(scene / 'aerial_map.png'), cv2.IMREAD_COLOR)
     except Exception as e:  # a generator bug must not stop the benchmark; say so and fall back
-        print(f"bench: synthetic town unavailable ({e}); using a procedural texture", file=sys.stderr)
+        print(f"bench: synthetic town unavailable ({type(e).__name__}: {e}); using a procedural texture",
+              file=sys.stderr)
         return None
-    if ortho.shape[0] < height or ortho.shape[1] < width:
+    if bgr is None or bgr.shape[0] < height or bgr.shape[1] < width:
         return None
-    y0, x0 = (ortho.shape[0] - height) // 2, (ortho.shape[1] - width) // 2
-    return np.ascontiguousarray(ortho[y0:y0 + height, x0:x0 + width])
-
-
-def _find_ortho(result, folder: Path) -> np.ndarray | None:
-    for attr in ('ortho', 'orthophoto', 'image', 'rgb'):
-        a = getattr(result, attr, None)
-        if isinstance(a, np.ndarray) and a.ndim == 3:
-            return a[:, :, :3]
-    pngs = sorted(folder.rglob('*.png'), key=lambda p: p.stat().st_size, reverse=True)
-    for p in pngs:
-        bgr = cv2.imread(str(p), cv2.IMREAD_COLOR)
-        if bgr is not None:
-            return bgr[:, :, ::-1].copy()
-    return None
+    y0, x0 = (bgr.shape[0] - height) // 2, (bgr.shape[1] - width) // 2
+    return np.ascontiguousarray(bgr[y0:y0 + height, x0:x0 + width, ::-1])
 
 
 def bench_image(width: int, height: int, seed: int = 0, source: str = 'auto') -> tuple[np.ndarray, str]:

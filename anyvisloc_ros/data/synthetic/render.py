@@ -171,35 +171,74 @@ class RayCast:
     wall_top: np.ndarray
 
 
-def _refine_crossing(excess, lo: np.ndarray, hi: np.ndarray, f_lo: np.ndarray, f_hi: np.ndarray,
-                     steps: int = 3) -> np.ndarray:
-    """Root of ``excess`` in [lo, hi] (``f_lo`` > 0 >= ``f_hi``) by the Illinois variant of
-    regula falsi: the profile of a bilinear surface along a ray is piecewise quadratic, so it
-    converges superlinearly (and is exact after one step where the surface is planar)."""
-    lo, hi = lo.copy(), hi.copy()
-    f_lo, f_hi = np.asarray(f_lo, dtype=np.float64), np.asarray(f_hi, dtype=np.float64)
-    side = np.zeros(lo.shape, dtype=np.int8)
-    for _ in range(steps):
-        denom = f_lo - f_hi
+def _exact_crossing(z: np.ndarray, c0: float, r0: float, z0: float, dc: np.ndarray, dr: np.ndarray,
+                    dz: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
+    """First point in [lo, hi] where the ray ``(c0 + t dc, r0 + t dr, z0 + t dz)`` meets the
+    bilinear surface of ``z``; the ray is above it at ``lo`` and not above it at ``hi``.
+
+    The bracket spans at most half a cell, so it crosses at most one column and one row
+    boundary.  Split there, keep the first piece with a sign change: inside one cell the
+    surface along the ray is a quadratic in t, solved in closed form (no iteration, exact at
+    the kinks where a wall ramp meets a roof).
+    """
+    H, W = z.shape
+
+    def excess(t):
+        return z0 + t * dz - _bilinear(z, c0 + t * dc, r0 + t * dr)
+
+    splits = []
+    for p0, dp in ((c0, dc), (r0, dr)):
+        pa, pb = p0 + lo * dp, p0 + hi * dp
+        k = np.maximum(np.floor(pa), np.floor(pb))
         with np.errstate(divide='ignore', invalid='ignore'):
-            frac = np.where(denom > 1e-15, f_lo / denom, 0.5)
-        mid = lo + (hi - lo) * np.clip(frac, 0.0, 1.0)
-        f = excess(mid)
-        neg = f <= 0.0
-        # Illinois: halve the value kept at an end that stays put twice in a row
-        f_lo = np.where(neg, np.where(side == -1, 0.5 * f_lo, f_lo), f)
-        f_hi = np.where(neg, f, np.where(side == 1, 0.5 * f_hi, f_hi))
-        lo = np.where(neg, lo, mid)
-        hi = np.where(neg, mid, hi)
-        side = np.where(neg, -1, 1).astype(np.int8)
-    denom = f_lo - f_hi
+            ts = (k - p0) / dp
+        crosses = (np.floor(pa) != np.floor(pb)) & (ts > lo) & (ts < hi)
+        splits.append(np.where(crosses, ts, hi))
+    s1, s2 = np.minimum(*splits), np.maximum(*splits)
+    e1, e2 = excess(s1), excess(s2)
+    # the first piece [a, b] whose end is not above the surface holds the first crossing
+    a = np.where(e1 <= 0, lo, np.where(e2 <= 0, s1, s2))
+    b = np.where(e1 <= 0, s1, np.where(e2 <= 0, s2, hi))
+
+    tm = 0.5 * (a + b)
+    cm = np.clip(c0 + tm * dc, 0.0, W - 1.0)
+    rm = np.clip(r0 + tm * dr, 0.0, H - 1.0)
+    ci = np.minimum(cm.astype(np.intp), W - 2)
+    ri = np.minimum(rm.astype(np.intp), H - 2)
+    flat = z.ravel()
+    i = ri * W + ci
+    z00, z01 = flat.take(i).astype(np.float64), flat.take(i + 1).astype(np.float64)
+    z10, z11 = flat.take(i + W).astype(np.float64), flat.take(i + W + 1).astype(np.float64)
+    # with t = a + s:  fc = p + dc s,  fr = q + dr s  (cell fractions, clamped rays excepted)
+    p = c0 + a * dc - ci
+    q = r0 + a * dr - ri
+    gx, gy, gxy = z01 - z00, z10 - z00, z00 - z01 - z10 + z11
+    # excess(s) = A + B s + Q s^2
+    A = (z0 + a * dz) - (z00 + gx * p + gy * q + gxy * p * q)
+    B = dz - (gx * dc + gy * dr + gxy * (p * dr + q * dc))
+    Q = -gxy * dc * dr
+    span = b - a
+    with np.errstate(divide='ignore', invalid='ignore', over='ignore'):
+        disc = np.sqrt(np.maximum(B * B - 4.0 * A * Q, 0.0))
+        # numerically stable pair of roots
+        qq = -0.5 * (B + np.copysign(disc, B))
+        r_1 = qq / Q
+        r_2 = A / qq
+        lin = -A / B
+    small_q = np.abs(Q) * np.maximum(span, 1e-12) < 1e-9 * np.maximum(np.abs(B), 1e-12)
+    cand = np.stack([np.where(small_q, lin, r_1), np.where(small_q, lin, r_2)], axis=1)
+    ok = np.isfinite(cand) & (cand >= -1e-9 * (1 + span[:, None])) & (cand <= span[:, None] * (1 + 1e-9) + 1e-12)
+    root = np.where(ok, cand, np.inf).min(axis=1)
+    # degenerate pieces (clamped at the window edge, or round-off): the secant of the piece
+    ea, eb = excess(a), excess(b)
     with np.errstate(divide='ignore', invalid='ignore'):
-        frac = np.where(denom > 1e-15, f_lo / denom, 1.0)
-    return lo + (hi - lo) * np.clip(frac, 0.0, 1.0)
+        secant = np.where(ea - eb > 0, span * ea / (ea - eb), span)
+    root = np.where(np.isfinite(root), root, np.clip(secant, 0.0, span))
+    return a + np.clip(root, 0.0, span)
 
 
 def cast_rays(dsm: GridArray, C: np.ndarray, dirs: np.ndarray, *, max_range: float | None = None,
-              fine_step: float = 0.5, wall_step: float = WALL_STEP_M, refine_steps: int = 5) -> RayCast:
+              fine_step: float = 0.5, wall_step: float = WALL_STEP_M) -> RayCast:
     """March unit rays ``C + t * dirs`` (map frame) through a DSM window.
 
     NaN cells (no data) are lowered below the window's lowest surface; a ray that reaches them,
@@ -307,13 +346,9 @@ def cast_rays(dsm: GridArray, C: np.ndarray, dirs: np.ndarray, *, max_range: flo
     ta, tb = np.concatenate(hit_ta), np.concatenate(hit_tb)
     hdc, hdr, hdz = dc[idx], dr[idx], dz[idx]
 
-    def excess(tt):  # ray height above the surface
-        return C[2] + tt * hdz - _bilinear(z, c0 + tt * hdc, r0 + tt * hdr)
-
     h_a = _bilinear(z, c0 + ta * hdc, r0 + ta * hdr)
     h_b = _bilinear(z, c0 + tb * hdc, r0 + tb * hdr)
-    th = _refine_crossing(excess, ta, tb, C[2] + ta * hdz - h_a, C[2] + tb * hdz - h_b,
-                          steps=refine_steps)
+    th = _exact_crossing(z, c0, r0, C[2], hdc, hdr, hdz, ta, tb)
     ch, rh = c0 + th * hdc, r0 + th * hdr
     _, gc, gr = _bilinear(z, ch, rh, grad=True)
     # gradient in metres of height per metre of map; the step across one cell decides "wall"
@@ -405,7 +440,8 @@ def _hash01(*ints: np.ndarray) -> np.ndarray:
     """Deterministic per-cell pseudo-random numbers in [0, 1) (integer hash, no RNG state)."""
     h = np.full(np.shape(ints[0]), 0x9E3779B9, dtype=np.uint64)
     for v in ints:
-        h ^= np.asarray(v).astype(np.int64).astype(np.uint64) + np.uint64(0x7F4A7C15) + (h << np.uint64(6)) + (h >> np.uint64(2))
+        v = np.asarray(v).astype(np.int64).astype(np.uint64)
+        h ^= v + np.uint64(0x7F4A7C15) + (h << np.uint64(6)) + (h >> np.uint64(2))
         h *= np.uint64(0xBF58476D1CE4E5B9)
         h ^= h >> np.uint64(31)
     return (h >> np.uint64(11)).astype(np.float64) / float(1 << 53)

@@ -21,12 +21,13 @@ def hash_u32(ix, iy, seed: int) -> np.ndarray:
     ix = np.asarray(ix, dtype=np.int64).astype(np.uint32)   # wraps negatives: intended
     iy = np.asarray(iy, dtype=np.int64).astype(np.uint32)
     s = np.uint32((int(seed) * 0x9E3779B9 + 0x632BE59B) & 0xFFFFFFFF)
-    h = (ix * _MX) ^ (iy * _MY) ^ (s * _MS)
-    h ^= h >> np.uint32(16)
-    h *= _MIX1
-    h ^= h >> np.uint32(15)
-    h *= _MIX2
-    h ^= h >> np.uint32(16)
+    with np.errstate(over='ignore'):     # modular 32-bit arithmetic is the point
+        h = (ix * _MX) ^ (iy * _MY) ^ (s * _MS)
+        h ^= h >> np.uint32(16)
+        h *= _MIX1
+        h ^= h >> np.uint32(15)
+        h *= _MIX2
+        h ^= h >> np.uint32(16)
     return h
 
 

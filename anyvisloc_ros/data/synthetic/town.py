@@ -328,6 +328,15 @@ def _seg_dist(p: np.ndarray, poly: np.ndarray) -> np.ndarray:
     return out
 
 
+def _densify(pts: np.ndarray, max_len: float) -> np.ndarray:
+    """Insert vertices so no segment is longer than ``max_len`` (rendering stamps segments whole)."""
+    out = [pts[:1]]
+    for a, b in zip(pts[:-1], pts[1:]):
+        n = max(1, int(math.ceil(float(np.hypot(*(b - a))) / max_len)))
+        out.append(a + (b - a) * (np.arange(1, n + 1) / n)[:, None])
+    return np.vstack(out)
+
+
 @dataclass
 class _Rect:
     """An oriented rectangle: centre, long-axis angle, half sizes a (along) and b (across)."""
@@ -449,8 +458,7 @@ class _Builder:
             c = np.array([rng.uniform(42, 72), rng.uniform(72, 112), rng.uniform(30, 56)])
             pal = np.array([(150, 112, 42), (172, 92, 40), (122, 102, 52), (92, 94, 46), (70, 96, 44)])
             ca = pal[rng.integers(len(pal))] * rng.uniform(0.85, 1.15, 3)
-        z = float(self.terrain.at(x, y))
-        self.trees.append((x, y, r, h, z, *np.clip(c, 0, 255), *np.clip(ca, 0, 255), conifer))
+        self.trees.append((x, y, r, h, 0.0, *np.clip(c, 0, 255), *np.clip(ca, 0, 255), conifer))   # z: _finish
 
     def add_car(self, x, y, ang, occ_a, occ_s, big=False):
         rng = self.rng
@@ -462,15 +470,20 @@ class _Builder:
         ps = pa if rng.random() < 0.6 else rng.random() < occ_s
         if not (pa or ps) or not self.clear([(x, y)], 1.0)[0]:
             return
-        self.cars.append((x, y, ang, L, Wd, H, float(self.terrain.at(x, y)), *np.clip(col, 0, 255), pa, ps))
+        self.cars.append((x, y, ang, L, Wd, H, 0.0, *np.clip(col, 0, 255), pa, ps))    # z: _finish
 
     def add_building(self, c, ang, length, width, roof, material, roof_colour, facade, style, eave,
                      height, items=()) -> bool:
         if width > length:
             length, width, ang = width, length, ang + math.pi / 2
-        corners = _rect_corners(c, ang, length / 2, width / 2)
-        if not self.clear(np.vstack([corners, [c]]), 0.8).all():
+        for scale in (1.0, 0.8, 0.6):          # near water or the ring road: try a smaller building
+            corners = _rect_corners(c, ang, length * scale / 2, width * scale / 2)
+            if self.clear(np.vstack([corners, [c]]), 0.8).all():
+                length, width = length * scale, width * scale
+                break
+        else:
             return False
+        items = [it for it in items if abs(it.u) + it.lu / 2 < length / 2 and abs(it.v) + it.lv / 2 < width / 2]
         base = float(self.terrain.at(corners[:, 0], corners[:, 1]).min())
         self.buildings.append(Building(
             id=len(self.buildings) + 1, centre=(float(c[0]), float(c[1])), angle=float(ang),
@@ -479,8 +492,24 @@ class _Builder:
             facade_colour=facade, style_id=int(style), items=tuple(items)))
         return True
 
+    def add_line(self, pts, width, material, height=0.0):
+        if self.clear(_densify(np.asarray(pts, float), 2.0), width / 2 + 0.3).all():
+            self.lines.append(Line(np.asarray(pts, float), float(width), material, float(height)))
+
+    def add_area(self, R: '_Rect', material):
+        """Small areas (driveways, pools) must not sit in the water or on the ring road."""
+        c = R.corners()
+        if self.clear(np.vstack([c, [R.c]]), 0.3).all():
+            self.areas.append(Area(c, material))
+            return True
+        return False
+
     def mark(self, p0, p1, width, bright=1.0):
-        self.marks.append((p0[0], p0[1], p1[0], p1[1], width, bright))
+        n = max(1, int(math.ceil(float(np.hypot(*(np.asarray(p1) - p0))) / 30.0)))   # short pieces: small patches
+        for k in range(n):
+            a = np.asarray(p0) + (np.asarray(p1) - p0) * (k / n)
+            b = np.asarray(p0) + (np.asarray(p1) - p0) * ((k + 1) / n)
+            self.marks.append((a[0], a[1], b[0], b[1], width, bright))
 
     # -- water
     def make_water(self):
@@ -644,7 +673,6 @@ class _Builder:
 
     def _line_roads(self, segs, node, trim, grid_segs):
         """Chains the existing segments of one grid line into roads; adds markings and parked cars."""
-        rng = self.rng
         n = len(segs)
         j = 0
         while j < n:
@@ -655,7 +683,7 @@ class _Builder:
             while k + 1 < n and segs[k + 1] is not None and segs[k + 1][0] == segs[j][0]:
                 k += 1
             kind, w, sw = segs[j]
-            pts = np.array([node(m) for m in range(j, k + 2)])
+            pts = _densify(np.array([node(m) for m in range(j, k + 2)]), 40.0)
             self.roads.append(Road(pts, float(w), float(sw), kind, 0.3 if sw > 0 else 0.0))
             for m in range(j, k + 1):
                 self._segment_details(node(m), node(m + 1), trim(m), trim(m + 1), kind, w, sw)
@@ -808,10 +836,10 @@ class _Builder:
             for sb in bounds[1:-1]:
                 kind = rng.choice(['hedge', 'fence', 'none'], p=[0.45, 0.4, 0.15])
                 if kind != 'none':
-                    self.lines.append(Line(R.w([sb, sb], [tf + d * 1.0, tb]), 0.9 if kind == 'hedge' else 0.2,
-                                           str(kind), 1.6 if kind == 'hedge' else 1.1))
+                    self.add_line(R.w([sb, sb], [tf + d * 1.0, tb]), 0.9 if kind == 'hedge' else 0.2,
+                                  str(kind), 1.6 if kind == 'hedge' else 1.1)
             if rows == 2 and row == 0 and rng.random() < 0.7:
-                self.lines.append(Line(R.w([-R.a + 0.5, R.a - 0.5], [0.0, 0.0]), 0.9, 'hedge', 1.8))
+                self.add_line(R.w([-R.a + 0.5, R.a - 0.5], [0.0, 0.0]), 0.9, 'hedge', 1.8)
         self._street_trees(R, 0.35)
 
     def _house_lot(self, R: _Rect, s0, s1, tf, d, depth):
@@ -863,7 +891,7 @@ class _Builder:
                 tdw = setback
             else:
                 tdw = setback + rng.uniform(2, 6)
-            self.areas.append(Area(R.sub(sg - 1.5, sg + 1.5, tf, tf + d * tdw).corners(), 'driveway'))
+            self.add_area(R.sub(sg - 1.5, sg + 1.5, tf, tf + d * tdw), 'driveway')
             if rng.random() < 0.4:
                 q = R.w(sg, tf + d * (tdw / 2 if tdw > 5 else 2.6))
                 self.add_car(q[0], q[1], R.ang + math.pi / 2 + rng.normal(0, 0.05), 0.8, 0.6)
@@ -873,8 +901,8 @@ class _Builder:
         if span > 6 and rng.random() < 0.15 and lw > 12:
             ps = rng.uniform(-2, 2) + (s0 + s1) / 2
             pt = (ty0 + ty1) / 2
-            self.areas.append(Area(R.sub(ps - 4.8, ps + 4.8, pt - 2.8, pt + 2.8).corners(), 'pool_rim'))
-            self.areas.append(Area(R.sub(ps - 4.0, ps + 4.0, pt - 2.0, pt + 2.0).corners(), 'pool'))
+            if self.add_area(R.sub(ps - 4.8, ps + 4.8, pt - 2.8, pt + 2.8), 'pool_rim'):
+                self.areas.append(Area(R.sub(ps - 4.0, ps + 4.0, pt - 2.0, pt + 2.0).corners(), 'pool'))
         elif span > 4 and rng.random() < 0.25:
             ss = s0 + 2.5 if rng.random() < 0.5 else s1 - 2.5
             self.add_building(R.w(ss, ty1 - d * 2.0), R.ang, 3.0, 2.4, 'gable' if rng.random() < 0.5 else 'flat',
@@ -990,7 +1018,7 @@ class _Builder:
                 pts = R.w(k * R.a, wob * R.b)
             else:
                 pts = R.w(wob * R.a * 0.5, k * R.b)
-            self.lines.append(Line(pts, rng.uniform(2.0, 3.0), 'path'))
+            self.lines.append(Line(pts, float(rng.uniform(2.0, 3.0)), 'path'))
         if R.a > 25 and R.b > 20 and rng.random() < 0.35:
             r = min(16.0, R.b * 0.55)
             self.add_pond(R.w(rng.uniform(-R.a / 3, R.a / 3), rng.uniform(-R.b / 4, R.b / 4)), r)
@@ -1044,7 +1072,7 @@ class _Builder:
             elif k < n - 1 and rng.random() < 0.35:
                 ends = (R.w([-R.a + cuts[k + 1]] * 2, [-R.b + 1, R.b - 1]) if along
                         else R.w([-R.a + 1, R.a - 1], [-R.b + cuts[k + 1]] * 2))
-                self.lines.append(Line(ends, 3.0, 'track'))
+                self.add_line(ends, 3.0, 'track')
 
     def _farm(self, R: _Rect):
         rng = self.rng
@@ -1081,10 +1109,12 @@ class _Builder:
 
     def _finish(self) -> TownLayout:
         tr = np.array([t[:11] for t in self.trees], np.float64).reshape(-1, 11)
+        tr[:, 4] = self.terrain.at(tr[:, 0], tr[:, 1])           # ground under each object, in one pass
         con = np.array([bool(t[11]) for t in self.trees], bool)
         trees = Trees(xy=tr[:, 0:2].copy(), radius=tr[:, 2].copy(), height=tr[:, 3].copy(), base_z=tr[:, 4].copy(),
                       colour=tr[:, 5:8].astype(np.uint8), autumn_colour=tr[:, 8:11].astype(np.uint8), conifer=con)
         cr = np.array([c[:10] for c in self.cars], np.float64).reshape(-1, 10)
+        cr[:, 6] = self.terrain.at(cr[:, 0], cr[:, 1])
         pres = np.array([c[10:12] for c in self.cars], bool).reshape(-1, 2)
         cars = Cars(xy=cr[:, 0:2].copy(), angle=cr[:, 2].copy(), length=cr[:, 3].copy(), width=cr[:, 4].copy(),
                     height=cr[:, 5].copy(), base_z=cr[:, 6].copy(), colour=cr[:, 7:10].astype(np.uint8),
@@ -1134,3 +1164,834 @@ class _Builder:
 def make_layout(spec: TownSpec) -> TownLayout:
     """The vector description of the town for ``spec`` (deterministic in ``spec.seed``)."""
     return _Builder(spec).build()
+
+
+# ---------------------------------------------------------------------------------------- rasterize
+
+@dataclass(frozen=True)
+class Window:
+    """A window of a mode's map grid, in that mode's pixels."""
+
+    row0: int
+    col0: int
+    rows: int
+    cols: int
+
+
+@dataclass(frozen=True, eq=False)
+class RasterWindow:
+    rgb: np.ndarray             # (rows, cols, 3) uint8, RGB order
+    dsm: np.ndarray             # (rows, cols) float32 heights on the map's own pixel grid
+    facade: np.ndarray          # (rows, cols, 3) uint8 wall colour of the building covering the pixel, else 0
+    facade_style: np.ndarray    # (rows, cols) uint8 FACADE_STYLES id, else 0
+
+
+_AREA_ORDER = ('lawn', 'forest_floor', 'yard_dirt', 'sand', 'paved', 'asphalt_lot', 'driveway')
+# summer colour, autumn colour
+_MAT = {
+    'meadow': ((88, 110, 52), (126, 120, 70)), 'meadow_dry': ((150, 138, 88), (164, 144, 96)),
+    'lawn': ((84, 116, 54), (112, 120, 62)), 'forest_floor': ((62, 64, 42), (86, 74, 48)),
+    'yard_dirt': ((134, 118, 94),) * 2, 'sand': ((198, 182, 142),) * 2, 'paved': ((168, 164, 154),) * 2,
+    'asphalt': ((84, 84, 87),) * 2, 'asphalt_lot': ((100, 100, 102),) * 2, 'driveway': ((150, 146, 140),) * 2,
+    'sidewalk': ((176, 172, 164),) * 2, 'curb': ((208, 206, 199),) * 2, 'track': ((148, 126, 94),) * 2,
+    'path': ((178, 166, 140),) * 2, 'bank': ((140, 128, 100),) * 2, 'water': ((44, 70, 80), (50, 74, 82)),
+    'pool': ((82, 176, 206),) * 2, 'pool_rim': ((216, 213, 206),) * 2, 'hedge': ((44, 80, 38), (96, 98, 48)),
+    'fence': ((120, 102, 82),) * 2, 'paint': ((236, 236, 230),) * 2,
+}
+_LIGHT = {   # ambient, direct (RGB): the satellite scene is hazier, its shadows less deep
+    'aerial': ((0.36, 0.40, 0.48), (0.70, 0.66, 0.58)),
+    'satellite': ((0.44, 0.46, 0.52), (0.60, 0.58, 0.53)),
+}
+_HAZE = np.array([170, 176, 186], np.float32)
+
+
+def sun_step(azimuth_deg: float) -> tuple[tuple[int, int], float]:
+    """The integer pixel step (dcol, drow) towards the sun nearest ``azimuth_deg``, and its azimuth.
+
+    Shadows are marched along an integer lattice direction so every sample is an exact pixel of
+    the height field (no interpolation, identical in every window); the azimuth snaps to it.
+    """
+    az = math.radians(azimuth_deg)
+    tx, ty = math.sin(az), -math.cos(az)            # towards the sun, in (x east, y south)
+    best = None
+    for a in range(-3, 4):
+        for b in range(-3, 4):
+            if (a, b) == (0, 0) or math.gcd(abs(a), abs(b)) != 1:
+                continue
+            err = math.acos(max(-1.0, min(1.0, (a * tx + b * ty) / math.hypot(a, b))))
+            key = (round(err, 9), a * a + b * b)
+            if best is None or key < best[0]:
+                best = (key, (a, b))
+    a, b = best[1]
+    return (a, b), math.degrees(math.atan2(a, -b)) % 360.0
+
+
+@dataclass
+class _Ctx:
+    layout: TownLayout
+    spec: TownSpec
+    mode: str
+    R0: int                     # global row of array row 0
+    C0: int
+    H: int
+    W: int
+
+    def __post_init__(self):
+        self.g = self.spec.mode_gsd(self.mode)
+        self.off = self.spec.mode_offset(self.mode)
+        self.season = 'summer' if self.mode == 'aerial' else 'autumn'
+        self.xs = (self.C0 + np.arange(self.W)) * self.g + self.off[0]
+        self.ys = (self.R0 + np.arange(self.H)) * self.g + self.off[1]
+        self.rect = (self.xs[0] - self.g, self.ys[0] - self.g, self.xs[-1] + self.g, self.ys[-1] + self.g)
+        self.seed = int(self.spec.seed)
+
+    def select(self, bb: np.ndarray) -> np.ndarray:
+        x0, y0, x1, y1 = self.rect
+        if len(bb) == 0:
+            return np.zeros(0, int)
+        return np.nonzero((bb[:, 2] >= x0) & (bb[:, 0] <= x1) & (bb[:, 3] >= y0) & (bb[:, 1] <= y1))[0]
+
+    def px(self, pts) -> np.ndarray:
+        pts = np.asarray(pts, np.float64)
+        return (pts - self.off) / self.g - np.array([self.C0, self.R0])
+
+    def thickness(self, width_m: float) -> int:
+        return max(1, int(round(width_m / self.g)))
+
+    @cached_property
+    def noises(self):
+        s = self.seed
+        rows = self.R0 + np.arange(self.H)
+        cols = self.C0 + np.arange(self.W)
+        return (value_noise(self.xs, self.ys, 23.0, s + 11), value_noise(self.xs, self.ys, 6.1, s + 12),
+                value_noise(self.xs, self.ys, 1.7, s + 13), value_noise(self.xs, self.ys, 0.55, s + 14),
+                pixel_grain(cols, rows, s + 15 + (0 if self.mode == 'aerial' else 1000)))
+
+    def stamp(self, pts, thickness: int | None = None, closed: bool = False, aa: bool = True):
+        """Draw one polygon (``thickness`` None) or thick polyline as 0-255 coverage.
+
+        OpenCV's anti-aliasing changes where a shape is clipped by the image border, so each shape
+        is drawn whole, into a patch aligned to global pixels, and only the overlap with this
+        window is returned: ``((row slice, col slice) of the window, coverage uint8)`` or None.
+        """
+        q = np.round((np.asarray(pts, np.float64) - self.off) / self.g * _FP).astype(np.int64)
+        pad = (thickness or 0) // 2 + 2
+        c_lo, c_hi = int(q[:, 0].min() // _FP) - pad, int(-(-q[:, 0].max() // _FP)) + pad + 1
+        r_lo, r_hi = int(q[:, 1].min() // _FP) - pad, int(-(-q[:, 1].max() // _FP)) + pad + 1
+        a_c0, a_c1 = max(c_lo, self.C0), min(c_hi, self.C0 + self.W)
+        a_r0, a_r1 = max(r_lo, self.R0), min(r_hi, self.R0 + self.H)
+        if a_c0 >= a_c1 or a_r0 >= a_r1:
+            return None
+        patch = np.zeros((r_hi - r_lo, c_hi - c_lo), np.uint8)
+        local = (q - np.array([c_lo * _FP, r_lo * _FP], np.int64)).astype(np.int32)
+        lt = cv2.LINE_AA if aa else cv2.LINE_8
+        if thickness is None:
+            cv2.fillPoly(patch, [local], 255, lt, _SHIFT)
+        else:
+            cv2.polylines(patch, [local], closed, 255, int(thickness), lt, _SHIFT)
+        sub = patch[a_r0 - r_lo:a_r1 - r_lo, a_c0 - c_lo:a_c1 - c_lo]
+        return (slice(a_r0 - self.R0, a_r1 - self.R0), slice(a_c0 - self.C0, a_c1 - self.C0)), sub
+
+    def stamp_line(self, pts, thickness: int, aa: bool = True):
+        """A polyline as separate segments (each stamped whole, so patches stay small)."""
+        pts = np.asarray(pts, np.float64)
+        x0, y0, x1, y1 = self.rect
+        m = thickness * self.g
+        for k in range(len(pts) - 1):
+            a, b = pts[k], pts[k + 1]
+            if (max(a[0], b[0]) + m < x0 or min(a[0], b[0]) - m > x1
+                    or max(a[1], b[1]) + m < y0 or min(a[1], b[1]) - m > y1):
+                continue
+            r = self.stamp(pts[k:k + 2], thickness, aa=aa)
+            if r is not None:
+                yield r
+
+    def poly_mask(self, polys) -> np.ndarray:
+        m = np.zeros((self.H, self.W), np.uint8)
+        for p in polys:
+            r = self.stamp(p)
+            if r is not None:
+                np.maximum(m[r[0]], r[1], out=m[r[0]])
+        return m
+
+    def line_mask(self, lines) -> np.ndarray:
+        m = np.zeros((self.H, self.W), np.uint8)
+        for pts, width in lines:
+            for sl, sub in self.stamp_line(pts, self.thickness(width)):
+                np.maximum(m[sl], sub, out=m[sl])
+        return m
+
+
+def _coords(ctx: _Ctx, rs, cs):
+    """World x, y (float32, relative to the town centre) for slices (2-D) or pixel index arrays (1-D)."""
+    X = (ctx.xs[cs] - ctx.layout.centre[0]).astype(np.float32)
+    Y = (ctx.ys[rs] - ctx.layout.centre[1]).astype(np.float32)
+    if isinstance(rs, slice):
+        return X[None, :], Y[:, None]
+    return X, Y
+
+
+def _joints(ctx: _Ctx, rs, cs, spacing: float) -> np.ndarray:
+    """Paving-slab joints on the town grid: 1 off a joint, <1 on it."""
+    th = ctx.layout.grid_angle
+    X, Y = _coords(ctx, rs, cs)
+    U = X * np.float32(math.cos(th)) + Y * np.float32(math.sin(th))
+    V = Y * np.float32(math.cos(th)) - X * np.float32(math.sin(th))
+    du = np.abs(U / spacing - np.round(U / spacing)) * spacing
+    dv = np.abs(V / spacing - np.round(V / spacing)) * spacing
+    jw = max(0.08, 0.5 * ctx.g)
+    return np.float32(1.0) - np.float32(0.16 * min(1.0, 0.16 / jw)) * (np.minimum(du, dv) < jw / 2)
+
+
+def _tex(ctx: _Ctx, mat: str, rs, cs) -> np.ndarray:
+    si = 0 if ctx.season == 'summer' else 1
+    nb, nm, ns, nf, gr = (a[rs, cs] for a in ctx.noises)
+    base = np.asarray(_MAT[mat][si], np.float32)
+    f32 = np.float32
+    if mat == 'meadow':
+        dry = np.asarray(_MAT['meadow_dry'][si], np.float32)
+        m = np.clip((nb * f32(0.7) + nm * f32(0.3) - f32(0.5)) * f32(4.0), 0, 1)[..., None]
+        col = base + (dry - base) * m
+        f = f32(0.74) + f32(0.2) * nm + f32(0.26) * ns + f32(0.2) * nf + f32(0.24) * gr
+        return col * f[..., None]
+    if mat == 'lawn':
+        # worn / dry patches and darker clumps, so gardens are not flat green
+        dry = np.asarray(_MAT['meadow_dry'][si], np.float32)
+        m = np.clip((nb * f32(0.5) + nm * f32(0.5) - f32(0.52)) * f32(3.0), 0, 0.75)[..., None]
+        col = base + (dry - base) * m
+        f = (f32(0.88) + f32(0.24) * nb) * (f32(0.76) + f32(0.16) * nm + f32(0.2) * ns + f32(0.14) * nf
+                                            + f32(0.2) * gr)
+        return col * f[..., None]
+    elif mat in ('asphalt', 'asphalt_lot'):
+        f = f32(0.82) + f32(0.14) * nm + f32(0.12) * ns + f32(0.12) * nf + f32(0.32) * gr
+        f = f * np.where(nb > 0.72, f32(0.86), f32(1.0)) * np.where(ns > 0.8, f32(0.9), f32(1.0))
+    elif mat in ('paved', 'sidewalk', 'driveway'):
+        f = f32(0.86) + f32(0.1) * nm + f32(0.1) * ns + f32(0.1) * nf + f32(0.2) * gr
+        f = f * _joints(ctx, rs, cs, 2.0 if mat == 'paved' else 1.5 if mat == 'sidewalk' else 0.6)
+    elif mat == 'water':
+        f = f32(0.9) + f32(0.12) * nm + f32(0.06) * nf + f32(0.06) * gr
+    elif mat == 'paint':
+        f = f32(0.82) + f32(0.18) * ns + f32(0.1) * gr
+    elif mat in ('hedge', 'forest_floor'):
+        f = f32(0.6) + f32(0.2) * nm + f32(0.35) * ns + f32(0.35) * nf + f32(0.25) * gr
+    else:
+        f = f32(0.78) + f32(0.16) * nm + f32(0.18) * ns + f32(0.16) * nf + f32(0.26) * gr
+    return base * f[..., None]
+
+
+def _composite(ctx: _Ctx, rgb: np.ndarray, mask: np.ndarray, mat: str) -> None:
+    """Blend material ``mat`` over ``rgb`` with alpha ``mask``, evaluating it only where covered."""
+    r, c = np.nonzero(mask)
+    if len(r) == 0:
+        return
+    a = mask[r, c].astype(np.float32) * np.float32(1 / 255)
+    dst = rgb[r, c]
+    rgb[r, c] = dst + (_tex(ctx, mat, r, c) - dst) * a[:, None]
+
+
+def _draw_fields(ctx: _Ctx, rgb: np.ndarray) -> None:
+    L = ctx.layout
+    sel = ctx.select(L.index.fields)
+    if len(sel) == 0:
+        return
+    fid = np.zeros((ctx.H, ctx.W), np.int32)
+    mask = np.zeros((ctx.H, ctx.W), np.uint8)
+    for k, i in enumerate(sel):
+        r = ctx.stamp(L.fields[i].polygon, aa=False)
+        if r is not None:
+            fid[r[0]][r[1] > 0] = k + 1
+        r = ctx.stamp(L.fields[i].polygon)
+        if r is not None:
+            np.maximum(mask[r[0]], r[1], out=mask[r[0]])
+    rs, cs = np.nonzero(mask)
+    if len(rs) == 0:
+        return
+    si = ctx.mode == 'satellite'
+    n = len(sel) + 1
+    cosr, sinr = np.ones(n, np.float32), np.zeros(n, np.float32)
+    sp, tram, tint, amp = (np.ones(n, np.float32) for _ in range(4))
+    crop = np.tile(np.asarray(_MAT['meadow'][0], np.float32), (n, 1))
+    inter = crop.copy()
+    for k, i in enumerate(sel, start=1):
+        f = L.fields[i]
+        cosr[k], sinr[k] = math.cos(f.row_angle), math.sin(f.row_angle)
+        sp[k], tram[k], tint[k] = f.row_spacing, f.tramline_spacing, f.tint
+        amp[k] = float(np.clip((f.row_spacing / ctx.g - 2.0) / 2.0, 0.0, 1.0))
+        crop[k], inter[k] = _CROPS[f.kind_satellite if si else f.kind]
+    ids = fid[rs, cs]
+    X, Y = _coords(ctx, rs, cs)
+    t = Y * cosr[ids] - X * sinr[ids]                 # across the rows
+    rows = np.float32(0.5) + np.float32(0.5) * np.cos(np.float32(2 * np.pi) * t / sp[ids])
+    rows = np.clip((rows - np.float32(0.5)) * np.float32(1.6), -0.5, 0.5) * amp[ids] + np.float32(0.5)
+    col = inter[ids] + (crop[ids] - inter[ids]) * rows[..., None]
+    d = np.mod(t, tram[ids])
+    tr = (d < 0.5) | (np.abs(d - 2.0) < 0.25)
+    col = np.where(tr[..., None], col * np.float32(0.55) + inter[ids] * np.float32(0.3), col)
+    nb, nm, ns, nf, gr = (a[rs, cs] for a in ctx.noises)
+    fac = tint[ids] * (np.float32(0.82) + np.float32(0.3) * nb) * (
+        np.float32(0.84) + np.float32(0.14) * nm + np.float32(0.1) * ns + np.float32(0.1) * nf + np.float32(0.2) * gr)
+    a = mask[rs, cs].astype(np.float32) * np.float32(1 / 255)
+    dst = rgb[rs, cs]
+    rgb[rs, cs] = dst + (col * fac[:, None] - dst) * a[:, None]
+
+
+def _draw_water(ctx: _Ctx, rgb: np.ndarray, ground: np.ndarray) -> np.ndarray:
+    """Banks sloping to each water body's flat level; returns the ground (water at its level)."""
+    L = ctx.layout
+    sel = ctx.select(L.index.water)
+    if len(sel) == 0:
+        return ground
+    wgt = np.zeros((ctx.H, ctx.W), np.float32)
+    lvl = np.zeros((ctx.H, ctx.W), np.float32)
+    n_rings = 6
+
+    def draw(img, wb, ext, value, aa=False):
+        """Coverage of the water body grown by ``ext`` metres: max-merged if ``aa``, else ``value``."""
+        if wb.kind == 'river':
+            parts = list(ctx.stamp_line(wb.points, ctx.thickness(wb.width + 2 * ext), aa=aa))
+        else:
+            parts = [ctx.stamp(wb.points, aa=aa)]
+            if ext > 0:
+                ring = np.vstack([wb.points, wb.points[:1]])
+                parts += list(ctx.stamp_line(ring, ctx.thickness(2 * ext), aa=aa))
+        for r in parts:
+            if r is None:
+                continue
+            if aa:
+                np.maximum(img[r[0]], r[1], out=img[r[0]])
+            else:
+                img[r[0]][r[1] > 0] = value
+
+    for i in sel:
+        wb = L.water[i]
+        for k in range(1, n_rings + 1):        # outer ring first: nested rings overwrite with more weight
+            e = wb.bank * (n_rings - k) / n_rings
+            draw(wgt, wb, e, float(k) / n_rings)
+            draw(lvl, wb, e + ctx.g, float(wb.level))
+    g2 = ground + wgt * (np.minimum(ground, lvl + np.float32(0.3)) - ground)
+    bank = np.zeros((ctx.H, ctx.W), np.uint8)
+    water = np.zeros((ctx.H, ctx.W), np.uint8)
+    for i in sel:
+        wb = L.water[i]
+        draw(bank, wb, min(2.5, 0.6 * wb.bank), 255, aa=True)
+        draw(water, wb, 0.0, 255, aa=True)
+    _composite(ctx, rgb, bank, 'bank')
+    _composite(ctx, rgb, water, 'water')
+    hard = water >= 128
+    g2[hard] = lvl[hard]
+    return g2
+
+
+def _draw_markings(ctx: _Ctx, rgb: np.ndarray) -> None:
+    mk = ctx.layout.markings
+    sel = ctx.select(ctx.layout.index.marks)
+    if len(sel) == 0:
+        return
+    seg = mk.segments[sel]
+    d = seg[:, 2:] - seg[:, :2]
+    d /= np.maximum(np.hypot(d[:, 0], d[:, 1]), 1e-9)[:, None]
+    nrm = np.stack([-d[:, 1], d[:, 0]], 1) * (mk.widths[sel] / 2)[:, None]
+    quads = np.stack([seg[:, :2] - nrm, seg[:, 2:] - nrm, seg[:, 2:] + nrm, seg[:, :2] + nrm], 1)
+    m = np.zeros((ctx.H, ctx.W), np.uint8)
+    for k in range(len(quads)):
+        r = ctx.stamp(quads[k])
+        if r is not None:
+            v = (r[1].astype(np.float32) * np.float32(mk.brightness[sel[k]])).astype(np.uint8)
+            np.maximum(m[r[0]], v, out=m[r[0]])
+    _composite(ctx, rgb, m, 'paint')
+
+
+def _roof(ctx: _Ctx, b: Building, u, v, rs, cs):
+    f32 = np.float32
+    nb, nm, ns, nf, gr = (a[rs, cs] for a in ctx.noises)
+    hl, hw = b.length / 2, b.width / 2
+    au, av = np.abs(u), np.abs(v)
+    eave, top = f32(b.eave_height), f32(b.height)
+    ed = np.minimum(f32(hl) - au, f32(hw) - av)          # distance to the nearest eave
+    ridge = parapet = None
+    if b.roof == 'gable':
+        z = eave + (top - eave) * np.clip(f32(1.0) - av / f32(hw), 0, 1)
+        course = av
+        ridge = av < 0.22
+    elif b.roof == 'hip':
+        z = np.minimum(eave + (top - eave) / f32(hw) * np.clip(ed, 0, None), top)
+        course = np.clip(ed, 0, None)
+        ridge = (np.abs((f32(hl) - au) - (f32(hw) - av)) < 0.18) | ((av < 0.2) & (f32(hl) - au > f32(hw)))
+    else:
+        parapet = ed < 0.45
+        z = np.where(parapet, top + f32(0.35), top)
+        course = None
+    bid = b.id
+    if b.roof_material == 'tiles':
+        spc = 0.6 + 0.3 * float(hash01(np.array([bid]), np.array([17]), ctx.seed)[0])
+        k = np.floor(course / f32(spc)).astype(np.int64)
+        along = np.floor((u if b.roof == 'gable' else u + v) / f32(0.9)).astype(np.int64)
+        rowv = hash01(k, bid, ctx.seed + 3)
+        tile = hash01(k * 7919 + along, bid, ctx.seed + 4)
+        f = (f32(0.9) + f32(0.16) * rowv) * (f32(0.92) + f32(0.14) * tile) \
+            * (f32(0.86) + f32(0.22) * stripe(course, spc, spc / ctx.g)) \
+            * (f32(0.84) + f32(0.14) * nm + f32(0.12) * ns + f32(0.08) * nf + f32(0.12) * gr)
+    elif b.roof_material == 'metal':
+        f = (f32(0.86) + f32(0.22) * stripe(u, 0.6, 0.6 / ctx.g, sharp=2.0)) \
+            * (f32(0.9) + f32(0.1) * nm + f32(0.06) * nf + f32(0.08) * gr)
+    else:
+        gravel = b.roof_material == 'gravel'
+        f = f32(0.82) + f32(0.12) * nm + f32(0.14) * ns + f32(0.14) * nf + f32(0.32 if gravel else 0.14) * gr
+        f = f * np.where(nb > 0.68, f32(0.9), f32(1.0))
+        if not gravel:
+            f = f * (f32(0.96) + f32(0.08) * stripe(v, 1.0, 1.0 / ctx.g))
+    col = np.asarray(b.roof_colour, np.float32) * f[..., None]
+    if ridge is not None:
+        col[ridge] *= f32(0.8)
+    if parapet is not None:
+        col[parapet] *= f32(1.16)
+    for n_it, it in enumerate(b.items):
+        du, dv = np.abs(u - f32(it.u)), np.abs(v - f32(it.v))
+        inside = (du < it.lu / 2) & (dv < it.lv / 2)
+        if not inside.any():
+            continue
+        if it.kind == 'unit':
+            shade = 0.9 + 0.2 * float(hash01(np.array([bid]), np.array([n_it]), ctx.seed + 5)[0])
+            ic = np.array([184, 186, 190], np.float32) * f32(shade)
+            border = (du > it.lu / 2 - 0.25) | (dv > it.lv / 2 - 0.25)
+            icol = ic * (f32(0.92) + f32(0.16) * stripe(u, 0.5, 0.5 / ctx.g))[..., None]
+            icol[border] *= f32(0.7)
+            z = np.where(inside, np.maximum(z, top + f32(it.height)), z)
+        elif it.kind == 'solar':
+            cell = (np.abs(np.mod(u, f32(1.0)) - f32(0.5)) > 0.44) | (np.abs(np.mod(v, f32(1.7)) - f32(0.85)) > 0.78)
+            icol = np.where(cell[..., None], np.array([118, 124, 138], np.float32),
+                            np.array([34, 44, 78], np.float32) * (f32(0.9) + f32(0.2) * nf)[..., None])
+            z = np.where(inside, z + f32(it.height), z)
+        else:
+            icol = np.broadcast_to(np.array([152, 186, 206], np.float32), col.shape)
+            z = np.where(inside, np.maximum(z, top + f32(it.height)), z)
+        col[inside] = icol[inside]
+    return z, col
+
+
+def _draw_buildings(ctx: _Ctx, rgb, dsm, fac, sty) -> None:
+    L = ctx.layout
+    for i in ctx.select(L.index.buildings):
+        b = L.buildings[i]
+        st = ctx.stamp(b.footprint)
+        if st is None or not st[1].any():
+            continue
+        (rsl, csl), m = st
+        r0, r1, c0, c1 = rsl.start, rsl.stop, csl.start, csl.stop
+        hard = m >= 128
+        ca, sa = math.cos(b.angle), math.sin(b.angle)
+        X = (ctx.xs[c0:c1] - b.centre[0])[None, :]
+        Y = (ctx.ys[r0:r1] - b.centre[1])[:, None]
+        u = (X * ca + Y * sa).astype(np.float32)
+        v = (Y * ca - X * sa).astype(np.float32)
+        z, col = _roof(ctx, b, u, v, slice(r0, r1), slice(c0, c1))
+        a = m.astype(np.float32) * np.float32(1 / 255)
+        dst = rgb[r0:r1, c0:c1]
+        dst += (col - dst) * a[..., None]
+        dd = dsm[r0:r1, c0:c1]
+        np.copyto(dd, np.maximum(dd, np.float32(b.base_z) + z), where=hard)
+        fac[r0:r1, c0:c1][hard] = b.facade_colour
+        sty[r0:r1, c0:c1][hard] = b.style_id
+
+
+def _draw_trees(ctx: _Ctx, rgb, dsm) -> None:
+    T = ctx.layout.trees
+    cols = T.colour if ctx.season == 'summer' else T.autumn_colour
+    f32 = np.float32
+    for i in ctx.select(ctx.layout.index.trees):
+        x, y = T.xy[i]
+        r = float(T.radius[i])
+        q = ctx.px(np.array([[x - 1.3 * r, y - 1.3 * r], [x + 1.3 * r, y + 1.3 * r]]))
+        c0, c1 = max(int(np.floor(q[0, 0])) - 1, 0), min(int(np.ceil(q[1, 0])) + 2, ctx.W)
+        r0, r1 = max(int(np.floor(q[0, 1])) - 1, 0), min(int(np.ceil(q[1, 1])) + 2, ctx.H)
+        if c0 >= c1 or r0 >= r1:
+            continue
+        rs, cs = slice(r0, r1), slice(c0, c1)
+        nb, nm, ns, nf, gr = (a[rs, cs] for a in ctx.noises)
+        dx = (ctx.xs[cs] - x).astype(np.float32)[None, :]
+        dy = (ctx.ys[rs] - y).astype(np.float32)[:, None]
+        d = np.sqrt(dx * dx + dy * dy) / f32(r)
+        edge = f32(0.92) + f32(0.36) * (ns - f32(0.5)) + f32(0.26) * (nf - f32(0.5))   # lumpy crown outline
+        q = d / edge
+        inside = q < 1
+        if not inside.any():
+            continue
+        if T.conifer[i]:
+            prof = f32(1.0) - f32(0.75) * q
+        else:
+            prof = f32(0.45) + f32(0.55) * np.sqrt(np.clip(f32(1.0) - q * q, 0, 1))
+        z = f32(T.base_z[i]) + f32(T.height[i]) * prof
+        dd = dsm[rs, cs]
+        np.copyto(dd, np.maximum(dd, z), where=inside)
+        a = np.clip((f32(1.0) - q) * f32(r / ctx.g) * edge, 0, 1)
+        leaf = f32(0.68) + f32(0.4) * nf + f32(0.16) * ns + f32(0.22) * gr
+        col = cols[i].astype(np.float32) * leaf[..., None]
+        dst = rgb[rs, cs]
+        dst += (col - dst) * a[..., None]
+
+
+def _draw_cars(ctx: _Ctx, rgb, dsm) -> None:
+    C = ctx.layout.cars
+    k = 0 if ctx.mode == 'aerial' else 1
+    f32 = np.float32
+    glass = np.array([32, 36, 44], np.float32)
+    for i in ctx.select(ctx.layout.index.cars):
+        if not C.present[i, k]:
+            continue
+        L_, W_ = float(C.length[i]), float(C.width[i])
+        st = ctx.stamp(_rect_corners(C.xy[i], C.angle[i], L_ / 2, W_ / 2))
+        if st is None or not st[1].any():
+            continue
+        (rsl, csl), m = st
+        r0, r1, c0, c1 = rsl.start, rsl.stop, csl.start, csl.stop
+        ca, sa = math.cos(C.angle[i]), math.sin(C.angle[i])
+        X = (ctx.xs[c0:c1] - C.xy[i, 0])[None, :]
+        Y = (ctx.ys[r0:r1] - C.xy[i, 1])[:, None]
+        u = ((X * ca + Y * sa) / L_).astype(np.float32)
+        v = ((Y * ca - X * sa) / W_).astype(np.float32)
+        cab = (u > -0.3) & (u < 0.1)
+        body = C.colour[i].astype(np.float32)
+        col = np.broadcast_to(body, u.shape + (3,)).copy()
+        win = ((u >= 0.1) & (u < 0.3)) | ((u <= -0.3) & (u > -0.43)) | (cab & (np.abs(v) >= 0.36))
+        col[cab & (np.abs(v) < 0.36)] *= f32(1.06)
+        col[win] = glass
+        a = m.astype(np.float32) * np.float32(1 / 255)
+        dst = rgb[r0:r1, c0:c1]
+        dst += (col - dst) * a[..., None]
+        z = f32(C.base_z[i]) + f32(C.height[i]) * np.where((u > -0.43) & (u < 0.3), f32(1.0), f32(0.7))
+        dd = dsm[r0:r1, c0:c1]
+        np.copyto(dd, np.maximum(dd, z), where=m >= 128)
+
+
+def _shift(A: np.ndarray, dr: int, dc: int) -> np.ndarray:
+    """out[r, c] = A[r + dr, c + dc], -inf where that falls outside."""
+    out = np.full_like(A, -np.inf)
+    H, W = A.shape
+    rs_o = slice(max(0, -dr), min(H, H - dr))
+    cs_o = slice(max(0, -dc), min(W, W - dc))
+    rs_i = slice(max(0, dr), min(H, H + dr))
+    cs_i = slice(max(0, dc), min(W, W + dc))
+    if rs_o.start < rs_o.stop and cs_o.start < cs_o.stop:
+        out[rs_o, cs_o] = A[rs_i, cs_i]
+    return out
+
+
+def _shadow_mask(dsm: np.ndarray, step: tuple[int, int], n_steps: int, drop: float) -> np.ndarray:
+    """1 where the ray towards the sun meets higher ground within ``n_steps`` lattice steps.
+
+    M_n(p) = max_{s=1..n} H(p + s d) - s t is built by doubling,
+    M_{n+m}(p) = max(M_n(p), M_n(p + m d) - m t) with m <= n, so the cost is log2(n) passes.
+    """
+    a, b = step
+    M = _shift(dsm, b, a) - np.float32(drop)
+    n = 1
+    while n < n_steps:
+        m = min(n, n_steps - n)
+        M = np.maximum(M, _shift(M, m * b, m * a) - np.float32(m * drop))
+        n += m
+    return (M > dsm + np.float32(0.05)).astype(np.float32)
+
+
+def _shadow_params(layout: TownLayout, spec: TownSpec, mode: str):
+    az, el = spec.mode_sun(mode)
+    step, _ = sun_step(az)
+    g = spec.mode_gsd(mode)
+    drop = math.hypot(*step) * g * math.tan(math.radians(el))
+    n = max(1, int(math.ceil((layout.top_z - layout.bottom_z) / drop)))
+    return step, n, drop
+
+
+def _light(ctx: _Ctx, rgb: np.ndarray, dsm: np.ndarray) -> np.ndarray:
+    az_req, el = ctx.spec.mode_sun(ctx.mode)
+    step, n, drop = _shadow_params(ctx.layout, ctx.spec, ctx.mode)
+    az = math.radians(sun_step(az_req)[1])
+    elr = math.radians(el)
+    sx, sy, sz = math.cos(elr) * math.sin(az), -math.cos(elr) * math.cos(az), math.sin(elr)
+    gy, gx = np.gradient(dsm, ctx.g)
+    n2 = gx * gx + gy * gy
+    lam = (np.float32(sz) - gx * np.float32(sx) - gy * np.float32(sy)) / np.sqrt(np.float32(1.0) + n2)
+    rel = np.clip(lam / np.float32(sz), 0, 1.7)
+    rel[n2 > 2.25] = 1.0          # wall pixels: the DSM's vertical steps are not surfaces
+    sh = cv2.GaussianBlur(_shadow_mask(dsm, step, n, drop), (3, 3), 0.6)
+    amb, dirc = (np.asarray(v, np.float32) for v in _LIGHT[ctx.mode])
+    direct = (rel * (np.float32(1.0) - sh))[..., None]
+    return rgb * (amb + dirc * direct)
+
+
+def _pads(layout: TownLayout, spec: TownSpec, mode: str):
+    base = 8
+    (a, b), n, _ = _shadow_params(layout, spec, mode)
+    return (base + (n * -b if b < 0 else 0), base + (n * b if b > 0 else 0),
+            base + (n * -a if a < 0 else 0), base + (n * a if a > 0 else 0))
+
+
+def _check_layout(layout: TownLayout, spec: TownSpec):
+    ls = layout.spec
+    if (ls.seed, ls.size_px, ls.gsd) != (spec.seed, spec.size_px, spec.gsd):
+        raise ValueError(f"rasterize: the layout was made from TownSpec(seed={ls.seed}, size_px={ls.size_px}, "
+                         f"gsd={ls.gsd}), not from the spec given (seed={spec.seed}, size_px={spec.size_px}, "
+                         f"gsd={spec.gsd})")
+
+
+def rasterize_window(layout: TownLayout, spec: TownSpec, window: Window | tuple | None = None,
+                     mode: str = 'aerial') -> RasterWindow:
+    """Render one window of a mode's map (all four rasters).  See :func:`rasterize`."""
+    _check_mode(mode)
+    _check_layout(layout, spec)
+    n = spec.mode_size_px(mode)
+    if window is None:
+        window = Window(0, 0, n, n)
+    elif not isinstance(window, Window):
+        window = Window(*(int(v) for v in window))
+    if (window.rows < 1 or window.cols < 1 or window.row0 < 0 or window.col0 < 0
+            or window.row0 + window.rows > n or window.col0 + window.cols > n):
+        raise ValueError(f"rasterize: window {window} is outside the {mode} map of {n} x {n} px")
+    pt, pb, pl, pr = _pads(layout, spec, mode)
+    ctx = _Ctx(layout, spec, mode, window.row0 - pt, window.col0 - pl,
+               window.rows + pt + pb, window.cols + pl + pr)
+    L = layout
+    ground = L.terrain.grid(ctx.xs, ctx.ys)
+    full = (slice(None), slice(None))
+    rgb = _tex(ctx, 'meadow', *full)
+    _draw_fields(ctx, rgb)
+    areas = [L.areas[i] for i in ctx.select(L.index.areas)]
+    for mat in _AREA_ORDER:
+        polys = [a.polygon for a in areas if a.material == mat]
+        if polys:
+            _composite(ctx, rgb, ctx.poly_mask(polys), mat)
+    lines = [L.lines[i] for i in ctx.select(L.index.lines)]
+    for mat in ('track', 'path'):
+        ls = [(ln.points, ln.width) for ln in lines if ln.material == mat]
+        if ls:
+            _composite(ctx, rgb, ctx.line_mask(ls), mat)
+    dsm = _draw_water(ctx, rgb, ground)
+    roads = [L.roads[i] for i in ctx.select(L.index.roads)]
+    for mat, sel, width in (
+            ('track', lambda r: r.kind == 'country', lambda r: r.width + 1.6),
+            ('sidewalk', lambda r: r.sidewalk > 0, lambda r: r.width + 2 * (r.sidewalk + r.curb)),
+            ('curb', lambda r: r.curb > 0, lambda r: r.width + 2 * r.curb),
+            ('asphalt', lambda r: True, lambda r: r.width)):
+        ls = [(r.points, width(r)) for r in roads if sel(r)]
+        if ls:
+            _composite(ctx, rgb, ctx.line_mask(ls), mat)
+    _draw_markings(ctx, rgb)
+    for mat in ('pool_rim', 'pool'):
+        polys = [a.polygon for a in areas if a.material == mat]
+        if polys:
+            _composite(ctx, rgb, ctx.poly_mask(polys), mat)
+    for mat in ('hedge', 'fence'):
+        ls = [ln for ln in lines if ln.material == mat]
+        if not ls:
+            continue
+        _composite(ctx, rgb, ctx.line_mask([(ln.points, ln.width) for ln in ls]), mat)
+        himg = np.zeros((ctx.H, ctx.W), np.float32)
+        for ln in ls:
+            for sl, sub in ctx.stamp_line(ln.points, ctx.thickness(ln.width), aa=False):
+                himg[sl][sub > 0] = ln.height
+        np.copyto(dsm, np.maximum(dsm, dsm + himg), where=himg > 0)
+    fac = np.zeros((ctx.H, ctx.W, 3), np.uint8)
+    sty = np.zeros((ctx.H, ctx.W), np.uint8)
+    _draw_cars(ctx, rgb, dsm)
+    _draw_buildings(ctx, rgb, dsm, fac, sty)
+    _draw_trees(ctx, rgb, dsm)
+    rgb = _light(ctx, rgb, dsm)
+    if mode == 'satellite':
+        rgb = cv2.GaussianBlur(rgb, (0, 0), 0.8)
+        grey = rgb.mean(axis=2, keepdims=True)
+        rgb = (grey + np.float32(0.85) * (rgb - grey)) * np.float32(0.9) + np.float32(0.1) * _HAZE
+    rgb += ctx.noises[4][..., None] * np.float32(5.0)
+    cr = slice(pt, pt + window.rows), slice(pl, pl + window.cols)
+    out = np.clip(rgb[cr] + np.float32(0.5), 0, 255).astype(np.uint8)
+    return RasterWindow(rgb=out, dsm=np.ascontiguousarray(dsm[cr], np.float32),
+                        facade=np.ascontiguousarray(fac[cr]), facade_style=np.ascontiguousarray(sty[cr]))
+
+
+def rasterize(layout: TownLayout, spec: TownSpec, window=None, mode: str = 'aerial'
+              ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """One window of the mode's map: (RGB uint8, height field float32, facade RGB uint8).
+
+    ``window`` is a :class:`Window` or ``(row0, col0, rows, cols)`` in the mode's map pixels (default:
+    the whole map).  The height field is on the map's pixel grid (terrain + buildings + canopy + cars);
+    :func:`generate_town` block-averages it to the mode's DSM resolution.  Windows render with a halo
+    wide enough for the longest shadow, so adjacent windows join exactly.
+    """
+    r = rasterize_window(layout, spec, window, mode)
+    return r.rgb, r.dsm, r.facade
+
+
+# -------------------------------------------------------------------------------------------- write
+
+class _PngStream:
+    """Writes a PNG one band of rows at a time (the format's IDAT stream is just zlib).
+
+    Used for maps too large to hold in memory: cv2.imwrite and GDAL's PNG driver both need the whole
+    image (GDAL's PNG is CreateCopy-only, i.e. needs a complete temporary raster first).
+    """
+
+    def __init__(self, path: Path, width: int, height: int, channels: int):
+        self.path, self.width, self.height, self.ch = Path(path), width, height, channels
+        self.f = open(self.path, 'wb')
+        self.f.write(b'\x89PNG\r\n\x1a\n')
+        colour_type = {1: 0, 3: 2}[channels]
+        self._chunk(b'IHDR', struct.pack('>IIBBBBB', width, height, 8, colour_type, 0, 0, 0))
+        self.z = zlib.compressobj(6)
+        self.rows = 0
+
+    def _chunk(self, kind: bytes, data: bytes):
+        self.f.write(struct.pack('>I', len(data)) + kind + data
+                     + struct.pack('>I', zlib.crc32(kind + data) & 0xFFFFFFFF))
+
+    def write_rows(self, rows: np.ndarray):
+        rows = np.ascontiguousarray(rows, np.uint8).reshape(rows.shape[0], -1)
+        if rows.shape[1] != self.width * self.ch:
+            raise ValueError(f"{self.path}: row width {rows.shape[1]} != {self.width * self.ch}")
+        out = np.empty((rows.shape[0], rows.shape[1] + 1), np.uint8)
+        out[:, 0] = 1                                        # PNG filter 1 (Sub)
+        out[:, 1:1 + self.ch] = rows[:, :self.ch]
+        out[:, 1 + self.ch:] = rows[:, self.ch:] - rows[:, :-self.ch]   # uint8 wrap-around is the filter
+        data = self.z.compress(out.tobytes())
+        if data:
+            self._chunk(b'IDAT', data)
+        self.rows += rows.shape[0]
+
+    def close(self):
+        if self.rows != self.height:
+            raise ValueError(f"{self.path}: wrote {self.rows} rows of {self.height}")
+        self._chunk(b'IDAT', self.z.flush())
+        self._chunk(b'IEND', b'')
+        self.f.close()
+
+
+def _block_mean(a: np.ndarray, k: int) -> np.ndarray:
+    """k x k block means; a partial cell at the map's edge averages the pixels it has.  One code path
+    for full and partial cells, so a block-wise run rounds exactly like a whole-map run."""
+    if k == 1:
+        return a.astype(np.float32)
+    h, w = a.shape
+    H, W = -(-h // k), -(-w // k)
+    p = np.full((H * k, W * k), np.nan, np.float64)
+    p[:h, :w] = a
+    return np.nanmean(p.reshape(H, k, W, k), axis=(1, 3)).astype(np.float32)
+
+
+def _geo_anchor(spec: TownSpec) -> dict:
+    rng = np.random.default_rng([int(spec.seed), 0x6E0])
+    return {'crs': 'EPSG:32633', 'origin_easting': 400000.0 + 1000.0 * int(rng.integers(0, 150)),
+            'origin_northing': 5200000.0 + 1000.0 * int(rng.integers(0, 200)), 'synthetic': True}
+
+
+def _write_rgb_png(path: Path, rgb: np.ndarray):
+    img = cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR) if rgb.ndim == 3 else rgb
+    if not cv2.imwrite(str(path), img):
+        raise OSError(f"cv2.imwrite failed for {path}")
+
+
+def _write_mode(layout: TownLayout, spec: TownSpec, mode: str, out: Path, block_px, map_format: str,
+                geo: dict) -> MapMode:
+    n = spec.mode_size_px(mode)
+    k = spec.dsm_factor(mode)
+    g = spec.mode_gsd(mode)
+    nd = -(-n // k)
+    block = int(block_px) if block_px else (n if n <= 4096 else 2048)
+    block = max(k, (block // k) * k)
+    map_name = f'{mode}_map.png' if map_format == 'png' else f'{mode}_map.tif'
+    paths = {'map': out / map_name, 'dsm': out / f'{mode}_dsm.npy', 'facade': out / f'{mode}_facade.png',
+             'style': out / f'{mode}_facade_style.png'}
+    dsm = np.lib.format.open_memmap(paths['dsm'], mode='w+', dtype=np.float32, shape=(nd, nd))
+    single = block >= n
+    tif = None
+    if map_format == 'geotiff':
+        import rasterio
+        from rasterio.transform import Affine
+        tif = rasterio.open(
+            paths['map'], 'w', driver='GTiff', width=n, height=n, count=3, dtype='uint8', crs=geo['crs'],
+            transform=Affine(g, 0.0, geo['origin_easting'] - g / 2, 0.0, -g, geo['origin_northing'] + g / 2),
+            tiled=True, blockxsize=512, blockysize=512, compress='deflate', predictor=2, photometric='RGB',
+            BIGTIFF='IF_SAFER')
+    streams = {}
+    if not single:
+        if map_format == 'png':
+            streams['map'] = _PngStream(paths['map'], n, n, 3)
+        streams['facade'] = _PngStream(paths['facade'], n, n, 3)
+        streams['style'] = _PngStream(paths['style'], n, n, 1)
+    try:
+        for r0 in range(0, n, block):
+            rows = min(block, n - r0)
+            strip = {'map': np.zeros((rows, n, 3), np.uint8), 'facade': np.zeros((rows, n, 3), np.uint8),
+                     'style': np.zeros((rows, n), np.uint8)}
+            for c0 in range(0, n, block):
+                cols = min(block, n - c0)
+                rw = rasterize_window(layout, spec, Window(r0, c0, rows, cols), mode)
+                dm = _block_mean(rw.dsm, k)
+                dsm[r0 // k:r0 // k + dm.shape[0], c0 // k:c0 // k + dm.shape[1]] = dm
+                strip['map'][:, c0:c0 + cols] = rw.rgb
+                strip['facade'][:, c0:c0 + cols] = rw.facade
+                strip['style'][:, c0:c0 + cols] = rw.facade_style
+                if tif is not None:
+                    from rasterio.windows import Window as RWindow
+                    tif.write(rw.rgb.transpose(2, 0, 1), window=RWindow(c0, r0, cols, rows))
+            if single:
+                if map_format == 'png':
+                    _write_rgb_png(paths['map'], strip['map'])
+                _write_rgb_png(paths['facade'], strip['facade'])
+                _write_rgb_png(paths['style'], strip['style'])
+            else:
+                for key, s in streams.items():
+                    s.write_rows(strip[key])
+        for s in streams.values():
+            s.close()
+    finally:
+        if tif is not None:
+            tif.close()
+        dsm.flush()
+        del dsm
+    off = (k - 1) / 2 * g
+    return MapMode(name=mode, map_path=paths['map'], dsm_path=paths['dsm'], map_resolution=(g, g),
+                   dsm_resolution=(k * g, k * g), map_origin_local=(0.0, 0.0), dsm_origin_local=(off, off),
+                   extra={'facade_path': paths['facade'].name, 'facade_style_path': paths['style'].name})
+
+
+def _spec_json(spec: TownSpec) -> dict:
+    d = dataclasses.asdict(spec)
+    return {k: (list(v) if isinstance(v, tuple) else v) for k, v in d.items()}
+
+
+def generate_town(spec: TownSpec, out_dir, *, block_px: int | None = None, map_format: str = 'png') -> Path:
+    """Write an AnyVisLoc scene folder for ``spec`` (both modes) and return it.
+
+    Files: ``<mode>_map.png`` (or ``.tif``), ``<mode>_dsm.npy`` (float32), ``<mode>_facade.png`` (RGB wall
+    colour per building footprint), ``<mode>_facade_style.png`` (uint8 FACADE_STYLES id) for
+    mode in aerial / satellite, and ``<scene_id>_reference.json``.
+
+    ``block_px``: the render block (default: the whole map up to 4096 px, else 2048 px blocks).  Maps
+    of one block are written with cv2.imwrite; larger ones stream rows into the PNGs and write the
+    DSM through a memory map, so memory stays bounded by one strip of blocks.
+    ``map_format='geotiff'`` writes each map as a tiled, deflate-compressed GeoTIFF in the synthetic
+    CRS instead of a PNG (readable window by window with rasterio, and by cv2.imread).
+    """
+    if map_format not in ('png', 'geotiff'):
+        raise ValueError(f"generate_town: map_format must be 'png' or 'geotiff', got {map_format!r}")
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    layout = make_layout(spec)
+    geo = _geo_anchor(spec)
+    modes = {m: _write_mode(layout, spec, m, out, block_px, map_format, geo) for m in MODES}
+    sun = {}
+    for m in MODES:
+        az, el = spec.mode_sun(m)
+        sun[m] = {'azimuth_deg': round(sun_step(az)[1], 6), 'elevation_deg': el, 'requested_azimuth_deg': az}
+    extra = {'synthetic': {
+        'generator': 'anyvisloc_ros.data.synthetic.town', 'version': GENERATOR_VERSION,
+        'spec': _spec_json(spec),
+        'satellite_shift_m': list(spec.resolved_shift()),
+        'satellite_shift_meaning': 'satellite pixel (r, c) shows local (c*res, r*res) + shift; '
+                                   'the stated map_origin_local omits it (misregistration)',
+        'sun': sun, 'season': {'aerial': 'summer', 'satellite': 'autumn'},
+        'dsm_content': 'terrain + buildings + tree canopy + cars, block mean of a map-resolution height field',
+        'facade_styles': {str(k): v for k, v in FACADE_STYLES.items()},
+        'counts': {'buildings': len(layout.buildings), 'trees': int(len(layout.trees.radius)),
+                   'cars': int(len(layout.cars.length)), 'roads': len(layout.roads),
+                   'fields': len(layout.fields), 'water_bodies': len(layout.water)},
+    }}
+    write_reference(out, spec.scene_id, modes, geo=geo, extra=extra)
+    return out

@@ -35,17 +35,17 @@ def test_image(h: int, w: int, seed: int = 0) -> torch.Tensor:
         g = torch.from_numpy(rng.random((1, 3, h // cell + 2, w // cell + 2), dtype=np.float32))
         img += F.interpolate(g, size=(h, w), mode='bicubic', align_corners=False) * (0.5 ** i)
     img = (img - img.min()) / (img.max() - img.min())
-    arr = img[0].permute(1, 2, 0).numpy().copy()
-    for _ in range(max(8, h * w // 4000)):
+    arr = 0.3 + 0.4 * img[0].permute(1, 2, 0).numpy().copy()
+    # opaque, hard-edged shapes: ALIKED fires on corners and barely on smooth noise alone
+    for _ in range(max(16, h * w // 500)):
         y0, x0 = int(rng.integers(0, h)), int(rng.integers(0, w))
-        hh, ww = int(rng.integers(4, max(5, h // 8))), int(rng.integers(4, max(5, w // 8)))
+        hh, ww = int(rng.integers(3, max(4, h // 6))), int(rng.integers(3, max(4, w // 6)))
         color = rng.random(3, dtype=np.float32)
-        if rng.random() < 0.5:
-            arr[y0:y0 + hh, x0:x0 + ww] = 0.35 * arr[y0:y0 + hh, x0:x0 + ww] + 0.65 * color
+        if rng.random() < 0.7:
+            arr[y0:y0 + hh, x0:x0 + ww] = color
         else:
             yy, xx = np.ogrid[:h, :w]
-            disc = (yy - y0) ** 2 + (xx - x0) ** 2 <= (min(hh, ww) // 2) ** 2
-            arr[disc] = 0.35 * arr[disc] + 0.65 * color
+            arr[(yy - y0) ** 2 + (xx - x0) ** 2 <= (min(hh, ww) // 2) ** 2] = color
     return torch.from_numpy(np.clip(arr, 0, 1)).permute(2, 0, 1)[None].contiguous()
 
 

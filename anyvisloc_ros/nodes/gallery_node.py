@@ -1,0 +1,186 @@
+"""Gallery node: opens the reference map, loads or builds the gallery cache, publishes it latched.
+
+Topics (reliable, transient local, depth 1: a localizer started later still gets both):
+
+* ``/anyvisloc/gallery`` (sensor_msgs/PointCloud2): one point per tile, see
+  :mod:`anyvisloc_ros.nodes.conversions`;
+* ``/anyvisloc/gallery_manifest`` (std_msgs/String): JSON saying what the gallery is (map
+  content hash, model ids, tiling, levels, geo anchor, cache file).
+
+Service ``~/rebuild`` (std_srvs/Trigger): re-open the map and rebuild the gallery from scratch in
+a worker thread, then republish.  The build runs off the executor thread so the node keeps
+answering while a large map is tiled.
+"""
+from __future__ import annotations
+
+import json
+import logging
+import sys
+import threading
+import time
+from pathlib import Path
+
+import rclpy
+from rclpy.node import Node
+from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
+from sensor_msgs.msg import PointCloud2
+from std_msgs.msg import String
+from std_srvs.srv import Trigger
+
+from anyvisloc_ros import interfaces as itf
+from anyvisloc_ros.config import ConfigError
+from anyvisloc_ros.core.gallery import default_cache_path
+from anyvisloc_ros.core.pipeline import make_descriptor, make_extractor, make_gallery
+from anyvisloc_ros.nodes import conversions as conv
+from anyvisloc_ros.nodes.params import MAP_PARAMS, NodeParam, declare_all, open_reference_map, read_all
+
+#: Latched: reliable + transient local, one message kept for late joiners.
+LATCHED_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1, reliability=ReliabilityPolicy.RELIABLE,
+                         durability=DurabilityPolicy.TRANSIENT_LOCAL)
+
+GALLERY_PARAMS = MAP_PARAMS + [
+    NodeParam('cache_path', '', "Gallery cache file ('' = a file named by the gallery key in gallery.cache_dir, "
+              "or the user cache dir).  A relative path is resolved against the working directory."),
+    NodeParam('gallery_topic', itf.TOPIC_GALLERY, "Where the tiles are published."),
+    NodeParam('manifest_topic', itf.TOPIC_GALLERY_MANIFEST, "Where the manifest is published."),
+    NodeParam('frame_id', itf.FRAME_MAP, "frame_id of the gallery cloud (the ENU map frame)."),
+]
+
+
+class _RosLogHandler(logging.Handler):
+    """Core modules log through ``logging``; show their messages in the ROS log."""
+
+    def __init__(self, ros_logger):
+        super().__init__(logging.INFO)
+        self._log = ros_logger
+
+    def emit(self, record):
+        msg = self.format(record)
+        if record.levelno >= logging.ERROR:
+            self._log.error(msg)
+        elif record.levelno >= logging.WARNING:
+            self._log.warning(msg)
+        else:
+            self._log.info(msg)
+
+
+def bridge_core_logging(ros_logger):
+    root = logging.getLogger('anyvisloc_ros')
+    root.setLevel(logging.INFO)
+    root.addHandler(_RosLogHandler(ros_logger))
+
+
+class GalleryNode(Node):
+    def __init__(self):
+        super().__init__('gallery')
+        declare_all(self, GALLERY_PARAMS)
+        self.cfg, self.p = read_all(self, GALLERY_PARAMS)   # ConfigError -> main exits non-zero
+        bridge_core_logging(self.get_logger())
+        self.refmap = open_reference_map(self.p)
+        self.get_logger().info(f"map {self.refmap!r}")
+        if self.refmap.anchor is None:
+            self.get_logger().warning("the map has no geo anchor (no CRS): the localizer can publish only the "
+                                      "map-frame pose, no NavSatFix; set anchor.crs/origin_* to add one")
+        self.pub_cloud = self.create_publisher(PointCloud2, self.p['gallery_topic'], LATCHED_QOS)
+        self.pub_manifest = self.create_publisher(String, self.p['manifest_topic'], LATCHED_QOS)
+        self.srv = self.create_service(Trigger, '~/rebuild', self._on_rebuild)
+        self._lock = threading.Lock()
+        self._building = False
+        self.gallery = None
+        self.cache_file: Path | None = None
+        self.build_error: str | None = None
+        self._start_build(force=False)
+
+    # -- building ---------------------------------------------------------------------------
+    def _start_build(self, force: bool) -> bool:
+        with self._lock:
+            if self._building:
+                return False
+            self._building = True
+        threading.Thread(target=self._build, args=(force,), name='gallery-build', daemon=True).start()
+        return True
+
+    def _build(self, force: bool):
+        log = self.get_logger()
+        t0 = time.monotonic()
+        try:
+            if force:
+                # The map files may have changed on disk: open them again (new content hash).
+                self.refmap = open_reference_map(self.p)
+                if self.cache_file is not None and self.cache_file.exists():
+                    self.cache_file.unlink()
+            descriptor = make_descriptor(self.cfg)
+            extractor = make_extractor(self.cfg) if self.cfg.gallery.cache_local_features else None
+            cache = conv_path(self.p['cache_path'])
+            log.info(f"gallery: {'rebuilding' if force else 'loading or building'} "
+                     f"(descriptor {descriptor.model_id}, features "
+                     f"{extractor.name if extractor else 'not cached'}); progress on stderr")
+            g = make_gallery(self.refmap, self.cfg, descriptor, extractor, cache_path=cache, progress=True)
+            self.cache_file = cache or default_cache_path(self.refmap, self.cfg.gallery, g.key)
+            self.gallery = g
+            self.build_error = None
+            log.info(f"gallery: {len(g)} tiles in {len(g.levels)} levels, descriptor dim "
+                     f"{g.descriptors.shape[1]}, cache {self.cache_file} ({time.monotonic() - t0:.1f} s)")
+            self.publish()
+        except Exception as e:  # noqa: BLE001 - a failed build must be reported, not kill the node
+            self.build_error = f"{type(e).__name__}: {e}"
+            log.error(f"gallery build failed: {self.build_error}")
+        finally:
+            with self._lock:
+                self._building = False
+
+    def publish(self):
+        g = self.gallery
+        stamp = self.get_clock().now().to_msg()
+        manifest = conv.gallery_manifest(g, self.refmap, self.cache_file, self.p['frame_id'])
+        # Manifest first: a subscriber that sees the cloud can check it against the manifest at once.
+        self.pub_manifest.publish(String(data=json.dumps(manifest)))
+        self.pub_cloud.publish(conv.gallery_to_cloud(g, stamp, self.p['frame_id']))
+        self.get_logger().info(f"published gallery ({len(g)} tiles) on {self.p['gallery_topic']} and its manifest "
+                               f"on {self.p['manifest_topic']}")
+
+    def _on_rebuild(self, request, response):
+        response.success = self._start_build(force=True)
+        response.message = 'rebuild started' if response.success else 'a build is already running'
+        return response
+
+
+def conv_path(p: str):
+    if not p:
+        return None
+    from anyvisloc_ros.nodes.params import resolve_path  # noqa: PLC0415
+    return resolve_path(p)
+
+
+def run(node_cls, args=None) -> int:
+    """Spin a node; a configuration error is logged and exits with status 2."""
+    rclpy.init(args=args)
+    node = None
+    try:
+        try:
+            node = node_cls()
+        except ConfigError as e:
+            rclpy.logging.get_logger(node_cls.__name__).fatal(f"configuration error: {e}")
+            return 2
+        rclpy.spin(node)
+        return 0
+    except KeyboardInterrupt:
+        return 0
+    except rclpy.executors.ExternalShutdownException:
+        return 0
+    finally:
+        if node is not None:
+            close = getattr(node, 'close', None)
+            if close:
+                close()
+            node.destroy_node()
+        if rclpy.ok():
+            rclpy.try_shutdown()
+
+
+def main(args=None):
+    sys.exit(run(GalleryNode, args))
+
+
+if __name__ == '__main__':
+    main()

@@ -1,0 +1,121 @@
+# Gallery node parameters (ros2 run anyvisloc_ros gallery --ros-args --params-file config/gallery.yaml).
+#
+# Relative paths are resolved against the node's CURRENT WORKING DIRECTORY: the defaults expect the
+# demo scene generated at demo/scene by `make demo`, run from the repository root.
+# Every key is a declared ROS parameter (ros2 param describe /gallery <name> shows its description);
+# an unknown key is an error, so typos do not pass silently.
+# The config-tree keys (models.*, gallery.*, localizer.*) must be the same as the localizer's: the
+# localizer refuses a gallery built with another map or another global descriptor.
+
+gallery:
+  ros__parameters:
+    # ---- node parameters ----
+    # Reference map: an AnyVisLoc scene folder or *_reference.json, an ortho GeoTIFF (with
+    # dsm_path), or a folder holding ortho.tif + dsm.tif.  A relative path is resolved against the
+    # node's current working directory.
+    map_path: 'demo/scene'
+    # Which map of an AnyVisLoc scene to use. One of: aerial, satellite.
+    map_mode: aerial
+    # DSM GeoTIFF when map_path is an ortho GeoTIFF ('' otherwise).
+    dsm_path: ''
+    # Geo anchor override: projected CRS of the map grid, e.g. 'EPSG:32610' ('' = use the map's own
+    # anchor, if any).
+    anchor.crs: ''
+    # Geo anchor override: easting of the map origin (centre of ortho pixel (0, 0)), metres.
+    anchor.origin_easting: 0.0
+    # Geo anchor override: northing of the map origin, metres.
+    anchor.origin_northing: 0.0
+    # Geo anchor override: map z + this = height in the CRS's vertical datum, metres.
+    anchor.height_offset: 0.0
+    # Geoid height N (ellipsoid - geoid) of the area, metres; NaN = unknown (NavSatFix altitude is
+    # then NaN).  Also applies to the map's own anchor.
+    anchor.geoid_undulation: .nan
+    # Gallery cache file ('' = a file named by the gallery key in gallery.cache_dir, or the user
+    # cache dir).  A relative path is resolved against the working directory.
+    cache_path: ''
+    # Where the tiles are published.
+    gallery_topic: '/anyvisloc/gallery'
+    # Where the manifest is published.
+    manifest_topic: '/anyvisloc/gallery_manifest'
+    # frame_id of the gallery cloud (the ENU map frame).
+    frame_id: map
+
+    # ---- the config tree (anyvisloc_ros/config.py; the same keys as the CLI tools' YAML) ----
+    # Folder holding manifest.json and the ONNX files ('' = $ANYVISLOC_MODELS or <repo>/models).
+    models.models_dir: ''
+    # onnxruntime execution provider; falls back to cpu with a warning when missing.
+    models.provider: cpu
+    # onnxruntime intra-op threads (0 = onnxruntime's default).
+    models.threads: 0
+    # Global descriptor: a manifest 'global' model name, or 'vlad'.
+    gallery.descriptor: effnet_lite0_gem
+    # Lowest flight height above ground the tiling must cover.
+    gallery.altitude_min_m: 30.0
+    # Highest flight height above ground the tiling must cover.
+    gallery.altitude_max_m: 300.0
+    # Horizontal field of view assumed when sizing tiles.
+    gallery.hfov_deg: 70.0
+    # Fractional overlap between neighbouring tiles of one level.
+    gallery.overlap: 0.5
+    # Ratio between successive tile ground sizes.
+    gallery.scale_step: 1.4142135623730951
+    # Tile image size in pixels for local features (square).
+    gallery.tile_px: 512
+    # Upper bound on the number of tile sizes.
+    gallery.max_levels: 8
+    # Extract and cache local features for every tile.
+    gallery.cache_local_features: true
+    # Gallery cache folder ('' = <scene>/.anyvisloc_cache or the user cache dir).
+    gallery.cache_dir: ''
+    # Query geometry: 'rectify' (ground-plane homography, ours) or 'baseline' (paper).
+    localizer.geometry: rectify
+    # Attitude prior used: yaw+pitch, pitch only, or none.
+    localizer.prior: yp
+    # Candidate choice: top1, topn (re-rank by inliers), all, or none (direct search).
+    localizer.strategy: topn
+    # Candidates matched for 'topn'.
+    localizer.top_n: 5
+    # Local features: xfeat, aliked_n16rot, aliked_t16, sift, orb.
+    localizer.extractor: xfeat
+    # Matcher: mnn, lighterglue (xfeat), lightglue (aliked), ratio (sift), hamming (orb).
+    localizer.matcher: mnn
+    # Keypoints per image.
+    localizer.top_k: 2048
+    # Longest side of the rectified query.
+    localizer.query_max_px: 640
+    # Clip the rectified view where the ground resolution is this much worse.
+    localizer.max_gsd_degradation: 4.0
+    # With a position prior, search tiles within this radius (0 = from its sigma).
+    localizer.search_radius_m: 0.0
+    # Minimal solver inside RANSAC.
+    localizer.pnp: p3p
+    # RANSAC reprojection threshold, raw pixels (paper: 8).
+    localizer.ransac_reproj_px: 8.0
+    # RANSAC iterations (paper: 2000).
+    localizer.ransac_iterations: 2000
+    # RANSAC confidence (paper: 0.999).
+    localizer.ransac_confidence: 0.999
+    # Refit on the inliers: sqpnp, lm or none.
+    localizer.refine: sqpnp
+    # Inflation of the Jacobian covariance, calibrated by NEES (docs).
+    localizer.covariance_scale: 1.0
+    # Floor on the horizontal 1-sigma (DSM and map georeferencing error).
+    localizer.sigma_floor_m: 0.5
+    # Fewest PnP inliers for a FIX.
+    localizer.gates.min_inliers: 25
+    # Fewest inliers / matches for a FIX.
+    localizer.gates.min_inlier_ratio: 0.1
+    # Largest inlier reprojection RMS (raw pixels) for a FIX.
+    localizer.gates.max_reproj_rms_px: 3.0
+    # Largest angle between PnP and IMU camera attitude.
+    localizer.gates.max_attitude_error_deg: 10.0
+    # Largest PnP-vs-prior altitude difference (plus 10 % of height).
+    localizer.gates.max_altitude_error_m: 15.0
+    # Largest speed implied by the jump from the last fix.
+    localizer.gates.max_speed_mps: 40.0
+    # NO_FIX when a distant runner-up has at least this share of the best inliers.
+    localizer.gates.ambiguity_ratio: 0.8
+    # Runner-ups closer than this to the best are not ambiguous.
+    localizer.gates.ambiguity_distance_m: 20.0
+    # Largest 1-sigma horizontal uncertainty for a FIX.
+    localizer.gates.max_sigma_m: 15.0

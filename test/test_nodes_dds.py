@@ -1,0 +1,384 @@
+"""The gallery and localizer nodes as real processes over DDS (Fast DDS, loopback only).
+
+A test node in this process plays frames rendered from a small generated town (CameraInfo, Imu,
+altitude, CompressedImage) and checks what comes back: NavSatFix and pose near the ground truth,
+the latched gallery reaching a localizer started after it was published, NO_FIX (and a WARN in
+/diagnostics) for each bad input followed by a FIX on the next good frame, and ERROR "gallery
+mismatch" for a localizer whose map differs from the gallery's.
+
+Needs rclpy and a global descriptor model (ONNX, from ``anyvisloc export-models``); skipped with
+the reason otherwise.  Local features are SIFT + ratio test, so no other model is needed.
+"""
+from __future__ import annotations
+
+import json
+import math
+import os
+import shutil
+import signal
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+pytestmark = pytest.mark.ros
+
+rclpy = pytest.importorskip('rclpy', reason='rclpy (ros-jazzy-rclpy) is not installed')
+
+from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus  # noqa: E402
+from geometry_msgs.msg import PointStamped, PoseWithCovarianceStamped  # noqa: E402
+from rclpy.executors import SingleThreadedExecutor  # noqa: E402
+from rclpy.qos import qos_profile_sensor_data  # noqa: E402
+from sensor_msgs.msg import CameraInfo, CompressedImage, Imu, NavSatFix, NavSatStatus  # noqa: E402
+from std_msgs.msg import String  # noqa: E402
+
+from anyvisloc_ros import interfaces as itf  # noqa: E402
+from anyvisloc_ros.config import build_config  # noqa: E402
+from anyvisloc_ros.core.camera import Camera, Pose  # noqa: E402
+from anyvisloc_ros.core.geo import GeoAnchor  # noqa: E402
+from anyvisloc_ros.nodes import conversions as conv  # noqa: E402
+from anyvisloc_ros.nodes.gallery_node import LATCHED_QOS  # noqa: E402
+
+BIN = Path(sys.executable).parent
+ALTITUDE_AGL = 100.0
+CAMERA = Camera.from_fov(320, 240, 60.0)
+GEOID_N = 45.0
+
+
+def _descriptor_name() -> str | None:
+    """The first global descriptor that loads here, or None."""
+    from anyvisloc_ros.core.pipeline import make_descriptor
+    for name in ('effnet_lite0_gem', 'vlad'):
+        try:
+            make_descriptor(build_config({'gallery': {'descriptor': name}}))
+            return name
+        except Exception:  # noqa: BLE001 - any failure means: not available here
+            continue
+    return None
+
+
+def _params_yaml(path: Path, node: str, scene: Path, cache_dir: Path, descriptor: str, extra: dict | None = None):
+    p = {
+        'map_path': str(scene), 'map_mode': 'aerial', 'anchor.geoid_undulation': GEOID_N,
+        'gallery.descriptor': descriptor, 'gallery.altitude_min_m': 90.0, 'gallery.altitude_max_m': 150.0,
+        'gallery.hfov_deg': 60.0, 'gallery.cache_dir': str(cache_dir),
+        'localizer.extractor': 'sift', 'localizer.matcher': 'ratio', 'localizer.top_k': 2048,
+    }
+    if node.startswith('localizer'):
+        p.update({'sync_tolerance_s': 0.05, 'publish_no_fix': True, 'diagnostics_period_s': 0.5,
+                  'diagnostics_warn_hold_s': 3.0, 'max_latency_s': 30.0})
+    p.update(extra or {})
+    path.write_text(json.dumps({node: {'ros__parameters': p}}))   # JSON is YAML
+    return path
+
+
+class _Proc:
+    def __init__(self, name: str, exe: str, params: Path, env: dict, log_dir: Path, ros_args=()):
+        self.name = name
+        self.log_path = log_dir / f"{name}.log"
+        self._log = open(self.log_path, 'w')
+        cmd = [str(BIN / exe)] if (BIN / exe).exists() else [sys.executable, '-m', f'anyvisloc_ros.nodes.{exe}_node']
+        self.p = subprocess.Popen(cmd + ['--ros-args', '--params-file', str(params), *ros_args],
+                                  env=env, stdout=self._log, stderr=subprocess.STDOUT, cwd=str(log_dir))
+
+    def log(self) -> str:
+        self._log.flush()
+        return self.log_path.read_text(errors='replace')
+
+    def stop(self):
+        if self.p.poll() is None:
+            self.p.send_signal(signal.SIGINT)
+            try:
+                self.p.wait(10)
+            except subprocess.TimeoutExpired:
+                self.p.kill()
+                self.p.wait(5)
+        self._log.close()
+
+
+class _Tester:
+    """The in-process test node: publishers of the sensor topics, collectors of the outputs."""
+
+    def __init__(self, ctx):
+        self.node = rclpy.create_node('avl_test_player', context=ctx)
+        n = self.node
+        sd = qos_profile_sensor_data
+        self.pub_img = n.create_publisher(CompressedImage, itf.TOPIC_IMAGE_COMPRESSED, sd)
+        self.pub_info = n.create_publisher(CameraInfo, itf.TOPIC_CAMERA_INFO, sd)
+        self.pub_imu = n.create_publisher(Imu, itf.TOPIC_IMU, sd)
+        self.pub_alt = n.create_publisher(PointStamped, itf.TOPIC_ALTITUDE, sd)
+        self.lock = threading.Lock()
+        self.fixes: list[NavSatFix] = []
+        self.poses: list[PoseWithCovarianceStamped] = []
+        self.diags: list[DiagnosticStatus] = []
+        self.manifest: dict | None = None
+        n.create_subscription(NavSatFix, '/localizer/fix', lambda m: self._add(self.fixes, m), 50)
+        n.create_subscription(PoseWithCovarianceStamped, '/localizer/pose', lambda m: self._add(self.poses, m), 50)
+        n.create_subscription(DiagnosticArray, '/diagnostics',
+                              lambda m: [self._add(self.diags, s) for s in m.status], 50)
+        n.create_subscription(String, itf.TOPIC_GALLERY_MANIFEST, self._on_manifest, LATCHED_QOS)
+        self.executor = SingleThreadedExecutor(context=ctx)
+        self.executor.add_node(n)
+        self._thread = threading.Thread(target=self.executor.spin, daemon=True)
+        self._thread.start()
+
+    def _add(self, lst, m):
+        with self.lock:
+            lst.append(m)
+
+    def _on_manifest(self, m):
+        self.manifest = json.loads(m.data)
+
+    def close(self):
+        self.executor.shutdown()
+        self.node.destroy_node()
+
+    def send(self, t: float, image_msg=None, R_imu=None, alt=None, camera_info=True, imu_msgs=None):
+        stamp = conv.sec_to_stamp(t)
+        if camera_info:
+            self.pub_info.publish(conv.camera_to_info(CAMERA, conv.make_header(stamp, itf.FRAME_CAMERA)))
+        for dt in (-0.01, 0.01):
+            st = conv.sec_to_stamp(t + dt)
+            if imu_msgs is None and R_imu is not None:
+                self.pub_imu.publish(conv.rotation_to_imu(R_imu, conv.make_header(st, itf.FRAME_BASE)))
+            if alt is not None:
+                p = PointStamped(header=conv.make_header(st, itf.FRAME_MAP))
+                p.point.z = float(alt)
+                self.pub_alt.publish(p)
+        for m in imu_msgs or ():
+            m.header = conv.make_header(stamp, itf.FRAME_BASE)
+            self.pub_imu.publish(m)
+        time.sleep(0.1)
+        if image_msg is not None:
+            image_msg.header = conv.make_header(stamp, itf.FRAME_CAMERA)
+            self.pub_img.publish(image_msg)
+
+    def wait(self, pred, timeout: float, what: str, procs=()):
+        deadline = time.monotonic() + timeout
+        while time.monotonic() < deadline:
+            with self.lock:
+                v = pred()
+            if v:
+                return v
+            time.sleep(0.05)
+        logs = '\n'.join(f"----- {p.name} -----\n{p.log()[-4000:]}" for p in procs)
+        raise AssertionError(f"timed out after {timeout} s waiting for {what}\n{logs}")
+
+    def fix_at(self, t: float):
+        for m in self.fixes:
+            if abs(conv.stamp_to_sec(m.header.stamp) - t) < 1e-6:
+                return m
+        return None
+
+    def pose_at(self, t: float):
+        for m in self.poses:
+            if abs(conv.stamp_to_sec(m.header.stamp) - t) < 1e-6:
+                return m
+        return None
+
+    def diag(self, name: str, pred=lambda s: True):
+        for s in reversed(self.diags):
+            if s.name.startswith(name) and pred(s):
+                return s
+        return None
+
+
+def _values(s: DiagnosticStatus) -> dict:
+    return {kv.key: kv.value for kv in s.values}
+
+
+@pytest.fixture(scope='module')
+def system(tmp_path_factory):
+    descriptor = _descriptor_name()
+    if descriptor is None:
+        pytest.skip("no global descriptor model is available (run `anyvisloc export-models` to create "
+                    "models/effnet_lite0_gem or xfeat_dense for VLAD)")
+    try:
+        from anyvisloc_ros.data.synthetic.town import TownSpec, generate_town
+    except ImportError as e:
+        pytest.skip(f"the synthetic town generator is not available: {e}")
+    from anyvisloc_ros.core.pipeline import open_map
+    from anyvisloc_ros.data.anyvisloc import read_reference
+
+    tmp = tmp_path_factory.mktemp('dds')
+    scene = generate_town(TownSpec(seed=3, size_px=640, gsd=0.5, dsm_gsd=1.0), tmp / 'scene')
+    refmap = open_map(scene, 'aerial')
+    anchor = GeoAnchor.from_geo_block(read_reference(scene).geo)
+    env = dict(os.environ)
+    domain = str(100 + os.getpid() % 100)
+    env.pop('ROS_LOCALHOST_ONLY', None)   # deprecated in Jazzy; it would override the discovery range
+    env.update({'ROS_DOMAIN_ID': domain, 'ROS_AUTOMATIC_DISCOVERY_RANGE': 'LOCALHOST',
+                'PYTHONUNBUFFERED': '1', 'RCUTILS_LOGGING_BUFFERED_STREAM': '0'})
+    saved = {k: os.environ.get(k) for k in ('ROS_DOMAIN_ID', 'ROS_LOCALHOST_ONLY', 'ROS_AUTOMATIC_DISCOVERY_RANGE')}
+    os.environ.pop('ROS_LOCALHOST_ONLY', None)
+    os.environ.update({k: env[k] for k in saved if k in env})
+    ctx = rclpy.Context()
+    rclpy.init(context=ctx)
+    tester = _Tester(ctx)
+    procs: list[_Proc] = []
+    sys_ = {'tmp': tmp, 'scene': scene, 'refmap': refmap, 'anchor': anchor, 'env': env, 'tester': tester,
+            'procs': procs, 'descriptor': descriptor, 'cache': tmp / 'cache'}
+    try:
+        yield sys_
+    finally:
+        for p in procs:
+            p.stop()
+        tester.close()
+        rclpy.shutdown(context=ctx)
+        for k, v in saved.items():
+            if v is None:
+                os.environ.pop(k, None)
+            else:
+                os.environ[k] = v
+        if os.environ.get('ANYVISLOC_KEEP_DDS_LOGS'):
+            shutil.copytree(tmp, os.environ['ANYVISLOC_KEEP_DDS_LOGS'], dirs_exist_ok=True)
+
+
+def _trajectory(refmap, n: int):
+    """Camera poses along a line over the town: 100 m above ground, 15 deg tilt, turning yaw."""
+    ground = float(np.nanmedian(refmap.dsm_height(np.array([[160.0, -160.0], [120.0, -200.0], [200.0, -120.0]]))))
+    out = []
+    for k in range(n):
+        x, y = 110.0 + 5.0 * k, -215.0 + 5.0 * k
+        out.append(Pose.from_attitude([x, y, ground + ALTITUDE_AGL], 2.0, 15.0, (40.0 + 12.0 * k) % 360.0))
+    return out
+
+
+def test_localization_over_dds(system):
+    from anyvisloc_ros.data.synthetic.render import render_view
+
+    t, refmap, anchor = system['tester'], system['refmap'], system['anchor']
+    tmp, env, procs = system['tmp'], system['env'], system['procs']
+    mount = itf.default_mount()
+    xmin, ymin, xmax, ymax = refmap.bounds
+    convergence = float(anchor.grid_convergence_deg([(xmin + xmax) / 2, (ymin + ymax) / 2]))
+    poses = _trajectory(refmap, 12)
+    frames = [conv.rgb_to_compressed_msg(render_view(refmap, CAMERA, p).image) for p in poses]
+    imu_R = [itf.camera_R_to_imu(p.R, mount, convergence) for p in poses]
+
+    # 1. The gallery node builds and latches the gallery.
+    gal = _Proc('gallery', 'gallery', _params_yaml(tmp / 'gallery.yaml', 'gallery', system['scene'],
+                                                   system['cache'], system['descriptor']), env, tmp)
+    procs.append(gal)
+    t.wait(lambda: t.manifest, 120, 'the gallery manifest', procs)
+    m = t.manifest
+    assert m['tiles'] > 10 and m['map_hash'] == refmap.content_hash()
+    assert m['anchor']['crs'] == anchor.crs and Path(m['cache_path']).exists()
+
+    # 2. Late joiner: the localizer starts after the gallery was published and still gets it.
+    loc = _Proc('localizer', 'localizer', _params_yaml(tmp / 'localizer.yaml', 'localizer', system['scene'],
+                                                       system['cache'], system['descriptor']), env, tmp)
+    procs.append(loc)
+    t.wait(lambda: t.diag('localizer', lambda s: _values(s).get('gallery') == 'ok'), 60,
+           'localizer diagnostics with gallery ok', procs)
+    assert 'cache file' in _values(t.diag('localizer'))['gallery_detail']
+
+    # 3. Missing CameraInfo: a NO_FIX, not a fix and not a crash.
+    ts = 1000.0
+    t.send(ts, frames[0], imu_R[0], poses[0].C[2], camera_info=False)
+    nf = t.wait(lambda: t.fix_at(ts), 30, 'NO_FIX for the frame without CameraInfo', procs)
+    assert nf.status.status == NavSatStatus.STATUS_NO_FIX and math.isnan(nf.latitude)
+
+    # 4. Good frames: fixes and poses near the ground truth.
+    errors = []
+    k_last = 0
+    for k in range(6):
+        ts = 1001.0 + k
+        t.send(ts, frames[k], imu_R[k], poses[k].C[2])
+        fix = t.wait(lambda: t.fix_at(ts), 30, f'the fix of frame {k}', procs)
+        if fix.status.status == NavSatStatus.STATUS_FIX:
+            pose = t.wait(lambda: t.pose_at(ts), 10, f'the pose of frame {k}', procs)
+            p = pose.pose.pose.position
+            e_pose = math.hypot(p.x - poses[k].C[0], p.y - poses[k].C[1])
+            xy = anchor.wgs84_to_map(np.array([fix.latitude, fix.longitude, 0.0]))[:2]
+            e_fix = float(np.linalg.norm(xy - poses[k].C[:2]))
+            errors.append(max(e_pose, e_fix))
+            assert fix.header.frame_id and pose.header.frame_id == 'map'
+            assert fix.altitude == pytest.approx(p.z + GEOID_N, abs=1e-6)
+            cov = np.array(fix.position_covariance).reshape(3, 3)
+            assert fix.position_covariance_type == NavSatFix.COVARIANCE_TYPE_APPROXIMATED and cov[0, 0] > 0
+            k_last = k
+    assert len(errors) >= 4, f"only {len(errors)} of 6 good frames gave a fix\n{loc.log()[-3000:]}"
+    assert max(errors) < 5.0, f"horizontal errors {errors}"
+
+    # 5. Bad inputs, each a NO_FIX (or nothing) and a WARN; the node keeps serving.
+    good = k_last
+    ts = 1010.0
+    bad_cases = {
+        'corrupt_image': dict(image_msg=CompressedImage(format='jpeg', data=b'\xff\xd8\xff\xe0' + bytes(500))),
+        'empty_image': dict(image_msg=CompressedImage(format='jpeg', data=b'')),
+        'nan_quaternion': dict(imu_msgs=[_imu_quat(float('nan'), 0.0, 0.0, 1.0)]),
+        'non_unit_quaternion': dict(imu_msgs=[_imu_quat(0.0, 0.0, 0.6, 1.3)]),
+        'sky': dict(image_msg=conv.rgb_to_compressed_msg(np.full((240, 320, 3), (120, 160, 220), np.uint8))),
+    }
+    for name, case in bad_cases.items():
+        ts += 1.0
+        img = case.get('image_msg', conv.rgb_to_compressed_msg(render_view(refmap, CAMERA, poses[good]).image))
+        t.send(ts, img, imu_R[good], poses[good].C[2], imu_msgs=case.get('imu_msgs'))
+        fix = t.wait(lambda: t.fix_at(ts), 30, f'the NO_FIX of the {name} frame', procs)
+        assert fix.status.status == NavSatStatus.STATUS_NO_FIX, name
+        assert all(math.isnan(v) for v in (fix.latitude, fix.longitude, fix.altitude)), name
+        assert t.pose_at(ts) is None, name
+    warn = t.wait(lambda: t.diag('localizer', lambda s: s.level == DiagnosticStatus.WARN
+                                 and int(_values(s)['bad_inputs']) >= 4), 10, 'a WARN with bad inputs', procs)
+    v = _values(warn)
+    assert 'corrupt_image' in v['bad_inputs_by_reason'] and 'bad_attitude' in v['bad_inputs_by_reason']
+
+    # An older stamp after a newer one: dropped, counted, nothing published.
+    t.send(ts - 0.5, frames[good], imu_R[good], poses[good].C[2])
+    t.wait(lambda: t.diag('localizer', lambda s: int(_values(s)['out_of_order_frames']) >= 1), 10,
+           'the out-of-order frame counted', procs)
+    assert t.fix_at(ts - 0.5) is None
+
+    # 6. The next good frames localize again.
+    ok = 0
+    for k in range(good + 1, good + 4):
+        ts += 1.0
+        t.send(ts, frames[k], imu_R[k], poses[k].C[2])
+        fix = t.wait(lambda: t.fix_at(ts), 30, f'the fix of good frame {k} after the bad ones', procs)
+        if fix.status.status == NavSatStatus.STATUS_FIX:
+            xy = anchor.wgs84_to_map(np.array([fix.latitude, fix.longitude, 0.0]))[:2]
+            assert np.linalg.norm(xy - poses[k].C[:2]) < 5.0
+            ok += 1
+    assert ok >= 2, loc.log()[-3000:]
+    log = loc.log()
+    for reason in ('no_camera_info', 'corrupt_image', 'empty_image', 'bad_attitude', 'image_out_of_order'):
+        assert reason in log, f"{reason} not logged"
+    assert gal.p.poll() is None and loc.p.poll() is None
+
+
+def test_gallery_mismatch_is_refused(system):
+    """A localizer on another map (the satellite mode: another content hash) refuses the gallery."""
+    t, tmp, procs = system['tester'], system['tmp'], system['procs']
+    if t.manifest is None:
+        pytest.skip('needs the gallery node of test_localization_over_dds')
+    params = _params_yaml(tmp / 'localizer_mismatch.yaml', 'localizer_mismatch', system['scene'], system['cache'],
+                          system['descriptor'], {'map_mode': 'satellite'})
+    p = _Proc('localizer_mismatch', 'localizer', params, system['env'], tmp,
+              ros_args=('-r', '__node:=localizer_mismatch'))
+    procs.append(p)
+    s = t.wait(lambda: t.diag('localizer_mismatch', lambda s: s.level == DiagnosticStatus.ERROR), 60,
+               'ERROR gallery mismatch from the mismatched localizer', [p])
+    assert 'gallery mismatch' in s.message and 'map content hash' in s.message
+    assert 'gallery mismatch' in p.log()
+    assert p.p.poll() is None   # it keeps running
+
+
+def test_bad_parameter_exits_nonzero(system):
+    params = _params_yaml(system['tmp'] / 'bad.yaml', 'localizer', system['scene'], system['cache'],
+                          system['descriptor'], {'localizer.top_n': 0})
+    exe = [str(BIN / 'localizer')] if (BIN / 'localizer').exists() else \
+        [sys.executable, '-m', 'anyvisloc_ros.nodes.localizer_node']
+    r = subprocess.run(exe + ['--ros-args', '--params-file', str(params)], env=system['env'],
+                       capture_output=True, text=True, timeout=60)
+    assert r.returncode != 0 and "localizer.top_n" in (r.stdout + r.stderr)
+
+
+def _imu_quat(x, y, z, w) -> Imu:
+    m = Imu()
+    m.orientation.x, m.orientation.y, m.orientation.z, m.orientation.w = x, y, z, w
+    return m
