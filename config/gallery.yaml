@@ -5,7 +5,9 @@
 # Every key is a declared ROS parameter (ros2 param describe /gallery <name> shows its description);
 # an unknown key is an error, so typos do not pass silently.
 # The config-tree keys (models.*, gallery.*, localizer.*) must be the same as the localizer's: the
-# localizer refuses a gallery built with another map or another global descriptor.
+# localizer refuses a gallery built with another map or another global descriptor.  This node uses
+# models.*, gallery.* and localizer.extractor / localizer.top_k (tile features are cached for the
+# localizer's extractor); the other localizer.* keys are listed so both files stay comparable.
 
 gallery:
   ros__parameters:

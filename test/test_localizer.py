@@ -274,6 +274,10 @@ def test_view_of_another_map_gives_no_fix(scene, view):
         res = scene.localizer(strategy=strategy).localize(frame, prior_for(pose, agl))
         assert res.status is Status.NO_FIX, f"{strategy}: FIX on a foreign view ({res.n_inliers} inliers)"
         assert res.reason is not None
+    # and with no position prior: every tile of the level is a candidate
+    res = scene.localizer(strategy='all').localize(frame, Prior(attitude=pose.R, altitude=agl))
+    assert len(res.candidates) == len(scene.gallery.tiles_of_level(res.level))
+    assert res.status is Status.NO_FIX, f"no prior: FIX on a foreign view ({res.n_inliers} inliers)"
 
 
 def test_off_map_position_prior(scene, good):
@@ -324,7 +328,7 @@ def test_wrong_yaw_prior_is_rejected(scene):
         R_wrong = attitude_to_R(0.0, tilt, yaw + 40.0)
         res = scene.localizer(prior='yp').localize(scene.frame(pose), prior_for(pose, agl, R=R_wrong))
         assert res.status is Status.NO_FIX, f"tilt {tilt}: FIX with a 40 deg yaw error"
-        if tilt == 0.0:
+        if tilt == 0.0 or (res.pose is not None and np.linalg.norm(res.pose.C[:2] - pose.C[:2]) < MAX_ERR_M):
             assert res.reason is Reason.ATTITUDE_MISMATCH, f"{res.reason}: {res.detail}"
             assert res.gates['attitude_error_deg'] == pytest.approx(40.0, abs=1.5)
 

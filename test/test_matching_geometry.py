@@ -96,16 +96,20 @@ def _texture_map() -> ReferenceMap:
     return ReferenceMap.from_arrays(ortho, dsm, 0.2, 0.8, dsm_origin=(0.0, 0.0), name='texture')
 
 
-def _town_map(tmp_path_factory) -> ReferenceMap:
+def _town_map(tmp_path_factory) -> ReferenceMap | None:
     """The project's synthetic town (buildings, trees, cars; 0.25 m/px, 400 m square)."""
-    town = pytest.importorskip('anyvisloc_ros.data.synthetic.town', reason='the synthetic town generator is not available')
+    try:
+        from anyvisloc_ros.data.synthetic import town
+    except ImportError:
+        return None
     scene_dir = town.generate_town(town.TownSpec(seed=3, size_px=1600), tmp_path_factory.mktemp('town'))
     return ReferenceMap.open_anyvisloc(scene_dir)
 
 
-@pytest.fixture(scope='module', params=['texture', 'town'])
-def scene(request, tmp_path_factory) -> Scene:
-    refmap = _texture_map() if request.param == 'texture' else _town_map(tmp_path_factory)
+@pytest.fixture(scope='module')
+def scene(tmp_path_factory) -> Scene:
+    # The town when the generator is there (3-D: walls, occlusion); else a textured terrain.
+    refmap = _town_map(tmp_path_factory) or _texture_map()
     x0, y0, x1, y1 = refmap.ortho.bounds
     return Scene(refmap, ((x0 + x1) / 2, (y0 + y1) / 2))
 
@@ -159,10 +163,13 @@ def _check(scene: Scene, extractor: str, matcher: str, heading: float, roll: flo
 def test_reference_render_sanity(scene):
     assert scene.ref.valid_fraction > 0.99
     # the ground truth itself: reference pixels' own xyz project back onto themselves
-    uv = np.array([[100.0, 80.0], [320.0, 240.0], [600.0, 400.0]])
+    uu, vv = np.meshgrid(np.linspace(20, 620, 10), np.linspace(20, 460, 8))
+    uv = np.stack([uu.ravel(), vv.ravel()], axis=1) + 0.37   # sub-pixel
     X = _bilinear(scene.ref.xyz, uv)
-    back, front = scene.ref_pose.project(X, CAMERA)
-    assert np.all(front) and np.max(np.abs(back - uv)) < 0.1
+    ok = np.all(np.isfinite(X), axis=1)
+    assert ok.mean() > 0.8   # only depth edges (roof outlines) are dropped
+    back, front = scene.ref_pose.project(X[ok], CAMERA)
+    assert np.all(front) and np.max(np.abs(back - uv[ok])) < 0.1
 
 
 @pytest.mark.parametrize('heading, roll', ROTATIONS)

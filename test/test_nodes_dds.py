@@ -116,6 +116,7 @@ class _Tester:
         self.poses: list[PoseWithCovarianceStamped] = []
         self.diags: list[DiagnosticStatus] = []
         self.manifest: dict | None = None
+        self.manifests_received = 0
         n.create_subscription(NavSatFix, '/localizer/fix', lambda m: self._add(self.fixes, m), 50)
         n.create_subscription(PoseWithCovarianceStamped, '/localizer/pose', lambda m: self._add(self.poses, m), 50)
         n.create_subscription(DiagnosticArray, '/diagnostics',
@@ -132,6 +133,7 @@ class _Tester:
 
     def _on_manifest(self, m):
         self.manifest = json.loads(m.data)
+        self.manifests_received += 1
 
     def close(self):
         self.executor.shutdown()
@@ -366,6 +368,23 @@ def test_gallery_mismatch_is_refused(system):
     assert 'gallery mismatch' in s.message and 'map content hash' in s.message
     assert 'gallery mismatch' in p.log()
     assert p.p.poll() is None   # it keeps running
+
+
+def test_rebuild_service_republishes(system):
+    from std_srvs.srv import Trigger
+
+    t = system['tester']
+    if t.manifest is None:
+        pytest.skip('needs the gallery node of test_localization_over_dds')
+    before = t.manifests_received
+    cli = t.node.create_client(Trigger, '/gallery/rebuild')
+    assert cli.wait_for_service(timeout_sec=10.0)
+    fut = cli.call_async(Trigger.Request())
+    resp = t.wait(lambda: fut.result() if fut.done() else None, 10, 'the rebuild response', system['procs'])
+    assert resp.success and 'started' in resp.message
+    t.wait(lambda: t.manifests_received > before, 120, 'the republished manifest', system['procs'])
+    assert t.manifest['map_hash'] == system['refmap'].content_hash()
+    assert 'rebuilding' in system['procs'][0].log()
 
 
 def test_bad_parameter_exits_nonzero(system):

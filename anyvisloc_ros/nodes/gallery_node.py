@@ -32,7 +32,8 @@ from anyvisloc_ros.config import ConfigError
 from anyvisloc_ros.core.gallery import default_cache_path
 from anyvisloc_ros.core.pipeline import make_descriptor, make_extractor, make_gallery
 from anyvisloc_ros.nodes import conversions as conv
-from anyvisloc_ros.nodes.params import MAP_PARAMS, NodeParam, declare_all, open_reference_map, read_all
+from anyvisloc_ros.nodes.params import MAP_PARAMS, NodeParam, declare_all, open_reference_map, read_all, \
+    resolve_path
 
 #: Latched: reliable + transient local, one message kept for late joiners.
 LATCHED_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1, reliability=ReliabilityPolicy.RELIABLE,
@@ -81,6 +82,8 @@ class GalleryNode(Node):
         if self.refmap.anchor is None:
             self.get_logger().warning("the map has no geo anchor (no CRS): the localizer can publish only the "
                                       "map-frame pose, no NavSatFix; set anchor.crs/origin_* to add one")
+        # Fail at start (exit non-zero) when a model is missing, not later in the build thread.
+        self._models = self._make_models()
         self.pub_cloud = self.create_publisher(PointCloud2, self.p['gallery_topic'], LATCHED_QOS)
         self.pub_manifest = self.create_publisher(String, self.p['manifest_topic'], LATCHED_QOS)
         self.srv = self.create_service(Trigger, '~/rebuild', self._on_rebuild)
@@ -92,6 +95,19 @@ class GalleryNode(Node):
         self._start_build(force=False)
 
     # -- building ---------------------------------------------------------------------------
+    def _make_models(self):
+        try:
+            descriptor = make_descriptor(self.cfg)
+        except Exception as e:  # noqa: BLE001 - missing or broken model files
+            raise ConfigError(f"parameter 'gallery.descriptor': cannot load {self.cfg.gallery.descriptor!r}: {e}") \
+                from None
+        try:
+            extractor = make_extractor(self.cfg) if self.cfg.gallery.cache_local_features else None
+        except Exception as e:  # noqa: BLE001
+            raise ConfigError(f"parameter 'localizer.extractor': cannot load {self.cfg.localizer.extractor!r}: "
+                              f"{e}") from None
+        return descriptor, extractor
+
     def _start_build(self, force: bool) -> bool:
         with self._lock:
             if self._building:
@@ -109,9 +125,9 @@ class GalleryNode(Node):
                 self.refmap = open_reference_map(self.p)
                 if self.cache_file is not None and self.cache_file.exists():
                     self.cache_file.unlink()
-            descriptor = make_descriptor(self.cfg)
-            extractor = make_extractor(self.cfg) if self.cfg.gallery.cache_local_features else None
-            cache = conv_path(self.p['cache_path'])
+            # A rebuild starts from fresh models (a VLAD codebook is learnt again from the new map).
+            descriptor, extractor = self._make_models() if force else self._models
+            cache = resolve_path(self.p['cache_path']) if self.p['cache_path'] else None
             log.info(f"gallery: {'rebuilding' if force else 'loading or building'} "
                      f"(descriptor {descriptor.model_id}, features "
                      f"{extractor.name if extractor else 'not cached'}); progress on stderr")
@@ -145,22 +161,15 @@ class GalleryNode(Node):
         return response
 
 
-def conv_path(p: str):
-    if not p:
-        return None
-    from anyvisloc_ros.nodes.params import resolve_path  # noqa: PLC0415
-    return resolve_path(p)
-
-
-def run(node_cls, args=None) -> int:
-    """Spin a node; a configuration error is logged and exits with status 2."""
+def run(node_cls, name: str, args=None) -> int:
+    """Spin a node; a configuration error is logged (as node ``name``) and exits with status 2."""
     rclpy.init(args=args)
     node = None
     try:
         try:
             node = node_cls()
         except ConfigError as e:
-            rclpy.logging.get_logger(node_cls.__name__).fatal(f"configuration error: {e}")
+            rclpy.logging.get_logger(name).fatal(f"configuration error: {e}")
             return 2
         rclpy.spin(node)
         return 0
@@ -179,7 +188,7 @@ def run(node_cls, args=None) -> int:
 
 
 def main(args=None):
-    sys.exit(run(GalleryNode, args))
+    sys.exit(run(GalleryNode, 'gallery', args))
 
 
 if __name__ == '__main__':

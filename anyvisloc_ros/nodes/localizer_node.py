@@ -314,7 +314,8 @@ class LocalizerNode(Node):
             return
         if self._map_hash is None:
             return refuse("this node could not hash its own map")
-        if m.get('vlad_centroids') is not None and getattr(self.descriptor, 'codebook', 'n/a') is None:
+        # VLAD learns its codebook from the gallery's map: the query side must use the same one.
+        if m.get('vlad_centroids') is not None and hasattr(self.descriptor, 'codebook'):
             from anyvisloc_ros.core.retrieval import VladCodebook  # noqa: PLC0415
             self.descriptor.codebook = VladCodebook(np.asarray(m['vlad_centroids'], np.float32))
         bad = conv.manifest_mismatches(m, self._map_hash, self.descriptor.model_id)
@@ -492,7 +493,7 @@ class LocalizerNode(Node):
 
 
 def main(args=None):
-    sys.exit(run(LocalizerNode, args))
+    sys.exit(run(LocalizerNode, 'localizer', args))
 
 
 if __name__ == '__main__':

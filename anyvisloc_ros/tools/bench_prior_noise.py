@@ -1,0 +1,69 @@
+"""``anyvisloc bench prior-noise``: the paper's attitude-prior noise study on our data.
+
+Yaw sigma in {0, 5, 10, 20, 30, 50, 60} deg (pitch exact), then pitch sigma in
+{0, 3, 5, 7, 10, 20, 30} deg (yaw exact), each on the same samples with the same seed.  The
+noise model is the replayer's (``perturb_attitude``): tilt and heading of the optical axis.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import time
+from pathlib import Path
+
+YAW_SIGMAS = (0, 5, 10, 20, 30, 50, 60)
+PITCH_SIGMAS = (0, 3, 5, 7, 10, 20, 30)
+#: AnyVisLoc paper, aerial map, CAMP + RoMa + Top-5: A@5 loss at yaw sigma 30 and 60 (DESIGN.md 7).
+PAPER_YAW_LOSS = {30: 4.1, 60: 25.7}
+
+
+def configure(p):
+    p.add_argument('scene', help='AnyVisLoc scene (or samples folder with source.json)')
+    p.add_argument('--map')
+    p.add_argument('--mode', default='aerial')
+    p.add_argument('--preset', default='fast')
+    p.add_argument('--set', action='append', default=[], metavar='KEY=VALUE')
+    p.add_argument('--limit', type=int, default=60)
+    p.add_argument('--yaw', type=float, nargs='*', default=list(YAW_SIGMAS))
+    p.add_argument('--pitch', type=float, nargs='*', default=list(PITCH_SIGMAS))
+    p.add_argument('--out', default='runs/prior-noise')
+    p.add_argument('--no-progress', action='store_true')
+
+
+def run(args) -> int:
+    from anyvisloc_ros.tools import evaluate as ev
+
+    cfg = ev.config_from_args(args.preset, None, args.set)
+    scenes = ev.collect_sample_paths(Path(args.scene), args.limit)
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    rows = []
+    grid = [('yaw', s, (s, 0.0, 0.0)) for s in args.yaw] + [('pitch', s, (0.0, s, 0.0)) for s in args.pitch if s]
+    t0 = time.perf_counter()
+    for axis, sigma, noise in grid:
+        ns = argparse.Namespace(map=args.map, mode=args.mode, prior_noise=noise, position_prior=-1.0,
+                                altitude_ref='datum', seed=0)
+        records, summary, _, _ = ev.run_config(f"{axis}{sigma:g}", cfg, scenes, ns, progress=not args.no_progress)
+        acc = summary['accuracy_ungated']
+        accf = summary['accuracy']
+        rows.append({'axis': axis, 'sigma_deg': sigma, 'samples': summary['samples'],
+                     'A@5m': acc['A@5m'], 'A@10m': acc['A@10m'], 'A@20m': acc['A@20m'],
+                     'A@5m_fix': accf['A@5m'], 'fix_rate': summary['fixes'] / max(summary['samples'], 1),
+                     'fixes_over_20m': summary.get('integrity', {}).get('fixes_over_20m', float('nan'))})
+        print(f"{axis} sigma {sigma:>4g} deg: A@5/10/20 = {acc['A@5m']*100:.1f} / {acc['A@10m']*100:.1f} / "
+              f"{acc['A@20m']*100:.1f} (ungated), FIX-only A@5 {accf['A@5m']*100:.1f}", flush=True)
+    base = next((r['A@5m'] for r in rows if r['sigma_deg'] == 0), float('nan'))
+    lines = ['| prior | sigma (deg) | A@5m | A@10m | A@20m | A@5m loss (points) | paper A@5m loss | FIX A@5m | '
+             'fixes > 20 m |', '|---|---|---|---|---|---|---|---|---|']
+    for r in rows:
+        paper = PAPER_YAW_LOSS.get(int(r['sigma_deg'])) if r['axis'] == 'yaw' else None
+        lines.append(f"| {r['axis']} | {r['sigma_deg']:g} | {r['A@5m']*100:.1f} | {r['A@10m']*100:.1f} | "
+                     f"{r['A@20m']*100:.1f} | {(base - r['A@5m'])*100:.1f} | "
+                     f"{'' if paper is None else f'{paper:.1f}'} | {r['A@5m_fix']*100:.1f} | "
+                     f"{r['fixes_over_20m']*100:.1f}% |")
+    table = '\n'.join(lines) + '\n'
+    (out / 'prior_noise.md').write_text(table)
+    (out / 'prior_noise.json').write_text(json.dumps(rows, indent=2))
+    print(table)
+    print(f"({time.perf_counter() - t0:.0f} s; {out})")
+    return 0
