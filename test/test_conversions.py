@@ -320,5 +320,6 @@ def test_config_files_are_complete_and_valid():
         assert '#' in path.read_text()
 
 
-def test_launch_file_compiles():
-    py_compile.compile(str(REPO / 'launch' / 'anyvisloc.launch.py'), doraise=True)
+def test_launch_file_compiles(tmp_path):
+    # cfile: keep the byte code out of the source tree.
+    py_compile.compile(str(REPO / 'launch' / 'anyvisloc.launch.py'), cfile=str(tmp_path / 'launch.pyc'), doraise=True)
