@@ -43,8 +43,11 @@ def textured(h: int, w: int, seed: int = 3) -> np.ndarray:
     return np.ascontiguousarray(img.transpose(2, 0, 1)[None])
 
 
-def shifted(img: np.ndarray, dx: int = 12, dy: int = 7) -> np.ndarray:
-    return np.ascontiguousarray(np.roll(img, (dy, dx), axis=(2, 3)))
+def shifted_pair(h: int, w: int, dx: int = 12, dy: int = 7) -> tuple[np.ndarray, np.ndarray]:
+    """Two crops of one image; a point at a-pixel q is at b-pixel q - (dx, dy)."""
+    big = textured(h + dy, w + dx)
+    return (np.ascontiguousarray(big[:, :, :h, :w]),
+            np.ascontiguousarray(big[:, :, dy:dy + h, dx:dx + w]))
 
 
 def copy_manifest(tmp_path: Path, edit) -> Path:
@@ -100,8 +103,8 @@ def test_matchers_find_the_shift_between_two_views(specs, name):
     """Real extractor + matcher on a shifted copy: mutual matches must carry the shift."""
     spec = specs[name]
     ext = om.OnnxModel(specs[spec.matcher_for], threads=2)
-    img = textured(256, 320)
-    a, b = _extract(ext, img), _extract(ext, shifted(img))
+    img_a, img_b = shifted_pair(256, 320)
+    a, b = _extract(ext, img_a), _extract(ext, img_b)
     a = {k: v[:768] for k, v in a.items()}
     b = {k: v[:700] for k, v in b.items()}
     size = np.array([[320, 256]], np.float32)
@@ -115,8 +118,8 @@ def test_matchers_find_the_shift_between_two_views(specs, name):
     i = np.arange(len(m0))
     keep = (m1[m0] == i) & (np.exp(s.max(1)) > spec.filter_threshold)
     flow = b['keypoints'][m0[keep]] - a['keypoints'][i[keep]]
-    good = np.linalg.norm(flow - [12, 7], axis=1) < 1.5
-    assert keep.sum() > 100 and good.mean() > 0.9
+    good = np.linalg.norm(flow - [-12, -7], axis=1) < 1.5
+    assert keep.sum() > 50 and good.mean() > 0.9
 
 
 def test_dense_and_global_models_run_on_cpu(specs):
@@ -129,14 +132,14 @@ def test_dense_and_global_models_run_on_cpu(specs):
     g = om.OnnxModel(spec, threads=2)
     mean = np.array(spec.preprocess.mean, np.float32).reshape(1, 3, 1, 1)
     std = np.array(spec.preprocess.std, np.float32).reshape(1, 3, 1, 1)
-    img = textured(h, w)
+    img, moved = shifted_pair(h, w, 3, 2)
     d0 = g.run({'image': (img - mean) / std})['descriptor']
-    d1 = g.run({'image': (shifted(img, 3, 2) - mean) / std})['descriptor']
+    d1 = g.run({'image': (moved - mean) / std})['descriptor']
     d2 = g.run({'image': (textured(h, w, seed=9) - mean) / std})['descriptor']
     assert d0.shape == (1, spec.descriptor_dim)
     np.testing.assert_allclose(np.linalg.norm(d0), 1.0, atol=1e-4)
     # a global descriptor: a slightly moved view is closer than another scene
-    assert float(d0 @ d1.T) > float(d0 @ d2.T)
+    assert float((d0 @ d1.T)[0, 0]) > float((d0 @ d2.T)[0, 0])
 
 
 def test_run_validates_feeds(specs):

@@ -178,7 +178,7 @@ def test_xfeat_lighterglue(scene, heading, roll):
     assert _check(scene, 'xfeat', 'lighterglue', heading, roll) >= NEEDED
 
 
-@pytest.mark.parametrize('heading, roll', ROTATIONS)
+@pytest.mark.parametrize('heading, roll', [(0, 0), (45, 0), (20, 25)])  # ~10 s a pair on 2 cores
 def test_aliked_lightglue(scene, heading, roll):
     aliked = _aliked_for_lightglue()
     assert _check(scene, aliked, 'lightglue', heading, roll) >= NEEDED

@@ -103,6 +103,11 @@ class Prior:
             p = np.asarray(self.position, dtype=np.float64)
             if p.shape != (2,) or not np.all(np.isfinite(p)):
                 raise ValueError("position prior must be two finite numbers")
+        if self.position_cov is not None:
+            # It sizes the search region: NaN there would empty it and read as "off the map".
+            P = np.asarray(self.position_cov, dtype=np.float64)
+            if P.shape != (2, 2) or not np.all(np.isfinite(P)):
+                raise ValueError(f"position prior covariance must be a finite 2x2 matrix (m^2), got shape {P.shape}")
 
 
 @dataclass

@@ -397,7 +397,11 @@ def print_summary(s: dict):
 
 
 def configure(p):
-    p.add_argument('scenes', help='an AnyVisLoc scene folder (or a folder of samples with source.json), or a root')
+    p.add_argument('scenes', nargs='?',
+                   help='an AnyVisLoc scene folder (or a folder of samples with source.json), or a root')
+    p.add_argument('--bag', help='evaluate a replayer bag through the real nodes over DDS instead')
+    p.add_argument('--rate', default='max', choices=('max', 'recorded'),
+                   help='--bag: as fast as the localizer keeps up, or at the recorded rate')
     p.add_argument('--map', help='reference scene folder / reference JSON / ortho GeoTIFF (default: from the samples)')
     p.add_argument('--mode', default='aerial', choices=('aerial', 'satellite'), help='reference map mode')
     p.add_argument('--preset', default='fast', help='config preset: fast, accurate, sift')
@@ -418,6 +422,12 @@ def configure(p):
 
 def run(args) -> int:
     logging.basicConfig(level=logging.INFO, format='%(levelname)s %(name)s: %(message)s')
+    if args.bag:
+        from anyvisloc_ros.tools import bag_eval
+        return bag_eval.run(args)
+    if not args.scenes:
+        print("anyvisloc evaluate: give SCENE_OR_ROOT or --bag BAG", file=sys.stderr)
+        return 2
     try:
         cfg_a = config_from_args(args.preset, args.config, args.set)
         cfg_b = None

@@ -18,6 +18,7 @@ import dataclasses
 import hashlib
 import json
 import os
+import re
 import shutil
 import subprocess
 import sys
@@ -142,6 +143,10 @@ def ensure_venv(build_dir: Path, log) -> Path:
 
 
 # --------------------------------------------------------------------------- export
+# main.py's own progress lines; library warnings stay in the log
+_PROGRESS = re.compile(r'^  (deform_conv2d |exported |[a-z0-9_]+( \.\.\.$|: ))')
+
+
 def _stream(cmd: list[str], log) -> int:
     """Run ``cmd``; everything goes to the log, progress lines (two-space indent) to stdout too."""
     log.write(f'$ {" ".join(cmd)}\n')
@@ -152,7 +157,7 @@ def _stream(cmd: list[str], log) -> int:
                             stdin=subprocess.DEVNULL, env=env)
     for line in proc.stdout:
         log.write(line)
-        if line.startswith('  ') and not line.startswith('   ') and 'return cls.__new__' not in line:
+        if _PROGRESS.match(line):
             print(line, end='', flush=True)
     return proc.wait()
 
