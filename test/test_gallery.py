@@ -161,7 +161,8 @@ def assert_same_gallery(a: Gallery, b: Gallery):
         if va is None:
             assert vb is None, name
         else:
-            assert vb is not None and va.dtype == vb.dtype and np.array_equal(va, vb, equal_nan=va.dtype.kind == 'f'), name
+            assert vb is not None and va.dtype == vb.dtype, name
+            assert np.array_equal(va, vb, equal_nan=va.dtype.kind == 'f'), name
 
 
 @pytest.fixture(scope='module')
@@ -267,7 +268,8 @@ CORRUPTIONS = {
     'no_keypoints': lambda p: _rewrite_npz(p, drop=('keypoints',)),
     'no_kp_offsets': lambda p: _rewrite_npz(p, drop=('kp_offsets',)),
     'short_descriptors': lambda p: _rewrite_npz(p, replace={'descriptors': np.load(p)['descriptors'][:-1]}),
-    'nan_descriptors': lambda p: _rewrite_npz(p, replace={'descriptors': np.full_like(np.load(p)['descriptors'], np.nan)}),
+    'nan_descriptors': lambda p: _rewrite_npz(p, replace={'descriptors': np.full_like(np.load(p)['descriptors'],
+                                                                                      np.nan)}),
     'bad_level_of': lambda p: _rewrite_npz(p, replace={'level_of': np.load(p)['level_of'] + 50}),
     'bad_key_json': lambda p: _rewrite_npz(p, replace={'key': np.array('{"version": 3')}),
 }

@@ -315,13 +315,15 @@ def test_sigma_gate(scene, good):
     _no_fix(scene.localizer(gates={'max_sigma_m': 0.01}).localize(frame, prior), Reason.UNCERTAIN)
 
 
-def test_altitude_gate(scene, good):
+@pytest.mark.parametrize('factor', [0.5, 1.6])
+def test_altitude_gate(scene, good, factor):
+    """A height prior 50 % low or 60 % high: SIFT still matches (scale invariant) and PnP finds
+    the true pose, whose height disagrees with the prior."""
     frame, pose, _, agl = good
-    wrong = Prior(attitude=pose.R, altitude=agl * 1.6, position=pose.C[:2])
+    wrong = Prior(attitude=pose.R, altitude=agl * factor, position=pose.C[:2])
     res = scene.localizer().localize(frame, wrong)
-    assert res.status is Status.NO_FIX
-    if res.pose is not None and np.linalg.norm(res.pose.C[:2] - pose.C[:2]) < MAX_ERR_M:
-        assert res.reason is Reason.ALTITUDE_MISMATCH
+    _no_fix(res, Reason.ALTITUDE_MISMATCH)
+    assert res.gates['altitude_error_m'] == pytest.approx(abs(factor - 1.0) * agl, abs=3.0)
 
 
 def test_wrong_yaw_prior_is_rejected(scene):
