@@ -187,7 +187,7 @@ def test_cache_round_trip_with_features(refmap, feature_gallery):
     f = loaded.tile_features(tid)
     direct = ext.extract(read_tile(refmap, g.centres[tid], g.levels[int(g.level_of[tid])]))
     np.testing.assert_allclose(f.keypoints, direct.keypoints, atol=1e-4)
-    np.testing.assert_allclose(f.descriptors, direct.descriptors, atol=1e-6)
+    np.testing.assert_allclose(f.descriptors, direct.descriptors, atol=2e-3)  # cached as float16
     # descriptors are L2-normalized, and heights are the DSM at the tile centres
     np.testing.assert_allclose(np.linalg.norm(loaded.descriptors, axis=1), 1.0, atol=1e-5)
     np.testing.assert_allclose(loaded.heights, refmap.dsm_height(loaded.centres), atol=1e-9)

@@ -26,7 +26,7 @@ from anyvisloc_ros.core.refmap import RasterGrid, ReferenceMap
 
 log = logging.getLogger(__name__)
 
-CACHE_VERSION = 3
+CACHE_VERSION = 4
 #: The rectified oblique footprint reaches about this many nadir footprints (clipped at 4x GSD loss).
 OBLIQUE_FOOTPRINT_FACTOR = 2.5
 
@@ -271,9 +271,15 @@ def _restore_codebook(descriptor, g: Gallery):
 
 
 def default_cache_path(refmap: ReferenceMap, cfg: GalleryConfig, key: GalleryKey) -> Path:
+    """``cache_dir`` if set; else ``<map folder>/.anyvisloc_cache`` when writable; else the user cache."""
+    from anyvisloc_ros.core.refmap import _dir_writable  # noqa: PLC0415 - one rule for both caches
+
     name = f"gallery_{refmap.name}_{refmap.mode}_{hashlib.sha256(key.to_json().encode()).hexdigest()[:12]}.npz"
     if cfg.cache_dir:
         return Path(cfg.cache_dir) / name
+    src = getattr(refmap, 'ortho_path', None)
+    if src is not None and _dir_writable(Path(src).parent):
+        return Path(src).parent / '.anyvisloc_cache' / name
     base = Path(os.environ.get('XDG_CACHE_HOME', Path.home() / '.cache')) / 'anyvisloc_ros'
     return base / name
 
@@ -339,7 +345,8 @@ def build_gallery(refmap: ReferenceMap, cfg: GalleryConfig, descriptor, extracto
             f = extractor.extract(img)
             kps.append(f.keypoints.astype(np.float32))
             scs.append(f.scores.astype(np.float32))
-            lds.append(f.descriptors)
+            # float16 halves the cache (hundreds of MB for a town); matching similarity is unaffected.
+            lds.append(f.descriptors.astype(np.float16) if f.descriptors.dtype == np.float32 else f.descriptors)
             counts[i] = len(f.keypoints)
             kind = f.kind
         pending_imgs.append(img)

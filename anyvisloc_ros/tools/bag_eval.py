@@ -88,7 +88,8 @@ def _spawn(exe: str, params: Path, env: dict, log_path: Path) -> subprocess.Pope
 
 
 def evaluate_bag(bag: Path, cfg: Config, out: Path, *, map_path: str, mode: str = 'aerial', rate: str = 'max',
-                 answer_timeout_s: float = 60.0, startup_timeout_s: float = 600.0, progress: bool = True) -> dict:
+                 answer_timeout_s: float = 60.0, startup_timeout_s: float = 600.0, progress: bool = True,
+                 independent_samples: bool | None = None) -> dict:
     import rclpy
     from rclpy.node import Node
     from rclpy.qos import QoSProfile, ReliabilityPolicy
@@ -100,6 +101,8 @@ def evaluate_bag(bag: Path, cfg: Config, out: Path, *, map_path: str, mode: str 
 
     out.mkdir(parents=True, exist_ok=True)
     samples, types, raw_images = _load_samples(bag)
+    if independent_samples is None:
+        independent_samples = _is_dataset_replay(bag)
     if not samples:
         raise ValueError(f"{bag}: no input messages")
     env = dict(os.environ)
@@ -110,6 +113,10 @@ def evaluate_bag(bag: Path, cfg: Config, out: Path, *, map_path: str, mode: str 
                    'localizer': {'map_path': str(map_path), 'map_mode': mode, 'publish_no_fix': True,
                                  'image_transport': 'raw' if raw_images else 'compressed',
                                  'max_latency_s': 1e6}}
+    if independent_samples:
+        # Dataset samples are independent views, not a flight: the jump-from-last-fix gate would
+        # reject every other frame.  The offline evaluator likewise resets the localizer per sample.
+        node_params['localizer']['localizer.gates.max_speed_mps'] = 1e6
     params = out / 'nodes_params.yaml'
     _params_file(cfg, node_params, params)
     procs = [_spawn('gallery', params, env, out / 'gallery_node.log'),
@@ -246,6 +253,15 @@ def evaluate_bag(bag: Path, cfg: Config, out: Path, *, map_path: str, mode: str 
     summary_u['accuracy_ungated'] = summary['accuracy']
     ev.write_report(out, records, summary_u, refmap)
     return summary_u
+
+
+def _is_dataset_replay(bag: Path) -> bool:
+    """Bags written by ``anyvisloc replay`` hold independent AnyVisLoc samples, not a trajectory."""
+    from anyvisloc_ros.tools.bagio import read_replay_info
+    try:
+        return read_replay_info(bag).get('tool') == 'anyvisloc replay'
+    except Exception:
+        return False
 
 
 def map_from_bag(bag: Path) -> str | None:

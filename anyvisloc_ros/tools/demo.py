@@ -1,34 +1,48 @@
 """``anyvisloc demo``: the main job on the embedded demo scene, from nothing.
 
 1. generate the demo town (the project's own synthetic scene, both map modes) unless present;
-2. render drone views of it with exact ground truth (AnyVisLoc samples);
-3. build the gallery (cached) and localize every view through the core;
+2. take the sample bag ``bags/demo_town`` (made by the replayer from that town; regenerated with
+   ``--make-bag`` or when missing);
+3. start the real gallery node (it builds the gallery cache) and the localizer node, and replay
+   the bag into them over DDS;
 4. print A@5/10/20 m, the median error and the latency, and write the report with plots.
 
-Every step is skipped when its output is already there and current, so a second run is quick.
+The town is deterministic (seed, size and GSD fixed here), so the bag's ground truth and the
+regenerated map agree byte for byte; the localizer checks the map hash against the gallery.
 """
 from __future__ import annotations
 
 import argparse
+import json
 import logging
+import shutil
 import sys
+import tempfile
 import time
 from pathlib import Path
 
 DEMO_SEED = 1
+DEMO_SIZE_PX = 2048
+DEMO_GSD = 0.25
+DEMO_VIEWS = 12
 DEMO_VIEW_SEED = 11
+#: The demo flies 80-200 m above ground, so the gallery only needs those tile sizes.
+DEMO_ALTITUDE = (80.0, 200.0)
+DEMO_PITCH = (35.0, 90.0)
+DEMO_OVERRIDES = [f'gallery.altitude_min_m={DEMO_ALTITUDE[0]}', f'gallery.altitude_max_m={DEMO_ALTITUDE[1]}']
+REPO = Path(__file__).resolve().parents[2]
+DEMO_BAG = REPO / 'bags' / 'demo_town'
 
 
 def configure(p):
-    p.add_argument('--dir', default='demo', help='working folder (scene, views, report)')
-    p.add_argument('--views', type=int, default=24, help='number of drone views to render')
-    p.add_argument('--size-px', type=int, default=2048, help='demo town size in pixels')
-    p.add_argument('--gsd', type=float, default=0.25, help='demo town ground sampling distance (m/px)')
+    p.add_argument('--dir', default='demo', help='working folder (scene, gallery cache, report)')
+    p.add_argument('--bag', default=str(DEMO_BAG), help='bag to replay (default: the shipped sample bag)')
+    p.add_argument('--make-bag', action='store_true', help='re-render the views and rewrite the sample bag')
     p.add_argument('--preset', default='fast', help='localizer preset (fast, accurate, sift)')
     p.add_argument('--no-progress', action='store_true')
 
 
-def _ensure_scene(root: Path, args) -> Path:
+def ensure_scene(root: Path) -> Path:
     from anyvisloc_ros.data.anyvisloc import find_reference_json
     from anyvisloc_ros.data.synthetic.town import TownSpec, generate_town
 
@@ -40,28 +54,31 @@ def _ensure_scene(root: Path, args) -> Path:
     except ValueError:
         pass
     t0 = time.perf_counter()
-    scene = Path(generate_town(TownSpec(seed=DEMO_SEED, size_px=args.size_px, gsd=args.gsd), scene))
-    print(f"[demo] scene: generated town seed {DEMO_SEED}, {args.size_px} px at {args.gsd} m/px "
-          f"({args.size_px * args.gsd:.0f} m square) in {time.perf_counter() - t0:.1f} s -> {scene}")
+    generate_town(TownSpec(seed=DEMO_SEED, size_px=DEMO_SIZE_PX, gsd=DEMO_GSD), scene)
+    print(f"[demo] scene: town seed {DEMO_SEED}, {DEMO_SIZE_PX} px at {DEMO_GSD} m/px "
+          f"({DEMO_SIZE_PX * DEMO_GSD:.0f} m square, aerial + satellite) in {time.perf_counter() - t0:.1f} s -> {scene}")
     return scene
 
 
-def _ensure_views(scene: Path, args) -> int:
+def make_bag(scene: Path, bag: Path, progress: bool) -> Path:
+    """Render the demo views of ``scene`` and replay them into ``bag`` (what bags/README.md says)."""
     from anyvisloc_ros.core.refmap import ReferenceMap
-    from anyvisloc_ros.data.anyvisloc import open_scene
     from anyvisloc_ros.data.synthetic.views import ViewSamplingConfig, render_views, sample_views
+    from anyvisloc_ros.tools.replay import ReplayOptions, replay
 
-    have = len(open_scene(scene).sample_paths)
-    if have >= args.views:
-        print(f"[demo] views: {have} in {scene} (already rendered)")
-        return have
-    t0 = time.perf_counter()
     refmap = ReferenceMap.open_anyvisloc(scene, 'aerial')
-    views = sample_views(refmap, ViewSamplingConfig(n=args.views, seed=DEMO_VIEW_SEED))
-    render_views(refmap, views, scene, open_scene(scene).reference.scene_id, progress=not args.no_progress)
-    print(f"[demo] views: rendered {len(views)} drone views (altitude 30-300 m, pitch 20-90 deg) "
-          f"in {time.perf_counter() - t0:.1f} s")
-    return len(views)
+    views = sample_views(refmap, ViewSamplingConfig(n=DEMO_VIEWS, seed=DEMO_VIEW_SEED, altitude_range=DEMO_ALTITUDE,
+                                                    pitch_range=DEMO_PITCH))
+    with tempfile.TemporaryDirectory() as tmp:
+        samples = Path(tmp) / 'views'
+        render_views(refmap, views, samples, 'L01', progress=progress)
+        (samples / 'source.json').write_text(json.dumps({'scene': str(scene.resolve()), 'mode': 'aerial'}))
+        if bag.exists():
+            shutil.rmtree(bag)
+        replay([samples], bag, ReplayOptions(jpeg_quality=85, progress=progress))
+    size = sum(f.stat().st_size for f in bag.iterdir())
+    print(f"[demo] bag: {len(views)} frames -> {bag} ({size / 1e6:.1f} MB)")
+    return bag
 
 
 def run(args) -> int:
@@ -69,27 +86,31 @@ def run(args) -> int:
     root = Path(args.dir)
     root.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
-    scene = _ensure_scene(root, args)
-    _ensure_views(scene, args)
+    scene = ensure_scene(root)
+    bag = Path(args.bag)
+    if args.make_bag or not (bag / 'metadata.yaml').exists():
+        make_bag(scene, bag, not args.no_progress)
+    else:
+        print(f"[demo] bag: {bag} (shipped sample bag)")
 
-    from anyvisloc_ros.tools import evaluate
+    from anyvisloc_ros.tools import bag_eval, evaluate
 
-    ev = argparse.Namespace(scenes=str(scene), map=None, mode='aerial', preset=args.preset, config=None, set=[],
-                            compare=None, compare_set=[], limit=None, out=str(root / 'report'),
-                            prior_noise=(0.0, 0.0, 0.0), position_prior=-1.0, altitude_ref='datum', seed=0,
-                            no_progress=args.no_progress)
-    rc = evaluate.run(ev)
-    if rc:
-        return rc
-    import json
-    s = json.loads((root / 'report' / 'summary.json').read_text())
+    cfg = evaluate.config_from_args(args.preset, None, DEMO_OVERRIDES)
+    out = root / 'report'
+    print(f"[demo] starting the gallery and localizer nodes and replaying the bag over DDS "
+          f"(preset {args.preset}; the first run builds the gallery cache)...", flush=True)
+    s = bag_eval.evaluate_bag(bag, cfg, out, map_path=str(scene), mode='aerial', rate='max',
+                              progress=not args.no_progress)
     a = s['accuracy']
-    lat = s['timing_ms'].get('total', {})
-    print("\n[demo] result on the demo town (core, in-process):")
+    lat = s.get('latency_dds_ms', {})
+    print("\n[demo] result: the demo bag through the real nodes over DDS")
+    print(f"  frames {s['samples']}, FIX {s['fixes']}")
     print(f"  A@5m {a['A@5m']*100:.1f}%  A@10m {a['A@10m']*100:.1f}%  A@20m {a['A@20m']*100:.1f}%  "
-          f"median error {s['median_error_m']:.2f} m  latency p50 {lat.get('p50', float('nan')):.0f} ms "
+          f"median error {s['median_error_m']:.2f} m")
+    print(f"  latency (image published -> NavSatFix received): p50 {lat.get('p50', float('nan')):.0f} ms, "
           f"p95 {lat.get('p95', float('nan')):.0f} ms")
-    print(f"  report with plots: {root / 'report'}  (total {time.perf_counter() - t0:.0f} s)")
+    print(f"  report with plots: {out}  (node outputs recorded in {out / 'outputs'}; "
+          f"total {time.perf_counter() - t0:.0f} s)")
     return 0
 
 
