@@ -80,6 +80,9 @@ class LocalizerConfig:
                         choices=('xfeat', 'aliked_n16rot', 'aliked_t16', 'sift', 'orb'))
     matcher: str = _f('mnn', "Matcher: mnn, lighterglue (xfeat), lightglue (aliked), ratio (sift), hamming (orb).",
                       choices=('mnn', 'lighterglue', 'lightglue', 'ratio', 'hamming'))
+    refine_matcher: str = _f('', "Stronger matcher re-run on the best candidates only ('' = none).",
+                             choices=('', 'lighterglue', 'lightglue'))
+    refine_top: int = _f(2, "Candidates re-matched with refine_matcher.", lo=1, hi=20)
     top_k: int = _f(2048, "Keypoints per image.", lo=64, hi=8192)
     query_max_px: int = _f(640, "Longest side of the rectified query.", lo=128, hi=4096)
     max_gsd_degradation: float = _f(4.0, "Clip the rectified view where the ground resolution is this much worse.",
@@ -107,8 +110,11 @@ class Config:
 PRESETS: dict[str, dict] = {
     'fast': {'localizer': {'extractor': 'xfeat', 'matcher': 'mnn', 'top_k': 2048, 'query_max_px': 640,
                            'top_n': 5}},
-    'accurate': {'localizer': {'extractor': 'xfeat', 'matcher': 'lighterglue', 'top_k': 2048,
-                               'query_max_px': 768, 'top_n': 5}},
+    'accurate': {'localizer': {'extractor': 'xfeat', 'matcher': 'mnn', 'refine_matcher': 'lighterglue',
+                               'refine_top': 2, 'top_k': 2048, 'query_max_px': 640, 'top_n': 5}},
+    # LighterGlue on every one of the top-5 candidates: the slow upper bound of 'accurate'.
+    'accurate-full': {'localizer': {'extractor': 'xfeat', 'matcher': 'lighterglue', 'top_k': 2048,
+                                    'query_max_px': 640, 'top_n': 5}},
     'sift': {'localizer': {'extractor': 'sift', 'matcher': 'ratio', 'top_k': 4096}},
 }
 
@@ -178,6 +184,9 @@ def _check_cross(cfg: Config):
     pairs = {'mnn': ('xfeat', 'aliked_n16rot', 'aliked_t16', 'sift'), 'lighterglue': ('xfeat',),
              'lightglue': ('aliked_n16rot', 'aliked_t16'), 'ratio': ('sift',), 'hamming': ('orb',)}
     loc = cfg.localizer
+    if loc.refine_matcher and loc.extractor not in pairs[loc.refine_matcher]:
+        raise ConfigError(f"parameter 'localizer.refine_matcher': {loc.refine_matcher!r} cannot match "
+                          f"{loc.extractor!r} features (it takes {list(pairs[loc.refine_matcher])})")
     if loc.extractor not in pairs[loc.matcher]:
         raise ConfigError(f"parameter 'localizer.matcher': {loc.matcher!r} cannot match {loc.extractor!r} features "
                           f"(it takes {list(pairs[loc.matcher])})")

@@ -253,6 +253,7 @@ def _need(name: str):
     return specs[name]
 
 
+@pytest.mark.models
 def test_missing_model_says_how_to_export(tmp_path):
     try:
         from anyvisloc_ros.core.onnx_models import ModelError
@@ -266,6 +267,7 @@ EXTRACTOR_MODELS = [('xfeat', 2048, 'xfeat_2048', 64), ('xfeat', 4096, 'xfeat_40
                     ('aliked_n16rot', None, 'aliked_n16rot', 128), ('aliked_t16', None, 'aliked_t16', None)]
 
 
+@pytest.mark.models
 @pytest.mark.parametrize('name, top_k, model, dim', EXTRACTOR_MODELS)
 def test_onnx_extractor_outputs_are_sane(texture, name, top_k, model, dim):
     _need(model)
@@ -284,6 +286,7 @@ def test_onnx_extractor_outputs_are_sane(texture, name, top_k, model, dim):
     assert f.keypoints[:, 1].max() < 480
 
 
+@pytest.mark.models
 def test_onnx_keypoints_scale_back_to_original_pixels(texture):
     _need('xfeat_4096')
     img = texture[:384, :512]
@@ -292,6 +295,7 @@ def test_onnx_keypoints_scale_back_to_original_pixels(texture):
     assert frac > 0.9
 
 
+@pytest.mark.models
 def test_onnx_bucketing_bounds_session_shapes(texture):
     _need('xfeat_2048')
     ex = create_extractor('xfeat', FeatureConfig(top_k=2048, threads=2, max_size=640))
@@ -307,6 +311,7 @@ def test_onnx_bucketing_bounds_session_shapes(texture):
     ('xfeat', 'lighterglue', 'lighterglue'),
     ('aliked_n16rot', 'lightglue', 'aliked_lightglue'),
 ])
+@pytest.mark.models
 def test_onnx_matchers_match_rotated_copy(texture, extractor, matcher, model):
     _need(model)
     if extractor == 'xfeat':
@@ -328,6 +333,7 @@ def test_onnx_matchers_match_rotated_copy(texture, extractor, matcher, model):
         assert np.all((m.scores > mt.filter_threshold) & (m.scores <= 1.0 + 1e-6))
 
 
+@pytest.mark.models
 def test_lightglue_refuses_foreign_features(texture):
     _need('lighterglue')
     x = _feats(np.eye(64, dtype=np.float32)[:5], 'sift')
@@ -335,6 +341,7 @@ def test_lightglue_refuses_foreign_features(texture):
         create_matcher('lighterglue').match(x, x)
 
 
+@pytest.mark.models
 def test_lighterglue_keypoint_truncation_bounds_shapes(texture):
     _need('xfeat_2048')
     _need('lighterglue')

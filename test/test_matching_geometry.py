@@ -172,12 +172,14 @@ def test_reference_render_sanity(scene):
     assert np.all(front) and np.max(np.abs(back - uv[ok])) < 0.1
 
 
+@pytest.mark.models
 @pytest.mark.parametrize('heading, roll', ROTATIONS)
 def test_xfeat_lighterglue(scene, heading, roll):
     _models('xfeat_2048', 'lighterglue')
     assert _check(scene, 'xfeat', 'lighterglue', heading, roll) >= NEEDED
 
 
+@pytest.mark.models
 @pytest.mark.parametrize('heading, roll', [(0, 0), (45, 0), (20, 25)])  # ~10 s a pair on 2 cores
 def test_aliked_lightglue(scene, heading, roll):
     aliked = _aliked_for_lightglue()

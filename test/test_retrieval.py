@@ -183,6 +183,7 @@ def _recall_at_1(desc: R.GlobalDescriptor, tiles, queries) -> float:
     return float(np.mean(hits))
 
 
+@pytest.mark.models
 def test_effnet_gem_descriptor(tiles):
     _need('effnet_lite0_gem')
     d = R.create_descriptor('effnet_gem', R.RetrievalConfig(threads=2))
@@ -193,6 +194,7 @@ def test_effnet_gem_descriptor(tiles):
     assert _recall_at_1(d, t, q) >= 0.75
 
 
+@pytest.mark.models
 def test_vlad_descriptor_fits_codebook_and_retrieves(tiles):
     _need('xfeat_dense')
     t, q = tiles
@@ -210,6 +212,7 @@ def test_vlad_descriptor_fits_codebook_and_retrieves(tiles):
     np.testing.assert_allclose(d2.describe(t[3]), d.describe(t[3]), atol=1e-6)
 
 
+@pytest.mark.models
 def test_any_manifest_global_model_plugs_in():
     # every 'global' entry of the manifest must work through the same factory
     try:

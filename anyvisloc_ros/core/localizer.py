@@ -187,8 +187,11 @@ class Localizer:
     """Holds the map, gallery and models; ``localize`` is one call per frame."""
 
     def __init__(self, refmap: ReferenceMap, gallery: Gallery, descriptor, extractor: Extractor, matcher: Matcher,
-                 cfg: LocalizerConfig | None = None, tile_cache: int = 64):
+                 cfg: LocalizerConfig | None = None, tile_cache: int = 64, refine_matcher: Matcher | None = None):
         self.refmap = refmap
+        # A slower, stronger matcher run only on the best few candidates (DESIGN.md section 6:
+        # LighterGlue belongs to the final candidate, MNN to the re-ranking).
+        self.refine_matcher = refine_matcher
         self.gallery = gallery
         self.descriptor = descriptor
         self.extractor = extractor
@@ -296,8 +299,8 @@ class Localizer:
         d = np.linalg.norm(self.gallery.centres[pool] - centre, axis=1)
         return pool[d <= radius]
 
-    def _correspondences(self, hyp: _Hypothesis, tile_feats: Features, grid: RasterGrid):
-        m = self.matcher.match(hyp.feats, tile_feats)
+    def _correspondences(self, hyp: _Hypothesis, tile_feats: Features, grid: RasterGrid, matcher=None):
+        m = (matcher or self.matcher).match(hyp.feats, tile_feats)
         if len(m) == 0:
             return np.zeros((0, 2)), np.zeros((0, 3)), 0
         q_xy, t_xy = m.points(hyp.feats, tile_feats)
@@ -408,6 +411,10 @@ class Localizer:
         if not candidates:
             return Result(Status.NO_FIX, Reason.OFF_MAP, "no gallery tiles in the search region", level=level)
         candidates.sort(key=lambda c: c.n_inliers, reverse=True)
+        if self.refine_matcher is not None and cfg.strategy != 'none':
+            self._refine(candidates[:cfg.refine_top], hyps, frame.camera)
+            timer.lap('refine')
+            candidates.sort(key=lambda c: c.n_inliers, reverse=True)
         best = candidates[0]
         res = Result(Status.NO_FIX, None, candidates=candidates, retrieved=retrieved, level=level,
                      n_matches=best.n_matches, n_inliers=best.n_inliers, reproj_rms=best.reproj_rms)
@@ -426,6 +433,18 @@ class Localizer:
         self._gate(res, best, candidates, hyp, prior, frame, h)
         timer.lap('gates')
         return res
+
+    def _refine(self, cands: list[Candidate], hyps: list[_Hypothesis], camera: Camera):
+        for cand in cands:
+            hy = hyps[cand.hypothesis]
+            tf = self._tile_features(cand.tile_id)
+            uv, X, n = self._correspondences(hy, tf, self.gallery.tile_grid(cand.tile_id), self.refine_matcher)
+            trial = Candidate(tile_id=cand.tile_id, rank=cand.rank, similarity=cand.similarity,
+                              hypothesis=cand.hypothesis, n_matches=n)
+            self._evaluate_candidate(trial, uv, X, camera)
+            if trial.n_inliers > cand.n_inliers:
+                for f in ('n_matches', 'n_inliers', 'reproj_rms', 'pose', 'solution', 'inlier_uv', 'inlier_xyz'):
+                    setattr(cand, f, getattr(trial, f))
 
     def _evaluate_candidate(self, cand: Candidate, uv, X, camera: Camera):
         if len(uv) < 6:

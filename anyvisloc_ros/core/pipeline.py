@@ -38,6 +38,11 @@ def make_matcher(cfg: Config):
     return create_matcher(cfg.localizer.matcher, feature_config(cfg))
 
 
+def make_refine_matcher(cfg: Config):
+    name = cfg.localizer.refine_matcher
+    return create_matcher(name, feature_config(cfg)) if name else None
+
+
 def open_map(map_path, mode: str = 'aerial') -> ReferenceMap:
     return ReferenceMap.open(Path(map_path), mode=mode)
 
@@ -57,4 +62,5 @@ def make_localizer(refmap: ReferenceMap, cfg: Config, *, gallery: Gallery | None
     matcher = make_matcher(cfg)
     if gallery is None:
         gallery = make_gallery(refmap, cfg, descriptor, extractor, cache_path=cache_path, progress=progress)
-    return Localizer(refmap, gallery, descriptor, extractor, matcher, cfg.localizer)
+    return Localizer(refmap, gallery, descriptor, extractor, matcher, cfg.localizer,
+                     refine_matcher=make_refine_matcher(cfg))

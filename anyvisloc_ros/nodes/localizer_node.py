@@ -43,7 +43,7 @@ from anyvisloc_ros import interfaces as itf
 from anyvisloc_ros.config import ConfigError
 from anyvisloc_ros.core.gallery import Gallery, GalleryCacheError, GalleryKey
 from anyvisloc_ros.core.localizer import Frame, Localizer, Prior, Reason, Result
-from anyvisloc_ros.core.pipeline import make_descriptor, make_extractor, make_matcher
+from anyvisloc_ros.core.pipeline import make_descriptor, make_extractor, make_matcher, make_refine_matcher
 from anyvisloc_ros.nodes import conversions as conv
 from anyvisloc_ros.nodes.gallery_node import LATCHED_QOS, bridge_core_logging, run
 from anyvisloc_ros.nodes.params import MAP_PARAMS, NodeParam, declare_all, open_reference_map, read_all, \
@@ -140,6 +140,7 @@ class LocalizerNode(Node):
         try:
             self.extractor = make_extractor(self.cfg)
             self.matcher = make_matcher(self.cfg)
+            self.refine_matcher = make_refine_matcher(self.cfg)
         except Exception as e:  # noqa: BLE001
             raise ConfigError(f"parameter 'localizer.extractor': cannot load {self.cfg.localizer.extractor!r} / "
                               f"{self.cfg.localizer.matcher!r}: {e}") from None
@@ -336,7 +337,7 @@ class LocalizerNode(Node):
             if gallery is None:
                 gallery = conv.cloud_to_gallery(cloud, m)
             self.localizer = Localizer(self.refmap, gallery, self.descriptor, self.extractor, self.matcher,
-                                       self.cfg.localizer)
+                                       self.cfg.localizer, refine_matcher=self.refine_matcher)
         except (ValueError, TypeError, KeyError) as e:
             return refuse(f"cannot rebuild the gallery: {e}")
         self.gallery_state, self.gallery_detail = 'ok', f"{len(gallery)} tiles from {source}"

@@ -160,9 +160,10 @@ def second_view(image: np.ndarray, angle_deg: float = 10.0, scale: float = 0.95)
 @dataclass
 class Timing:
     stage: str          # 'extract' | 'match'
-    name: str           # extractor, or matcher(extractor)
+    name: str           # extractor, or matcher (extractor whose features it got)
     image: str          # 'WxH'
     top_k: int
+    model: str = ''     # the model that ran (xfeat -> xfeat_2048 / xfeat_4096)
     keypoints: int | None = None     # extract: found; match: per side (first image)
     matches: int | None = None
     median_ms: float | None = None
@@ -253,7 +254,16 @@ def machine_info(threads: int) -> dict:
         'cpu': cpu, 'cores': os.cpu_count(), 'threads': threads, 'python': platform.python_version(),
         'onnxruntime': onnxruntime.__version__, 'opencv': cv2.__version__, 'numpy': np.__version__,
         'date': _dt.datetime.now(_dt.timezone.utc).strftime('%Y-%m-%d %H:%M UTC'),
+        # a shared machine's load inflates every figure: record it beside them
+        'load_average_start': _loadavg(),
     }
+
+
+def _loadavg() -> list[float] | None:
+    try:
+        return [round(v, 2) for v in os.getloadavg()]
+    except (AttributeError, OSError):
+        return None
 
 
 def run_models(args) -> int:
@@ -292,9 +302,7 @@ def run_models(args) -> int:
                 except (ModelError, ImportError, FileNotFoundError, ValueError) as e:
                     results.append(_skip(t, e))
                     continue
-                label = getattr(ex, 'name', name)
-                if label != name:
-                    t.name = f"{name} ({label})"
+                t.model = getattr(ex, 'name', name)
                 times, fa = _time(lambda: ex.extract(img), args.warmup, args.repeats, args.budget)
                 t.keypoints = len(fa)
                 results.append(_fill(t, times))
@@ -318,10 +326,12 @@ def run_models(args) -> int:
                 results.append(_fill(t, times))
                 _progress(results[-1])
 
+    info['load_average_end'] = _loadavg()
     table = markdown_table(results)
     print()
     print(f"machine: {info['cpu']}, {info['cores']} cores; onnxruntime {info['onnxruntime']}, "
-          f"threads {info['threads']}, image: {info.get('image_source')}; {info['date']}")
+          f"threads {info['threads']}, image: {info.get('image_source')}; {info['date']}; "
+          f"load average {info['load_average_start']} -> {info['load_average_end']}")
     print(table)
     if args.out:
         out = Path(args.out)
