@@ -33,6 +33,7 @@ BENCHMARKS: dict[str, tuple[str, str]] = {
     'models': (__name__ + ':models', 'latency of each extractor and matcher'),
     'localizer': ('anyvisloc_ros.tools.bench_localizer', 'end-to-end localizer latency and accuracy'),
     'prior-noise': ('anyvisloc_ros.tools.bench_prior_noise', 'accuracy under attitude-prior noise'),
+    'gallery-memory': ('anyvisloc_ros.tools.bench_gallery', 'peak memory building the gallery of a huge map'),
 }
 
 

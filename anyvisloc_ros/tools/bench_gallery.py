@@ -1,0 +1,92 @@
+"""``anyvisloc bench gallery-memory``: peak memory while building the gallery of a map bigger than
+one wants in memory (default: a generated 20000 x 20000 px town, 5 x 5 km at 0.25 m/px).
+
+Memory is sampled from /proc/self/status every 50 ms: ``RssAnon`` (heap: what must stay bounded)
+and ``VmRSS`` (also counts file-backed pages of the memory-mapped map, which the kernel drops under
+pressure).  The map's in-memory size (H x W x 3 bytes + DSM) is printed beside them.
+"""
+from __future__ import annotations
+
+import json
+import threading
+import time
+from pathlib import Path
+
+
+def configure(p):
+    p.add_argument('--dir', default='runs/bigmap', help='where the generated map lives (kept for reruns)')
+    p.add_argument('--size-px', type=int, default=20000)
+    p.add_argument('--gsd', type=float, default=0.25)
+    p.add_argument('--seed', type=int, default=5)
+    p.add_argument('--set', action='append', default=['gallery.altitude_min_m=150', 'gallery.cache_local_features=false'],
+                   metavar='KEY=VALUE', help='config overrides (default: 150-300 m tiling, no local features)')
+    p.add_argument('--out', help='write the figures as JSON here')
+
+
+def _status_kb(key: str) -> int:
+    for line in Path('/proc/self/status').read_text().splitlines():
+        if line.startswith(key + ':'):
+            return int(line.split()[1])
+    return 0
+
+
+class MemorySampler:
+    def __init__(self, period_s: float = 0.05):
+        self.period = period_s
+        self.peak_anon = self.peak_rss = 0
+        self._stop = threading.Event()
+        self._t = threading.Thread(target=self._run, daemon=True)
+
+    def _run(self):
+        while not self._stop.is_set():
+            self.peak_anon = max(self.peak_anon, _status_kb('RssAnon'))
+            self.peak_rss = max(self.peak_rss, _status_kb('VmRSS'))
+            time.sleep(self.period)
+
+    def __enter__(self):
+        self._t.start()
+        return self
+
+    def __exit__(self, *exc):
+        self._stop.set()
+        self._t.join()
+
+
+def run(args) -> int:
+    from anyvisloc_ros.core.pipeline import make_gallery, open_map
+    from anyvisloc_ros.data.anyvisloc import find_reference_json
+    from anyvisloc_ros.data.synthetic.town import TownSpec, generate_town
+    from anyvisloc_ros.tools.evaluate import config_from_args
+
+    root = Path(args.dir)
+    scene = root / f"town_{args.size_px}"
+    t0 = time.perf_counter()
+    try:
+        find_reference_json(scene)
+        gen_s = 0.0
+    except ValueError:
+        with MemorySampler() as gen_mem:
+            generate_town(TownSpec(seed=args.seed, size_px=args.size_px, gsd=args.gsd), scene)
+        gen_s = time.perf_counter() - t0
+        print(f"generated {args.size_px} px town in {gen_s:.0f} s (peak RssAnon {gen_mem.peak_anon / 1024:.0f} MiB)")
+    cfg = config_from_args('fast', None, args.set)
+    base_anon = _status_kb('RssAnon')
+    t1 = time.perf_counter()
+    with MemorySampler() as mem:
+        refmap = open_map(scene, 'aerial')
+        g = make_gallery(refmap, cfg, progress=True)
+    build_s = time.perf_counter() - t1
+    h, w = refmap.ortho.shape
+    dh, dw = refmap.dsm.shape
+    whole_mib = (h * w * 3 + dh * dw * 4) / 2 ** 20
+    out = {'map_px': [h, w], 'map_in_memory_mib': whole_mib, 'tiles': len(g), 'levels': len(g.levels),
+           'build_s': build_s, 'generate_s': gen_s, 'rss_anon_before_mib': base_anon / 1024,
+           'peak_rss_anon_mib': mem.peak_anon / 1024, 'peak_vm_rss_mib': mem.peak_rss / 1024,
+           'overrides': args.set, 'date': time.strftime('%Y-%m-%d')}
+    print(json.dumps(out, indent=2))
+    print(f"\n{h}x{w} px map ({whole_mib:.0f} MiB if loaded whole): {len(g)} tiles in {build_s:.0f} s, "
+          f"peak heap (RssAnon) {mem.peak_anon / 1024:.0f} MiB, peak RSS incl. mapped map pages "
+          f"{mem.peak_rss / 1024:.0f} MiB")
+    if args.out:
+        Path(args.out).write_text(json.dumps(out, indent=2))
+    return 0

@@ -1,0 +1,70 @@
+"""A short replayer bag evaluated through the real gallery and localizer nodes over DDS.
+
+The chain under test is the one ``make demo`` runs: town -> rendered views -> ``replay`` (MCAP)
+-> ``evaluate --bag`` (player node + both node processes) -> report scored against the bag's
+ground truth.  SIFT keeps it free of the slower learned matchers; the global descriptor is the
+exported ONNX model.
+"""
+from __future__ import annotations
+
+import json
+import os
+
+import pytest
+
+pytestmark = pytest.mark.ros
+
+rclpy = pytest.importorskip('rclpy', reason='rclpy (ros-jazzy-rclpy) is not installed')
+
+from anyvisloc_ros.core.onnx_models import ModelError, load_manifest  # noqa: E402
+
+
+@pytest.fixture(scope='module')
+def bag_setup(tmp_path_factory):
+    try:
+        if 'effnet_lite0_gem' not in load_manifest():
+            raise ModelError('no effnet_lite0_gem in the manifest')
+    except ModelError as e:
+        pytest.skip(f"the global descriptor model is missing ({e}); run `anyvisloc export-models`")
+    from anyvisloc_ros.core.refmap import ReferenceMap
+    from anyvisloc_ros.data.synthetic.town import TownSpec, generate_town
+    from anyvisloc_ros.data.synthetic.views import ViewSamplingConfig, render_views, sample_views
+    from anyvisloc_ros.tools.replay import ReplayOptions, replay
+
+    root = tmp_path_factory.mktemp('bag_eval')
+    scene = generate_town(TownSpec(seed=4, size_px=800, gsd=0.5, dsm_gsd=1.0), root / 'scene')
+    refmap = ReferenceMap.open_anyvisloc(scene, 'aerial')
+    views = sample_views(refmap, ViewSamplingConfig(n=4, seed=3, altitude_range=(100.0, 140.0),
+                                                    pitch_range=(60.0, 90.0), width=480, height=360))
+    samples = root / 'views'
+    render_views(refmap, views, samples, 'L01', progress=False)
+    (samples / 'source.json').write_text(json.dumps({'scene': str(scene), 'mode': 'aerial'}))
+    bag = root / 'bag'
+    replay([samples], bag, ReplayOptions(jpeg_quality=90, progress=False))
+    return root, scene, bag, views
+
+
+def test_bag_through_the_nodes(bag_setup, monkeypatch):
+    from anyvisloc_ros.tools import bag_eval
+    from anyvisloc_ros.tools.evaluate import config_from_args
+
+    root, scene, bag, views = bag_setup
+    monkeypatch.setenv('ROS_DOMAIN_ID', str(150 + os.getpid() % 80))
+    cfg = config_from_args('sift', None, ['gallery.altitude_min_m=90', 'gallery.altitude_max_m=150',
+                                          f"gallery.cache_dir={root / 'cache'}"])
+    out = root / 'report'
+    s = bag_eval.evaluate_bag(bag, cfg, out, map_path=str(scene), mode='aerial', rate='max', progress=False,
+                              answer_timeout_s=60.0, startup_timeout_s=240.0)
+    assert s['samples'] == len(views)
+    # Every frame got an answer from the localizer (FIX or NO_FIX), and the fixes are right.
+    assert s['failures'].get('no_answer', 0) == 0
+    assert s['fixes'] >= len(views) - 1
+    assert s['accuracy']['A@5m'] >= (len(views) - 1) / len(views)
+    assert s['latency_dds_ms']['p50'] > 0
+    for name in ('summary.json', 'samples.csv', 'failed.jsonl', 'success_rate.png', 'positions.png'):
+        assert (out / name).exists(), name
+    # The node outputs were recorded to an MCAP that reads back.
+    from anyvisloc_ros.tools.bagio import bag_topics
+    topics = bag_topics(out / 'outputs')
+    assert topics['/localizer/fix'][1] == len(views)
+    assert topics['/localizer/pose'][1] == s['fixes']
