@@ -12,7 +12,7 @@ def test_defaults_are_the_papers_ransac():
 
 def test_preset_then_layers_override():
     cfg = build_config({'localizer': {'top_n': 3}}, preset='accurate')
-    assert cfg.localizer.matcher == 'lighterglue' and cfg.localizer.top_n == 3
+    assert cfg.localizer.refine_matcher == 'lighterglue' and cfg.localizer.top_n == 3
 
 
 @pytest.mark.parametrize('layer,name', [
@@ -48,3 +48,20 @@ def test_plain_yaml(tmp_path):
     p.write_text("- not a mapping\n")
     with pytest.raises(ConfigError, match='mapping'):
         load_yaml(p)
+
+
+def test_readme_documents_every_parameter():
+    """The README's parameter tables must name every declared ROS parameter (no drift)."""
+    from pathlib import Path
+
+    from anyvisloc_ros.config import Config
+    readme = (Path(__file__).resolve().parents[1] / 'README.md').read_text()
+    names = set(flatten(Config()))
+    try:
+        from anyvisloc_ros.nodes.gallery_node import GALLERY_PARAMS
+        from anyvisloc_ros.nodes.localizer_node import LOCALIZER_PARAMS
+        names |= {p.name for p in GALLERY_PARAMS + LOCALIZER_PARAMS}
+    except ImportError:  # rclpy absent: the config tree is still checked
+        pass
+    missing = sorted(n for n in names if f"`{n}`" not in readme)
+    assert not missing, f"README.md does not document: {missing}"
