@@ -14,6 +14,7 @@ import cv2
 import numpy as np
 import pytest
 
+from helpers import ThumbnailDescriptor  # noqa: E402
 from anyvisloc_ros.config import GalleryConfig, build_config
 from anyvisloc_ros.core.features import FeatureConfig, create_extractor
 from anyvisloc_ros.core.gallery import (CACHE_VERSION, OBLIQUE_FOOTPRINT_FACTOR, Gallery, GalleryCacheError,
@@ -22,30 +23,6 @@ from anyvisloc_ros.core.refmap import ReferenceMap
 from anyvisloc_ros.tools.bench import procedural_texture
 
 MAP_PX, MAP_GSD = 320, 0.5      # 160 m square
-
-
-class ThumbnailDescriptor:
-    """Global descriptor for tests: the image in grey, area-resized to side x side, zero-mean, L2-normalized."""
-
-    name = 'thumbnail'
-
-    def __init__(self, side: int = 16, model_id: str | None = None):
-        self.side = side
-        self.dim = side * side
-        self.model_id = model_id or f"thumbnail:{side}"
-        self.calls = 0   # images described, to tell a cache load from a rebuild
-
-    def describe(self, image: np.ndarray) -> np.ndarray:
-        self.calls += 1
-        g = cv2.cvtColor(np.ascontiguousarray(image), cv2.COLOR_RGB2GRAY)
-        v = cv2.resize(g, (self.side, self.side), interpolation=cv2.INTER_AREA).astype(np.float32).ravel()
-        v -= v.mean()
-        return v / max(float(np.linalg.norm(v)), 1e-6)
-
-    def describe_batch(self, images) -> np.ndarray:
-        if not len(images):
-            return np.zeros((0, self.dim), np.float32)
-        return np.stack([self.describe(im) for im in images])
 
 
 def make_map(seed: int = 5, touch: bool = False) -> ReferenceMap:

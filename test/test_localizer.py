@@ -19,6 +19,7 @@ import pytest
 
 render = pytest.importorskip('anyvisloc_ros.data.synthetic.render', reason='the view renderer is not available')
 
+from helpers import ThumbnailDescriptor  # noqa: E402
 from anyvisloc_ros.config import build_config  # noqa: E402
 from anyvisloc_ros.core.camera import Camera, Pose, angle_between_rotations_deg, attitude_to_R  # noqa: E402
 from anyvisloc_ros.core.features import FeatureConfig, create_extractor, create_matcher  # noqa: E402
@@ -34,25 +35,6 @@ GALLERY = {'altitude_min_m': 100.0, 'altitude_max_m': 200.0, 'hfov_deg': 60.0, '
 # 'all' tiles of the level within 100 m of the predicted view centre (keeps the file quick).
 BASE = {'extractor': 'sift', 'matcher': 'ratio', 'top_k': 4096, 'strategy': 'all', 'search_radius_m': 100.0}
 MAX_ERR_M = 2.0
-
-
-class ThumbnailDescriptor:
-    """Global descriptor for tests: the image in grey, area-resized to 16 x 16, zero-mean, L2-normalized."""
-
-    name = 'thumbnail'
-    dim = 256
-    model_id = 'thumbnail:16'
-
-    def describe(self, image: np.ndarray) -> np.ndarray:
-        g = cv2.cvtColor(np.ascontiguousarray(image), cv2.COLOR_RGB2GRAY)
-        v = cv2.resize(g, (16, 16), interpolation=cv2.INTER_AREA).astype(np.float32).ravel()
-        v -= v.mean()
-        return v / max(float(np.linalg.norm(v)), 1e-6)
-
-    def describe_batch(self, images) -> np.ndarray:
-        if not len(images):
-            return np.zeros((0, self.dim), np.float32)
-        return np.stack([self.describe(im) for im in images])
 
 
 def make_map(seed: int, name: str) -> ReferenceMap:
