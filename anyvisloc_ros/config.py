@@ -89,6 +89,7 @@ class LocalizerConfig:
                                     lo=1.0, hi=20.0)
     search_radius_m: float = _f(0.0, "With a position prior, search tiles within this radius (0 = from its sigma).",
                                 lo=0.0)
+    verify_2d: bool = _f(True, "rectify: skip PnP for candidates whose matches agree on no 2D similarity.")
     pnp: str = _f('p3p', "Minimal solver inside RANSAC.", choices=('p3p', 'ap3p', 'epnp'))
     ransac_reproj_px: float = _f(8.0, "RANSAC reprojection threshold, raw pixels (paper: 8).", lo=0.1)
     ransac_iterations: int = _f(2000, "RANSAC iterations (paper: 2000).", lo=10)
@@ -96,6 +97,8 @@ class LocalizerConfig:
     refine: str = _f('sqpnp', "Refit on the inliers: sqpnp, lm or none.", choices=('sqpnp', 'lm', 'none'))
     covariance_scale: float = _f(1.0, "Inflation of the Jacobian covariance, calibrated by NEES (docs).", lo=0.01)
     sigma_floor_m: float = _f(0.5, "Floor on the horizontal 1-sigma (DSM and map georeferencing error).", lo=0.0)
+    sigma_gsd_px: float = _f(1.5, "Horizontal 1-sigma added in view pixels (matching error scales with the GSD).",
+                             lo=0.0)
     gates: GateConfig = field(default_factory=GateConfig)
 
 

@@ -81,6 +81,10 @@ gallery:
     localizer.extractor: xfeat
     # Matcher: mnn, lighterglue (xfeat), lightglue (aliked), ratio (sift), hamming (orb).
     localizer.matcher: mnn
+    # Stronger matcher re-run on the best candidates only ('' = none): '', lighterglue, lightglue.
+    localizer.refine_matcher: ''
+    # Candidates re-matched with refine_matcher.
+    localizer.refine_top: 2
     # Keypoints per image.
     localizer.top_k: 2048
     # Longest side of the rectified query.
@@ -89,6 +93,8 @@ gallery:
     localizer.max_gsd_degradation: 4.0
     # With a position prior, search tiles within this radius (0 = from its sigma).
     localizer.search_radius_m: 0.0
+    # rectify: skip PnP for candidates whose matches agree on no 2D similarity.
+    localizer.verify_2d: true
     # Minimal solver inside RANSAC.
     localizer.pnp: p3p
     # RANSAC reprojection threshold, raw pixels (paper: 8).
@@ -103,12 +109,14 @@ gallery:
     localizer.covariance_scale: 1.0
     # Floor on the horizontal 1-sigma (DSM and map georeferencing error).
     localizer.sigma_floor_m: 0.5
+    # Horizontal 1-sigma added in view pixels (matching error scales with the GSD).
+    localizer.sigma_gsd_px: 1.5
     # Fewest PnP inliers for a FIX.
     localizer.gates.min_inliers: 25
     # Fewest inliers / matches for a FIX.
     localizer.gates.min_inlier_ratio: 0.1
     # Largest inlier reprojection RMS (raw pixels) for a FIX.
-    localizer.gates.max_reproj_rms_px: 3.0
+    localizer.gates.max_reproj_rms_px: 5.0
     # Largest angle between PnP and IMU camera attitude.
     localizer.gates.max_attitude_error_deg: 10.0
     # Largest PnP-vs-prior altitude difference (plus 10 % of height).

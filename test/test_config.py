@@ -65,3 +65,20 @@ def test_readme_documents_every_parameter():
         pass
     missing = sorted(n for n in names if f"`{n}`" not in readme)
     assert not missing, f"README.md does not document: {missing}"
+
+
+def test_config_files_carry_every_leaf():
+    """config/*.yaml list every config-tree leaf with its default (the nodes' documented defaults)."""
+    from pathlib import Path
+
+    from anyvisloc_ros.config import Config
+    flat = flatten(Config())
+    for name in ('localizer.yaml', 'gallery.yaml'):
+        path = Path(__file__).resolve().parents[1] / 'config' / name
+        tree = {k: v for k, v in load_yaml(path).items() if k in ('models', 'gallery', 'localizer')}
+        loaded = flatten(build_config(tree))
+        text = path.read_text()
+        missing = [k for k in flat if f"    {k}:" not in text]
+        assert not missing, f"{name} lacks {missing}"
+        if name == 'localizer.yaml':
+            assert loaded == flat, {k: (loaded[k], flat[k]) for k in flat if loaded[k] != flat[k]}

@@ -406,12 +406,17 @@ def _check_pair(matcher: str, a: Features, b: Features, kinds: tuple[str, ...] |
                          f"'{a.kind}' has {a.descriptors.dtype}")
 
 
-def mutual_nearest(sim: np.ndarray, min_similarity: float | None = None) -> tuple[np.ndarray, np.ndarray]:
-    """Mutual arg-max pairs of a similarity matrix (N0, N1): (idx (M, 2), their similarities)."""
+def mutual_nearest(sim: np.ndarray, min_similarity: float | None = None,
+                   sim_t: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """Mutual arg-max pairs of a similarity matrix (N0, N1): (idx (M, 2), their similarities).
+
+    ``sim_t`` is the same matrix transposed and C-contiguous, if the caller has it: a column-wise
+    arg-max over a row-major matrix is ~20x slower than a second matrix product plus a row-wise one.
+    """
     if sim.size == 0:
         return np.zeros((0, 2), np.int64), np.zeros(0, np.float32)
     nn01 = sim.argmax(axis=1)
-    nn10 = sim.argmax(axis=0)
+    nn10 = sim_t.argmax(axis=1) if sim_t is not None else sim.argmax(axis=0)
     i = np.arange(sim.shape[0])
     mutual = nn10[nn01] == i
     s = sim[i, nn01]
@@ -433,7 +438,8 @@ class MnnMatcher:
         if not len(a) or not len(b):
             return Matches.empty()
         sim = a.descriptors @ b.descriptors.T
-        idx, s = mutual_nearest(sim, self.cfg.min_similarity if self.cfg.min_similarity > 0 else None)
+        sim_t = b.descriptors @ a.descriptors.T
+        idx, s = mutual_nearest(sim, self.cfg.min_similarity if self.cfg.min_similarity > 0 else None, sim_t)
         return Matches(idx, s)
 
 

@@ -299,11 +299,27 @@ class Localizer:
         d = np.linalg.norm(self.gallery.centres[pool] - centre, axis=1)
         return pool[d <= radius]
 
+    def _plausible_2d(self, q_xy: np.ndarray, t_xy: np.ndarray, tile_px: int) -> bool:
+        """A rectified view and its tile differ by about a similarity: count the matches that agree
+        on one (RANSAC, ~1 ms) before paying for PnP.  Only a skip filter: PnP still gets every
+        match, so rooftops displaced by parallax are not lost."""
+        if self.cfg.geometry != 'rectify' or not self.cfg.verify_2d:
+            return True
+        need = max(6, self.cfg.gates.min_inliers // 2)
+        if len(q_xy) < need:
+            return False
+        _, inl = cv2.estimateAffinePartial2D(q_xy.astype(np.float32), t_xy.astype(np.float32), method=cv2.RANSAC,
+                                             ransacReprojThreshold=max(4.0, 0.03 * tile_px), maxIters=500,
+                                             confidence=0.99)
+        return inl is not None and int(inl.sum()) >= need
+
     def _correspondences(self, hyp: _Hypothesis, tile_feats: Features, grid: RasterGrid, matcher=None):
         m = (matcher or self.matcher).match(hyp.feats, tile_feats)
         if len(m) == 0:
             return np.zeros((0, 2)), np.zeros((0, 3)), 0
         q_xy, t_xy = m.points(hyp.feats, tile_feats)
+        if not self._plausible_2d(q_xy, t_xy, grid.shape[0]):
+            return np.zeros((0, 2)), np.zeros((0, 3)), len(m)
         XY = grid.pixel_to_map(t_xy.astype(np.float64))
         Z = self.refmap.dsm_height(XY)
         ok = np.isfinite(Z)
@@ -424,8 +440,11 @@ class Localizer:
             return res
         sol = best.solution
         res.pose = sol.pose
+        # The Jacobian covariance alone is far too confident (correlated matches, DSM and
+        # rectification error); the calibrated model (docs/benchmarks.md, NEES) adds a term that
+        # scales with the view's ground resolution and a floor for the map's georeferencing.
         cov = sol.covariance * cfg.covariance_scale
-        floor = cfg.sigma_floor_m ** 2
+        floor = cfg.sigma_floor_m ** 2 + (cfg.sigma_gsd_px * hyps[best.hypothesis].view.gsd) ** 2
         cov[0, 0] += floor
         cov[1, 1] += floor
         res.covariance = cov

@@ -34,6 +34,7 @@ BENCHMARKS: dict[str, tuple[str, str]] = {
     'localizer': ('anyvisloc_ros.tools.bench_localizer', 'end-to-end localizer latency and accuracy'),
     'prior-noise': ('anyvisloc_ros.tools.bench_prior_noise', 'accuracy under attitude-prior noise'),
     'gallery-memory': ('anyvisloc_ros.tools.bench_gallery', 'peak memory building the gallery of a huge map'),
+    'onnx-memory': ('anyvisloc_ros.tools.bench_gallery:onnx', 'onnxruntime memory over hundreds of input shapes'),
 }
 
 
@@ -52,12 +53,15 @@ def configure(parser: argparse.ArgumentParser) -> None:
 def _bench_module(target: str) -> tuple[Callable, Callable] | None:
     if target == __name__ + ':models':
         return configure_models, run_models
+    module, _, suffix = target.partition(':')
     try:
-        m = importlib.import_module(target)
+        m = importlib.import_module(module)
     except ModuleNotFoundError as e:
-        if e.name != target:
+        if e.name != module:
             raise
         return None
+    if suffix:
+        return getattr(m, f'configure_{suffix}'), getattr(m, f'run_{suffix}')
     return m.configure, m.run
 
 

@@ -90,3 +90,48 @@ def run(args) -> int:
     if args.out:
         Path(args.out).write_text(json.dumps(out, indent=2))
     return 0
+
+
+# -- onnxruntime memory over many input shapes (DESIGN.md section 6) -------------------------
+
+def configure_onnx(p):
+    p.add_argument('--frames', type=int, default=300)
+    p.add_argument('--extractor', default='xfeat')
+    p.add_argument('--matcher', default='lighterglue')
+    p.add_argument('--out')
+
+
+def run_onnx(args) -> int:
+    """RssAnon after each of N frames of random size (and random keypoint counts for the matcher)."""
+    import numpy as np
+
+    from anyvisloc_ros.core.features import FeatureConfig, create_extractor, create_matcher
+    from anyvisloc_ros.tools.bench import procedural_texture
+
+    rng = np.random.default_rng(0)
+    cfg = FeatureConfig(max_size=None, top_k=2048)
+    ext = create_extractor(args.extractor, cfg)
+    mat = create_matcher(args.matcher, cfg) if args.matcher else None
+    base = procedural_texture(1200, 1000, seed=1)
+    trace = []
+    prev = None
+    for i in range(args.frames):
+        h, w = int(rng.integers(240, 1000)), int(rng.integers(320, 1200))
+        f = ext.extract(np.ascontiguousarray(base[:h, :w]))
+        if mat is not None:
+            k = int(rng.integers(200, len(f) + 1)) if len(f) > 200 else len(f)
+            cur = f.top(k)
+            if prev is not None:
+                mat.match(prev, cur)
+            prev = cur
+        trace.append(_status_kb('RssAnon') / 1024)
+        if (i + 1) % 50 == 0:
+            print(f"frame {i + 1}: RssAnon {trace[-1]:.0f} MiB", flush=True)
+    warm = trace[min(20, len(trace) - 1)]
+    out = {'frames': len(trace), 'extractor': args.extractor, 'matcher': args.matcher,
+           'rss_anon_mib_after_20': warm, 'rss_anon_mib_last': trace[-1], 'rss_anon_mib_max': max(trace),
+           'growth_after_warmup_mib': trace[-1] - warm, 'date': time.strftime('%Y-%m-%d')}
+    print(json.dumps(out, indent=2))
+    if args.out:
+        Path(args.out).write_text(json.dumps({'summary': out, 'trace_mib': trace}, indent=2))
+    return 0
