@@ -275,21 +275,115 @@ def map_from_bag(bag: Path) -> str | None:
 
 
 def run(args) -> int:
+    """``--bag BAG`` through the nodes; ``--compare`` takes a second bag or a second config (preset or
+    YAML) and writes both reports side by side."""
     from anyvisloc_ros.tools import evaluate as ev
 
     cfg = ev.config_from_args(args.preset, args.config, args.set)
     bag = Path(args.bag)
-    map_path = args.map or map_from_bag(bag)
-    if not map_path:
-        print("anyvisloc evaluate --bag: the bag names no reference scene; pass --map", file=sys.stderr)
-        return 2
+    runs = [(args.preset if not args.config else Path(args.config).stem, bag, cfg)]
+    if args.compare:
+        other = Path(args.compare)
+        if (other / 'metadata.yaml').exists():
+            runs.append((f"{other.name}", other, cfg))
+        elif args.compare.endswith(('.yaml', '.yml')):
+            runs.append((other.stem, bag, ev.config_from_args(None, args.compare, args.compare_set)))
+        else:
+            runs.append((args.compare, bag, ev.config_from_args(args.compare, None, args.compare_set)))
+        if runs[1][0] == runs[0][0]:
+            runs[1] = (runs[1][0] + '-b',) + runs[1][1:]
     out = Path(args.out or f"runs/bag-{time.strftime('%Y%m%d-%H%M%S')}")
-    s = evaluate_bag(bag, cfg, out, map_path=map_path, mode=args.mode, rate=args.rate,
-                     progress=not args.no_progress)
-    s['name'] = f"bag:{bag.name}"
-    ev.print_summary(s)
-    if s.get('latency_dds_ms'):
-        print(f"  latency over DDS (image published -> NavSatFix received): p50 {s['latency_dds_ms']['p50']:.0f} ms, "
-              f"p95 {s['latency_dds_ms']['p95']:.0f} ms")
-    print(f"report: {out}  (node outputs recorded in {out / 'outputs'})")
+    summaries = []
+    for name, b, c in runs:
+        map_path = args.map or map_from_bag(b)
+        if not map_path:
+            print(f"anyvisloc evaluate --bag: {b} names no reference scene; pass --map", file=sys.stderr)
+            return 2
+        sub = out / name if len(runs) > 1 else out
+        s = evaluate_bag(b, c, sub, map_path=map_path, mode=args.mode, rate=args.rate, progress=not args.no_progress)
+        s['name'] = name
+        ev.print_summary(s)
+        if s.get('latency_dds_ms'):
+            print(f"  latency over DDS (image published -> NavSatFix received): p50 {s['latency_dds_ms']['p50']:.0f} "
+                  f"ms, p95 {s['latency_dds_ms']['p95']:.0f} ms")
+        summaries.append(s)
+    if len(summaries) == 2:
+        table = ev._compare_table(*summaries)
+        (out / 'compare.md').write_text(table)
+        print(table)
+    print(f"report: {out}  (node outputs recorded in outputs/ beside each report)")
+    return 0
+
+
+def in_process_latency(bag: Path, cfg: Config, map_path: str, mode: str = 'aerial') -> dict:
+    """The same bag frames through the core in this process: per-frame ``localize`` latency and
+    accuracy, for the side-by-side comparison with the DDS figures."""
+    from anyvisloc_ros.core.geo import GeoAnchor
+    from anyvisloc_ros.core.localizer import Frame, Prior
+    from anyvisloc_ros.core.pipeline import make_localizer, open_map
+    from anyvisloc_ros.tools.bagio import iter_frames, read_replay_info
+
+    refmap = open_map(map_path, mode)
+    loc = make_localizer(refmap, cfg, progress=False)
+    anchor = refmap.anchor
+    try:
+        scenes = read_replay_info(bag).get('scenes') or []
+        if scenes and scenes[0].get('anchor'):
+            anchor = GeoAnchor.from_geo_block(scenes[0]['anchor'])
+    except Exception:  # no info topic: the map's own anchor
+        pass
+    mount = itf.default_mount()
+    lat, errs = [], []
+    for f in iter_frames(bag):
+        if f.image is None or f.camera is None or f.imu_R is None or f.altitude is None:
+            continue
+        conv = float(anchor.grid_convergence_deg(f.gt_pose.C[:2])) if anchor is not None else 0.0
+        R_wc = itf.imu_to_camera_R(f.imu_R, mount, conv)
+        loc.reset()
+        prior = Prior(attitude=R_wc, altitude=f.altitude, altitude_ref='datum' if f.altitude_form == 'datum' else 'agl')
+        t = time.perf_counter()
+        res = loc.localize(Frame(image=f.image, camera=f.camera, stamp=f.stamp_ns * 1e-9), prior)
+        lat.append((time.perf_counter() - t) * 1e3)
+        errs.append(float(np.linalg.norm(res.pose.C[:2] - f.gt_pose.C[:2])) if res.ok else math.inf)
+    e = np.array(errs)
+    return {'frames': len(lat), 'fixes': int(np.isfinite(e).sum()),
+            'A@5m': float(np.mean(e <= 5.0)) if len(e) else float('nan'),
+            'latency_ms': {'p50': float(np.percentile(lat, 50)), 'p95': float(np.percentile(lat, 95))} if lat else {}}
+
+
+def configure_latency(p):
+    p.add_argument('bag', nargs='?', default=None, help='replayer bag (default: the demo sample bag)')
+    p.add_argument('--map', help='reference scene (default: the demo town, generated if missing)')
+    p.add_argument('--preset', default='fast')
+    p.add_argument('--set', action='append', default=[], metavar='KEY=VALUE')
+    p.add_argument('--out', default='runs/latency')
+
+
+def run_latency(args) -> int:
+    """``anyvisloc bench latency``: the same frames over DDS (real nodes) and in-process, one run."""
+    from anyvisloc_ros.tools import demo
+    from anyvisloc_ros.tools import evaluate as ev
+
+    if args.bag is None:
+        scene = demo.ensure_scene(Path('demo'))
+        bag, overrides = demo.DEMO_BAG, demo.DEMO_OVERRIDES + list(args.set)
+    else:
+        bag, overrides, scene = Path(args.bag), list(args.set), None
+    map_path = args.map or (str(scene) if scene else map_from_bag(bag))
+    cfg = ev.config_from_args(args.preset, None, overrides)
+    inproc = in_process_latency(bag, cfg, map_path)
+    dds = evaluate_bag(bag, cfg, Path(args.out), map_path=map_path, rate='max', progress=False)
+    lat = dds.get('latency_dds_ms', {})
+    rows = [
+        '| path | frames | FIX | A@5m | latency p50 (ms) | latency p95 (ms) |', '|---|---|---|---|---|---|',
+        f"| in-process `Localizer.localize` | {inproc['frames']} | {inproc['fixes']} | {inproc['A@5m']*100:.0f}% | "
+        f"{inproc['latency_ms'].get('p50', float('nan')):.0f} | {inproc['latency_ms'].get('p95', float('nan')):.0f} |",
+        f"| over DDS: image published -> NavSatFix received | {dds['samples']} | {dds['fixes']} | "
+        f"{dds['accuracy']['A@5m']*100:.0f}% | {lat.get('p50', float('nan')):.0f} | {lat.get('p95', float('nan')):.0f} |",
+    ]
+    table = '\n'.join(rows) + '\n'
+    print(table)
+    Path(args.out).mkdir(parents=True, exist_ok=True)
+    (Path(args.out) / 'latency.md').write_text(table)
+    (Path(args.out) / 'latency.json').write_text(json.dumps({'in_process': inproc, 'dds': lat}, indent=2))
     return 0

@@ -35,6 +35,7 @@ BENCHMARKS: dict[str, tuple[str, str]] = {
     'prior-noise': ('anyvisloc_ros.tools.bench_prior_noise', 'accuracy under attitude-prior noise'),
     'gallery-memory': ('anyvisloc_ros.tools.bench_gallery', 'peak memory building the gallery of a huge map'),
     'onnx-memory': ('anyvisloc_ros.tools.bench_gallery:onnx', 'onnxruntime memory over hundreds of input shapes'),
+    'latency': ('anyvisloc_ros.tools.bag_eval:latency', 'per-frame latency over DDS beside in-process, same frames'),
 }
 
 
