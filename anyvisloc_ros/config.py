@@ -62,7 +62,7 @@ class GateConfig:
     max_attitude_error_deg: float = _f(10.0, "Largest angle between PnP and IMU camera attitude.", lo=0.1, hi=180.0)
     max_altitude_error_m: float = _f(15.0, "Largest PnP-vs-prior altitude difference (plus 10 % of height).", lo=0.1)
     max_speed_mps: float = _f(40.0, "Largest speed implied by the jump from the last fix.", lo=0.1)
-    ambiguity_ratio: float = _f(0.8, "NO_FIX when a distant runner-up has at least this share of the best inliers.",
+    ambiguity_ratio: float = _f(0.5, "NO_FIX when a distant runner-up has at least this share of the best inliers.",
                                 lo=0.0, hi=1.0)
     ambiguity_distance_m: float = _f(20.0, "Runner-ups closer than this to the best are not ambiguous.", lo=0.0)
     max_sigma_m: float = _f(15.0, "Largest 1-sigma horizontal uncertainty for a FIX.", lo=0.01)
@@ -114,7 +114,7 @@ PRESETS: dict[str, dict] = {
     'fast': {'localizer': {'extractor': 'xfeat', 'matcher': 'mnn', 'top_k': 2048, 'query_max_px': 640,
                            'top_n': 5}},
     'accurate': {'localizer': {'extractor': 'xfeat', 'matcher': 'mnn', 'refine_matcher': 'lighterglue',
-                               'refine_top': 2, 'top_k': 2048, 'query_max_px': 640, 'top_n': 5}},
+                               'refine_top': 2, 'top_k': 2048, 'query_max_px': 640, 'top_n': 10}},
     # LighterGlue on every one of the top-5 candidates: the slow upper bound of 'accurate'.
     'accurate-full': {'localizer': {'extractor': 'xfeat', 'matcher': 'lighterglue', 'top_k': 2048,
                                     'query_max_px': 640, 'top_n': 5}},

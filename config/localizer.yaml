@@ -169,7 +169,7 @@ localizer:
     # Largest speed implied by the jump from the last fix.
     localizer.gates.max_speed_mps: 40.0
     # NO_FIX when a distant runner-up has at least this share of the best inliers.
-    localizer.gates.ambiguity_ratio: 0.8
+    localizer.gates.ambiguity_ratio: 0.5
     # Runner-ups closer than this to the best are not ambiguous.
     localizer.gates.ambiguity_distance_m: 20.0
     # Largest 1-sigma horizontal uncertainty for a FIX.

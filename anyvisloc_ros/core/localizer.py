@@ -305,11 +305,13 @@ class Localizer:
         match, so rooftops displaced by parallax are not lost."""
         if self.cfg.geometry != 'rectify' or not self.cfg.verify_2d:
             return True
+        # Measured on the dev town: most wrong tiles reach 8-17 agreeing matches at 1 % of the tile
+        # width, right ones 29-480.  Half the inlier gate keeps a margin for parallax.
         need = max(6, self.cfg.gates.min_inliers // 2)
         if len(q_xy) < need:
             return False
         _, inl = cv2.estimateAffinePartial2D(q_xy.astype(np.float32), t_xy.astype(np.float32), method=cv2.RANSAC,
-                                             ransacReprojThreshold=max(4.0, 0.03 * tile_px), maxIters=500,
+                                             ransacReprojThreshold=max(3.0, 0.01 * tile_px), maxIters=500,
                                              confidence=0.99)
         return inl is not None and int(inl.sum()) >= need
 
@@ -329,7 +331,7 @@ class Localizer:
     def _solve(self, uv, X, camera: Camera) -> pnp.PnPSolution | None:
         c = self.cfg
         return pnp.solve(uv, X, camera, solver=c.pnp, reproj_px=c.ransac_reproj_px, iterations=c.ransac_iterations,
-                         confidence=c.ransac_confidence, refine=c.refine)
+                         confidence=c.ransac_confidence, refine=c.refine, covariance=False)
 
     def _region_candidate(self, hyp: _Hypothesis, level: int, prior: Prior):
         """Strategy 'none': match against the whole search region read as one image."""
@@ -443,7 +445,7 @@ class Localizer:
         # The Jacobian covariance alone is far too confident (correlated matches, DSM and
         # rectification error); the calibrated model (docs/benchmarks.md, NEES) adds a term that
         # scales with the view's ground resolution and a floor for the map's georeferencing.
-        cov = sol.covariance * cfg.covariance_scale
+        cov = pnp.pose_covariance(sol.pose, frame.camera, best.inlier_uv, best.inlier_xyz) * cfg.covariance_scale
         floor = cfg.sigma_floor_m ** 2 + (cfg.sigma_gsd_px * hyps[best.hypothesis].view.gsd) ** 2
         cov[0, 0] += floor
         cov[1, 1] += floor
@@ -527,8 +529,10 @@ class Localizer:
             if speed > g.max_speed_mps and dt < 30.0 and self._jump_rejections < 3:
                 self._jump_rejections += 1
                 return fail(Reason.JUMP, f"{speed:.0f} m/s implied by the jump from the last fix")
+        # The runner-ups at other places measure this frame's noise floor (repetitive towns give
+        # wrong tiles 20-50 inliers): the best must stand well clear of it.
         for other in cands[1:]:
-            if other.pose is None or other.n_inliers < g.min_inliers:
+            if other.pose is None:
                 continue
             if np.linalg.norm(other.pose.C[:2] - pose.C[:2]) > g.ambiguity_distance_m and \
                     other.n_inliers >= g.ambiguity_ratio * best.n_inliers:

@@ -22,7 +22,7 @@ class PnPSolution:
     pose: Pose
     inliers: np.ndarray          # indices into the correspondences
     reproj_rms: float            # inlier RMS, raw pixels
-    covariance: np.ndarray       # 6x6 over (C_x, C_y, C_z, rot_x, rot_y, rot_z), map frame, unscaled
+    covariance: np.ndarray | None  # 6x6 over (C_x, C_y, C_z, rot_x, rot_y, rot_z), map frame, unscaled
     refined: str                 # which refit was kept
 
 
@@ -66,7 +66,8 @@ def pose_covariance(pose: Pose, camera: Camera, uv: np.ndarray, X: np.ndarray) -
 
 
 def solve(uv: np.ndarray, X: np.ndarray, camera: Camera, *, solver: str = 'p3p', reproj_px: float = 8.0,
-          iterations: int = 2000, confidence: float = 0.999, refine: str = 'sqpnp') -> PnPSolution | None:
+          iterations: int = 2000, confidence: float = 0.999, refine: str = 'sqpnp',
+          covariance: bool = True) -> PnPSolution | None:
     """RANSAC PnP on raw pixels ``uv`` (N, 2) and map points ``X`` (N, 3); None when it fails."""
     uv = np.ascontiguousarray(uv, dtype=np.float64).reshape(-1, 2)
     X = np.ascontiguousarray(X, dtype=np.float64).reshape(-1, 3)
@@ -118,5 +119,6 @@ def solve(uv: np.ndarray, X: np.ndarray, camera: Camera, *, solver: str = 'p3p',
     if len(inliers) < 4:
         return None
     rms = float(np.sqrt(np.mean(err[inliers] ** 2)))
-    cov = pose_covariance(best, camera, uv[inliers], X[inliers])
+    # Callers ranking many candidates ask for the covariance of the winner only.
+    cov = pose_covariance(best, camera, uv[inliers], X[inliers]) if covariance else None
     return PnPSolution(pose=best, inliers=inliers, reproj_rms=rms, covariance=cov, refined=used)
