@@ -123,6 +123,13 @@ class Candidate:
     solution: pnp.PnPSolution | None = field(default=None, repr=False)
     inlier_uv: np.ndarray | None = field(default=None, repr=False)
     inlier_xyz: np.ndarray | None = field(default=None, repr=False)
+    n_agree: int = -1            # matches agreeing on a 2D similarity (-1: not checked)
+    primary_inliers: int = 0     # PnP inliers with the primary matcher, before any refinement
+
+    @property
+    def floor_score(self) -> int:
+        """Comparable evidence for the ambiguity gate, whether or not PnP ran."""
+        return self.primary_inliers if self.pose is not None or self.n_agree < 0 else self.n_agree
 
 
 @dataclass
@@ -299,28 +306,34 @@ class Localizer:
         d = np.linalg.norm(self.gallery.centres[pool] - centre, axis=1)
         return pool[d <= radius]
 
-    def _plausible_2d(self, q_xy: np.ndarray, t_xy: np.ndarray, tile_px: int) -> bool:
-        """A rectified view and its tile differ by about a similarity: count the matches that agree
-        on one (RANSAC, ~1 ms) before paying for PnP.  Only a skip filter: PnP still gets every
-        match, so rooftops displaced by parallax are not lost."""
+    def _agreement_2d(self, q_xy: np.ndarray, t_xy: np.ndarray, tile_px: int) -> int | None:
+        """Matches agreeing on one 2D similarity between the rectified view and the tile (RANSAC,
+        ~1 ms); None when the check is off.  Used to skip PnP on hopeless candidates (PnP still
+        gets every match, so rooftops displaced by parallax are not lost) and as the noise-floor
+        score of skipped candidates in the ambiguity gate."""
         if self.cfg.geometry != 'rectify' or not self.cfg.verify_2d:
-            return True
-        # Measured on the dev town: most wrong tiles reach 8-17 agreeing matches at 1 % of the tile
-        # width, right ones 29-480.  Half the inlier gate keeps a margin for parallax.
-        need = max(6, self.cfg.gates.min_inliers // 2)
-        if len(q_xy) < need:
-            return False
+            return None
+        if len(q_xy) < 3:
+            return 0
         _, inl = cv2.estimateAffinePartial2D(q_xy.astype(np.float32), t_xy.astype(np.float32), method=cv2.RANSAC,
                                              ransacReprojThreshold=max(3.0, 0.01 * tile_px), maxIters=500,
                                              confidence=0.99)
-        return inl is not None and int(inl.sum()) >= need
+        return 0 if inl is None else int(inl.sum())
 
-    def _correspondences(self, hyp: _Hypothesis, tile_feats: Features, grid: RasterGrid, matcher=None):
+    def _correspondences(self, hyp: _Hypothesis, tile_feats: Features, grid: RasterGrid, matcher=None,
+                         cand: Candidate | None = None):
         m = (matcher or self.matcher).match(hyp.feats, tile_feats)
+        if cand is not None:
+            cand.n_matches = len(m)
         if len(m) == 0:
             return np.zeros((0, 2)), np.zeros((0, 3)), 0
         q_xy, t_xy = m.points(hyp.feats, tile_feats)
-        if not self._plausible_2d(q_xy, t_xy, grid.shape[0]):
+        agree = self._agreement_2d(q_xy, t_xy, grid.shape[0])
+        if cand is not None and agree is not None:
+            cand.n_agree = agree
+        # Measured on the dev town: most wrong tiles reach 8-17 agreeing matches at 1 % of the tile
+        # width, right ones 29-480.  Half the inlier gate keeps a margin for parallax.
+        if agree is not None and agree < max(6, self.cfg.gates.min_inliers // 2):
             return np.zeros((0, 2)), np.zeros((0, 3)), len(m)
         XY = grid.pixel_to_map(t_xy.astype(np.float64))
         Z = self.refmap.dsm_height(XY)
@@ -421,7 +434,7 @@ class Localizer:
                     cand = Candidate(tile_id=int(tid), rank=r, similarity=float(s), hypothesis=k)
                     tf = self._tile_features(int(tid))
                     timer.lap('tile_features')
-                    uv, X, cand.n_matches = self._correspondences(hy, tf, self.gallery.tile_grid(int(tid)))
+                    uv, X, _ = self._correspondences(hy, tf, self.gallery.tile_grid(int(tid)), cand=cand)
                     timer.lap('match')
                     self._evaluate_candidate(cand, uv, X, frame.camera)
                     timer.lap('pnp')
@@ -476,6 +489,7 @@ class Localizer:
         cand.solution = sol
         cand.pose = sol.pose
         cand.n_inliers = len(sol.inliers)
+        cand.primary_inliers = cand.primary_inliers or cand.n_inliers
         cand.reproj_rms = sol.reproj_rms
         cand.inlier_uv = uv[sol.inliers]
         cand.inlier_xyz = X[sol.inliers]
@@ -530,15 +544,23 @@ class Localizer:
                 self._jump_rejections += 1
                 return fail(Reason.JUMP, f"{speed:.0f} m/s implied by the jump from the last fix")
         # The runner-ups at other places measure this frame's noise floor (repetitive towns give
-        # wrong tiles 20-50 inliers): the best must stand well clear of it.
-        for other in cands[1:]:
-            if other.pose is None:
-                continue
-            if np.linalg.norm(other.pose.C[:2] - pose.C[:2]) > g.ambiguity_distance_m and \
-                    other.n_inliers >= g.ambiguity_ratio * best.n_inliers:
-                res.gates['runner_up_inliers'] = other.n_inliers
-                return fail(Reason.AMBIGUOUS, f"runner-up {other.n_inliers} vs {best.n_inliers} inliers, "
-                                              f"{np.linalg.norm(other.pose.C[:2] - pose.C[:2]):.0f} m apart")
+        # wrong tiles 20-50 inliers): the best must stand well clear of it.  Scores come from the
+        # primary matcher for every candidate (or its 2D agreement when PnP was skipped), so a
+        # refined winner is not compared with unrefined runner-ups.
+        best_score = best.primary_inliers or best.n_inliers
+        if best.tile_id >= 0:
+            c_best = self.gallery.centres[best.tile_id]
+            for other in cands[1:]:
+                if other.tile_id < 0:
+                    continue
+                size = self.gallery.levels[int(self.gallery.level_of[other.tile_id])].size_m
+                far = np.linalg.norm(self.gallery.centres[other.tile_id] - c_best) > size
+                if other.pose is not None:
+                    far &= np.linalg.norm(other.pose.C[:2] - pose.C[:2]) > g.ambiguity_distance_m
+                if far and other.floor_score >= g.ambiguity_ratio * best_score:
+                    res.gates['runner_up_score'] = other.floor_score
+                    return fail(Reason.AMBIGUOUS, f"a tile elsewhere scores {other.floor_score} against the best's "
+                                                  f"{best_score} (ratio gate {g.ambiguity_ratio})")
         sigma = res.sigma_xy
         res.gates['sigma_xy_m'] = sigma
         if not sigma <= g.max_sigma_m:
