@@ -72,6 +72,8 @@ class GateConfig:
 class LocalizerConfig:
     geometry: str = _f('rectify', "Query geometry: 'rectify' (ground-plane homography, ours) or 'baseline' (paper).",
                        choices=('rectify', 'baseline'))
+    view_extent: str = _f('tile', "rectify: a tile-sized square around the optical axis ('tile') or the whole "
+                          "clipped footprint ('footprint').", choices=('tile', 'footprint'))
     prior: str = _f('yp', "Attitude prior used: yaw+pitch, pitch only, or none.", choices=('yp', 'p', 'unknown'))
     strategy: str = _f('topn', "Candidate choice: top1, topn (re-rank by inliers), all, or none (direct search).",
                        choices=('top1', 'topn', 'all', 'none'))

@@ -22,7 +22,8 @@ from anyvisloc_ros.core import pnp
 from anyvisloc_ros.core.camera import Camera, Pose, angle_between_rotations_deg, attitude_to_R, R_to_attitude
 from anyvisloc_ros.core.features import Extractor, Features, Matcher, validate_image
 from anyvisloc_ros.core.gallery import Gallery, read_tile
-from anyvisloc_ros.core.rectify import QueryGeometryError, QueryView, baseline_query, footprint, rectify_query
+from anyvisloc_ros.core.rectify import (QueryGeometryError, QueryView, axis_ground_offset, baseline_query,
+                                         footprint, rectify_query)
 from anyvisloc_ros.core.refmap import RasterGrid, ReferenceMap
 from anyvisloc_ros.core.retrieval import search
 
@@ -251,17 +252,25 @@ class Localizer:
     def _make_view(self, image, camera: Camera, R_wc: np.ndarray, h: float) -> tuple[QueryView, int]:
         g = self.gallery
         cfg = self.cfg
-        if cfg.geometry == 'rectify':
-            pts = footprint(camera, R_wc, h, cfg.max_gsd_degradation)
-            size = float(np.max(pts.max(axis=0) - pts.min(axis=0)))
-            level = g.level_for_size(size)
-            lv = g.levels[level]
-            view = rectify_query(image, camera, R_wc, h, lv.gsd, max_px=cfg.query_max_px,
-                                 max_degradation=cfg.max_gsd_degradation)
-            return view, level
         _, tilt, yaw = R_to_attitude(R_wc)
         q_gsd = h / max(math.cos(math.radians(tilt)), 0.05) / camera.fx
-        size = q_gsd * min(camera.width, camera.height)
+        slant_size = q_gsd * min(camera.width, camera.height)
+        if cfg.geometry == 'rectify':
+            if cfg.view_extent == 'tile':
+                # A tile-sized square around the optical axis's ground point: the query then looks
+                # like a tile to the global descriptor (no black, trapezoid-shaped margins).
+                level = g.level_for_size(slant_size)
+                lv = g.levels[level]
+                view = rectify_query(image, camera, R_wc, h, lv.gsd, max_px=cfg.query_max_px,
+                                     max_degradation=cfg.max_gsd_degradation, size_m=lv.size_m,
+                                     centre=axis_ground_offset(R_wc, h))
+                return view, level
+            pts = footprint(camera, R_wc, h, cfg.max_gsd_degradation)
+            level = g.level_for_size(float(np.max(pts.max(axis=0) - pts.min(axis=0))))
+            view = rectify_query(image, camera, R_wc, h, g.levels[level].gsd, max_px=cfg.query_max_px,
+                                 max_degradation=cfg.max_gsd_degradation)
+            return view, level
+        size = slant_size
         level = g.level_for_size(size)
         lv = g.levels[level]
         return baseline_query(image, camera, yaw, tilt, h, lv.gsd, lv.tile_px), level

@@ -71,6 +71,17 @@ def ground_to_raw(ground_xy: np.ndarray, height: float, R_wc: np.ndarray, camera
     return uv.reshape(-1, 2)
 
 
+def axis_ground_offset(R_wc: np.ndarray, height: float, max_tilt_deg: float = 80.0) -> np.ndarray:
+    """Where the optical axis meets the ground plane, as an offset (east, north) from the nadir point;
+    beyond ``max_tilt_deg`` the axis is clamped so the point stays finite."""
+    z = np.asarray(R_wc, dtype=np.float64)[:, 2]
+    horiz = float(np.hypot(z[0], z[1]))
+    if horiz < 1e-9:
+        return np.zeros(2)
+    tilt = min(math.atan2(horiz, max(-z[2], 1e-9)), math.radians(max_tilt_deg))
+    return z[:2] / horiz * height * math.tan(tilt)
+
+
 def footprint(camera: Camera, R_wc: np.ndarray, height: float, max_degradation: float,
               grid: int = 33) -> np.ndarray:
     """Ground offsets (M, 2) of raw pixels whose ground resolution is within the allowed loss.
@@ -93,18 +104,20 @@ def footprint(camera: Camera, R_wc: np.ndarray, height: float, max_degradation: 
 
 
 def rectify_query(image: np.ndarray, camera: Camera, R_wc: np.ndarray, height: float, gsd: float, *,
-                  max_px: int, max_degradation: float = 4.0, size_m: float | None = None) -> QueryView:
+                  max_px: int, max_degradation: float = 4.0, size_m: float | None = None,
+                  centre=None) -> QueryView:
     """North-up, nadir-like view of the ground plane ``height`` below the camera.
 
-    The view covers the clipped footprint's bounding box (or a ``size_m`` square around its
-    centre) at ``gsd`` metres per pixel, coarsened if it would exceed ``max_px``.
+    The view covers the clipped footprint's bounding box, or a ``size_m`` square around ``centre``
+    (ground offset from the nadir point; default the footprint's centre), at ``gsd`` metres per
+    pixel, coarsened if it would exceed ``max_px``.
     """
     if not (math.isfinite(height) and height > 0.5):
         raise QueryGeometryError(f"height above ground {height!r} m is not usable for rectification")
     pts = footprint(camera, R_wc, height, max_degradation)
     lo, hi = pts.min(axis=0), pts.max(axis=0)
     if size_m is not None:
-        c = (lo + hi) / 2.0
+        c = (lo + hi) / 2.0 if centre is None else np.asarray(centre, dtype=np.float64)
         lo, hi = c - size_m / 2.0, c + size_m / 2.0
     extent = float(np.max(hi - lo))
     if extent / gsd > max_px:

@@ -27,7 +27,8 @@ from anyvisloc_ros.core import metrics
 from anyvisloc_ros.core.camera import Pose, attitude_to_R, R_to_attitude
 from anyvisloc_ros.core.localizer import Frame, Localizer, Prior, Result
 from anyvisloc_ros.core.refmap import ReferenceMap
-from anyvisloc_ros.data.anyvisloc import AnyVisLocFormatError, Sample, find_scenes, iter_samples, open_scene
+from anyvisloc_ros.data.anyvisloc import (AnyVisLocFormatError, Sample, find_scenes, is_views_folder, iter_samples,
+                                         open_scene, views_source)
 
 log = logging.getLogger(__name__)
 
@@ -41,11 +42,7 @@ def resolve_map(samples_dir: Path, map_arg: str | None) -> Path:
     """The reference scene for a folder of samples: --map, a source.json beside them, or the folder."""
     if map_arg:
         return Path(map_arg)
-    src = samples_dir / 'source.json'
-    if src.exists():
-        data = json.loads(src.read_text())
-        return (samples_dir / data['scene']).resolve() if not Path(data['scene']).is_absolute() else Path(data['scene'])
-    return samples_dir
+    return views_source(samples_dir) if is_views_folder(samples_dir) else samples_dir
 
 
 @dataclass(frozen=True)

@@ -31,7 +31,6 @@ import fnmatch
 import json
 import logging
 import math
-import re
 import shutil
 import sys
 from collections.abc import Iterator, Sequence
@@ -47,7 +46,7 @@ from anyvisloc_ros import interfaces as itf
 from anyvisloc_ros.core.camera import Camera, Pose, R_to_attitude, R_to_quat_xyzw, attitude_to_R
 from anyvisloc_ros.core.geo import GeoAnchor, GeoAnchorError
 from anyvisloc_ros.data.anyvisloc import (AnyVisLocFormatError, Sample, Scene, find_scenes, iter_samples,
-                                          open_scene, read_reference)
+                                          open_scene)
 from anyvisloc_ros.tools.bagio import TOPIC_REPLAY_INFO
 
 log = logging.getLogger(__name__)
@@ -380,30 +379,6 @@ def _open_range_map(scene, mode: str):
     return ReferenceMap.open_anyvisloc(scene.reference.path, mode=mode, memmap_threshold_px=2**62)
 
 
-_SAMPLE_FILE = re.compile(r'^L(?P<scene>\d+)_(?P<num>\d+)\.npz$')
-
-
-def _views_folder(folder: Path) -> Scene:
-    """A folder of views rendered from another scene (``anyvisloc synth --from-scene``): its
-    ``source.json`` names the scene whose reference (anchor, DSM) the samples belong to."""
-    src = folder / 'source.json'
-    try:
-        data = json.loads(src.read_text())
-        scene = Path(data['scene'])
-    except (OSError, ValueError, KeyError, TypeError) as e:
-        raise ReplayError(f"{src}: cannot read the 'scene' it names: {e}") from None
-    if not scene.is_absolute():
-        scene = folder / scene
-    try:
-        reference = read_reference(scene)
-    except AnyVisLocFormatError as e:
-        raise ReplayError(f"{src}: {e}") from None
-    found = [p for pattern in ('*.npz', '*/*.npz') for p in folder.glob(pattern) if _SAMPLE_FILE.match(p.name)]
-
-    def key(p: Path):
-        m = _SAMPLE_FILE.match(p.name)
-        return int(m['scene']), int(m['num']), p.name
-    return Scene(reference=reference, folder=folder, sample_paths=sorted(found, key=key))
 
 
 def resolve_scenes(sources: Sequence[Path | str]) -> list[Scene]:
@@ -414,10 +389,7 @@ def resolve_scenes(sources: Sequence[Path | str]) -> list[Scene]:
     for src in sources:
         src = Path(src)
         try:
-            if src.is_dir() and (src / 'source.json').is_file() and not any(src.glob('*_reference.json')):
-                found = [_views_folder(src)]
-            else:
-                found = [open_scene(d) for d in find_scenes(src)]
+            found = [open_scene(d) for d in find_scenes(src)]
         except AnyVisLocFormatError as e:
             raise ReplayError(str(e)) from None
         for scene in found:
