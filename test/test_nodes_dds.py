@@ -209,6 +209,8 @@ def system(tmp_path_factory):
     tmp = tmp_path_factory.mktemp('dds')
     scene = generate_town(TownSpec(seed=3, size_px=640, gsd=0.5, dsm_gsd=1.0), tmp / 'scene')
     refmap = open_map(scene, 'aerial')
+    # Another town: its views are "outside the map" for the localizer.
+    other_map = open_map(generate_town(TownSpec(seed=9, size_px=640, gsd=0.5, dsm_gsd=1.0), tmp / 'other'), 'aerial')
     anchor = GeoAnchor.from_geo_block(read_reference(scene).geo)
     env = dict(os.environ)
     domain = str(100 + os.getpid() % 100)
@@ -222,7 +224,8 @@ def system(tmp_path_factory):
     rclpy.init(context=ctx)
     tester = _Tester(ctx)
     procs: list[_Proc] = []
-    sys_ = {'tmp': tmp, 'scene': scene, 'refmap': refmap, 'anchor': anchor, 'env': env, 'tester': tester,
+    sys_ = {'tmp': tmp, 'scene': scene, 'refmap': refmap, 'other_map': other_map, 'anchor': anchor, 'env': env,
+            'tester': tester,
             'procs': procs, 'descriptor': descriptor, 'cache': tmp / 'cache'}
     try:
         yield sys_
@@ -238,6 +241,15 @@ def system(tmp_path_factory):
                 os.environ[k] = v
         if os.environ.get('ANYVISLOC_KEEP_DDS_LOGS'):
             shutil.copytree(tmp, os.environ['ANYVISLOC_KEEP_DDS_LOGS'], dirs_exist_ok=True)
+
+
+def _water(h: int, w: int) -> np.ndarray:
+    """Open water: a dark blue-green surface with faint ripples and glare, nothing to match."""
+    rng = np.random.default_rng(7)
+    yy, xx = np.mgrid[0:h, 0:w]
+    ripple = 6.0 * np.sin(xx / 7.0 + 0.3 * np.sin(yy / 11.0)) + rng.normal(0, 2.0, (h, w))
+    base = np.array([30.0, 70.0, 85.0])
+    return np.clip(base[None, None, :] + ripple[..., None], 0, 255).astype(np.uint8)
 
 
 def _trajectory(refmap, n: int):
@@ -316,6 +328,12 @@ def test_localization_over_dds(system):
         'nan_quaternion': dict(imu_msgs=[_imu_quat(float('nan'), 0.0, 0.0, 1.0)]),
         'non_unit_quaternion': dict(imu_msgs=[_imu_quat(0.0, 0.0, 0.6, 1.3)]),
         'sky': dict(image_msg=conv.rgb_to_compressed_msg(np.full((240, 320, 3), (120, 160, 220), np.uint8))),
+        'wrong_encoding': dict(image_msg=CompressedImage(format='h264', data=bytes(
+            conv.rgb_to_compressed_msg(render_view(refmap, CAMERA, poses[good]).image).data))),
+        'zero_size_image': dict(image_msg=conv.rgb_to_compressed_msg(np.zeros((1, 1, 3), np.uint8))),
+        'water': dict(image_msg=conv.rgb_to_compressed_msg(_water(240, 320))),
+        'off_map': dict(image_msg=conv.rgb_to_compressed_msg(render_view(system['other_map'], CAMERA,
+                                                                          poses[good]).image)),
     }
     for name, case in bad_cases.items():
         ts += 1.0
@@ -336,9 +354,10 @@ def test_localization_over_dds(system):
            'the out-of-order frame counted', procs)
     assert t.fix_at(ts - 0.5) is None
 
-    # 6. The next good frames localize again.
+    # 6. The next good frames localize again (the first frames of the pass above, which the core
+    # localizes; this checks recovery, not accuracy).
     ok = 0
-    for k in range(good + 1, good + 4):
+    for k in range(0, 3):
         ts += 1.0
         t.send(ts, frames[k], imu_R[k], poses[k].C[2])
         fix = t.wait(lambda: t.fix_at(ts), 30, f'the fix of good frame {k} after the bad ones', procs)
@@ -348,7 +367,8 @@ def test_localization_over_dds(system):
             ok += 1
     assert ok >= 2, loc.log()[-3000:]
     log = loc.log()
-    for reason in ('no_camera_info', 'corrupt_image', 'empty_image', 'bad_attitude', 'image_out_of_order'):
+    for reason in ('no_camera_info', 'corrupt_image', 'empty_image', 'bad_attitude', 'image_out_of_order',
+                   'bad_encoding'):
         assert reason in log, f"{reason} not logged"
     assert gal.p.poll() is None and loc.p.poll() is None
 

@@ -80,6 +80,12 @@ _RAW_ENCODINGS = {  # encoding -> (channels, cv2 conversion to RGB or None)
 def decode_compressed(msg: CompressedImage) -> np.ndarray:
     """CompressedImage (jpeg/png, any image_transport ``format`` string) -> RGB uint8."""
     data = msg.data
+    fmt = (msg.format or '').lower()
+    # image_transport formats read "jpeg", "png" or "<enc>; jpeg compressed <enc>"; anything else
+    # (h264, theora, ...) is a video codec that this node does not decode.
+    if fmt and not any(k in fmt for k in ('jpeg', 'jpg', 'png')):
+        raise InputError('bad_encoding', f"CompressedImage format {msg.format!r} is not JPEG or PNG "
+                                         "(video transports such as h264 or theora are not supported)")
     if len(data) == 0:
         raise InputError('empty_image', f"CompressedImage (format {msg.format!r}) has no data")
     buf = np.frombuffer(bytes(data) if not isinstance(data, (bytes, bytearray)) else data, dtype=np.uint8)
