@@ -56,7 +56,7 @@ class GalleryConfig:
 
 @dataclass
 class GateConfig:
-    min_inliers: int = _f(25, "Fewest PnP inliers for a FIX.", lo=4)
+    min_inliers: int = _f(35, "Fewest PnP inliers for a FIX.", lo=4)
     min_inlier_ratio: float = _f(0.10, "Fewest inliers / matches for a FIX.", lo=0.0, hi=1.0)
     max_reproj_rms_px: float = _f(5.0, "Largest inlier reprojection RMS (raw pixels) for a FIX.", lo=0.1)
     max_attitude_error_deg: float = _f(10.0, "Largest angle between PnP and IMU camera attitude.", lo=0.1, hi=180.0)
@@ -99,7 +99,7 @@ class LocalizerConfig:
     refine: str = _f('sqpnp', "Refit on the inliers: sqpnp, lm or none.", choices=('sqpnp', 'lm', 'none'))
     covariance_scale: float = _f(1.0, "Inflation of the Jacobian covariance, calibrated by NEES (docs).", lo=0.01)
     sigma_floor_m: float = _f(0.5, "Floor on the horizontal 1-sigma (DSM and map georeferencing error).", lo=0.0)
-    sigma_gsd_px: float = _f(1.5, "Horizontal 1-sigma added in view pixels (matching error scales with the GSD).",
+    sigma_gsd_px: float = _f(2.5, "Horizontal 1-sigma added in view pixels (matching error scales with the GSD).",
                              lo=0.0)
     gates: GateConfig = field(default_factory=GateConfig)
 

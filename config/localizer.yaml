@@ -155,9 +155,9 @@ localizer:
     # Floor on the horizontal 1-sigma (DSM and map georeferencing error).
     localizer.sigma_floor_m: 0.5
     # Horizontal 1-sigma added in view pixels (matching error scales with the GSD).
-    localizer.sigma_gsd_px: 1.5
+    localizer.sigma_gsd_px: 2.5
     # Fewest PnP inliers for a FIX.
-    localizer.gates.min_inliers: 25
+    localizer.gates.min_inliers: 35
     # Fewest inliers / matches for a FIX.
     localizer.gates.min_inlier_ratio: 0.1
     # Largest inlier reprojection RMS (raw pixels) for a FIX.
