@@ -116,6 +116,9 @@ localizer:
     gallery.cache_dir: ''
     # Query geometry: 'rectify' (ground-plane homography, ours) or 'baseline' (paper).
     localizer.geometry: rectify
+    # rectify: a tile-sized square around the optical axis ('tile') or the whole clipped footprint
+    # ('footprint'). One of: tile, footprint.
+    localizer.view_extent: tile
     # Attitude prior used: yaw+pitch, pitch only, or none.
     localizer.prior: yp
     # Candidate choice: top1, topn (re-rank by inliers), all, or none (direct search).
