@@ -355,3 +355,16 @@ def test_lighterglue_keypoint_truncation_bounds_shapes(texture):
     assert len(m) > 100 and m.idx[:, 1].max() < 1000
     kept_b = np.sort(np.argsort(-b.scores, kind='stable')[:768])
     assert np.all(np.isin(m.idx[:, 1], kept_b))
+
+
+@pytest.mark.models
+@pytest.mark.parametrize('name', ['xfeat', 'aliked_n16rot'])
+def test_blank_image_gives_empty_features(name):
+    """A blank tile (no-data border, water) must give empty features, not an exception."""
+    from anyvisloc_ros.core.onnx_models import ModelError
+    try:
+        ext = create_extractor(name, FeatureConfig(max_size=None, top_k=2048))
+    except ModelError as e:
+        pytest.skip(f"{e}")
+    f = ext.extract(np.zeros((256, 256, 3), np.uint8))
+    assert f.descriptors.ndim == 2 and len(f.descriptors) == len(f.keypoints)

@@ -312,7 +312,8 @@ class OnnxExtractor:
         kp = np.asarray(out['keypoints'], np.float32).reshape(-1, 2)
         sc = np.asarray(out['scores'], np.float32).reshape(-1)
         desc = np.asarray(out['descriptors'], np.float32)
-        desc = desc.reshape(len(kp), -1)
+        # A blank tile (no-data border, water, sky) yields no keypoints: empty, not an error.
+        desc = desc.reshape(len(kp), -1) if len(kp) else np.zeros((0, int(self.spec.descriptor_dim or 1)), np.float32)
         keep = prep.inside(kp) & np.isfinite(kp).all(axis=1) & np.isfinite(sc)
         feats = Features(prep.to_original(kp[keep]), sc[keep], desc[keep], prep.original_size, self.kind)
         return feats.top(self.cfg.top_k) if self.cfg.top_k else feats
