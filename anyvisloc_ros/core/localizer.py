@@ -45,6 +45,7 @@ class Reason(str, Enum):
     NO_CANDIDATES = 'no_candidates'
     FEW_MATCHES = 'few_matches'
     PNP_FAILED = 'pnp_failed'
+    NO_CONSISTENT_CANDIDATE = 'no_consistent_candidate'
     FEW_INLIERS = 'few_inliers'
     LOW_INLIER_RATIO = 'low_inlier_ratio'
     HIGH_REPROJECTION = 'high_reprojection_error'
@@ -459,8 +460,15 @@ class Localizer:
         res = Result(Status.NO_FIX, None, candidates=candidates, retrieved=retrieved, level=level,
                      n_matches=best.n_matches, n_inliers=best.n_inliers, reproj_rms=best.reproj_rms)
         if best.solution is None:
-            res.reason = Reason.FEW_MATCHES if best.n_matches < 6 else Reason.PNP_FAILED
-            res.detail = f"best candidate: {best.n_matches} matches, no PnP solution"
+            if best.n_matches < 6:
+                res.reason, res.detail = Reason.FEW_MATCHES, f"best candidate: {best.n_matches} matches"
+            elif all(0 <= c.n_agree < max(6, cfg.gates.min_inliers // 2) for c in candidates):
+                # Every retrieved tile failed the 2D check: most likely the right tile was not retrieved.
+                res.reason = Reason.NO_CONSISTENT_CANDIDATE
+                res.detail = (f"no candidate's matches agree on one 2D similarity (best: "
+                              f"{max(c.n_agree for c in candidates)} of {best.n_matches}); retrieval missed?")
+            else:
+                res.reason, res.detail = Reason.PNP_FAILED, f"best candidate: {best.n_matches} matches, no PnP solution"
             return res
         sol = best.solution
         res.pose = sol.pose
