@@ -22,7 +22,8 @@ from anyvisloc_ros.core.camera import Camera, Pose, R_to_attitude, angle_between
 from anyvisloc_ros.core.geo import GeoAnchor
 from anyvisloc_ros.data.anyvisloc import MapMode, read_sample, sample_from_pose, write_reference, write_sample
 from anyvisloc_ros.tools import bagio
-from anyvisloc_ros.tools.replay import TOPIC_REPLAY_INFO, perturb_attitude
+from anyvisloc_ros.core.camera import perturb_attitude
+from anyvisloc_ros.tools.replay import TOPIC_REPLAY_INFO
 
 W, H = 64, 48
 MAP_PX, MAP_RES = 400, 0.5          # 200 m x 200 m map

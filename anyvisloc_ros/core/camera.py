@@ -82,6 +82,14 @@ def R_to_attitude(R_wc: np.ndarray) -> tuple[float, float, float]:
     return float(roll), float(tilt), float(yaw % 360.0)
 
 
+def perturb_attitude(R_wc: np.ndarray, d_yaw_deg: float, d_pitch_deg: float) -> np.ndarray:
+    """The camera rotation with its optical axis tilted ``d_pitch`` further from nadir and turned
+    ``d_yaw`` clockwise about the vertical; roll about the optical axis is kept.  The prior-noise
+    model of the replayer and the evaluator."""
+    roll, tilt, yaw = R_to_attitude(R_wc)
+    return attitude_to_R(roll, tilt + float(d_pitch_deg), yaw + float(d_yaw_deg))
+
+
 def optical_axis_tilt_heading(R_wc: np.ndarray) -> tuple[float, float]:
     """Tilt from nadir and heading (clockwise from north) of the optical axis, degrees."""
     _, tilt, yaw = R_to_attitude(R_wc)

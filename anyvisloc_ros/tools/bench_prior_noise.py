@@ -2,7 +2,7 @@
 
 Yaw sigma in {0, 5, 10, 20, 30, 50, 60} deg (pitch exact), then pitch sigma in
 {0, 3, 5, 7, 10, 20, 30} deg (yaw exact), each on the same samples with the same seed.  The
-noise model is the replayer's (``perturb_attitude``): tilt and heading of the optical axis.
+noise model is the replayer's (``core.camera.perturb_attitude``): tilt and heading of the optical axis.
 """
 from __future__ import annotations
 

@@ -24,7 +24,7 @@ import numpy as np
 
 from anyvisloc_ros.config import ConfigError, Config, build_config, load_yaml, to_dict, unflatten
 from anyvisloc_ros.core import metrics
-from anyvisloc_ros.core.camera import Pose, attitude_to_R, R_to_attitude
+from anyvisloc_ros.core.camera import Pose, R_to_attitude, perturb_attitude
 from anyvisloc_ros.core.localizer import Frame, Localizer, Prior, Result
 from anyvisloc_ros.core.refmap import ReferenceMap
 from anyvisloc_ros.data.anyvisloc import (AnyVisLocFormatError, Sample, find_scenes, is_views_folder, iter_samples,
@@ -55,9 +55,9 @@ class PriorNoise:
 
 def make_prior(sample: Sample, refmap: ReferenceMap, noise: PriorNoise, rng: np.random.Generator,
                altitude_ref: str = 'datum') -> Prior:
-    roll, tilt, yaw = R_to_attitude(sample.pose.R)
-    yaw += rng.normal(0.0, noise.yaw_deg) if noise.yaw_deg > 0 else 0.0
-    tilt = float(np.clip(tilt + (rng.normal(0.0, noise.pitch_deg) if noise.pitch_deg > 0 else 0.0), 0.0, 89.0))
+    d_yaw = rng.normal(0.0, noise.yaw_deg) if noise.yaw_deg > 0 else 0.0
+    d_pitch = rng.normal(0.0, noise.pitch_deg) if noise.pitch_deg > 0 else 0.0
+    R_prior = perturb_attitude(sample.pose.R, d_yaw, d_pitch)
     C = sample.pose.C
     if altitude_ref == 'agl':
         ground = refmap.dsm_height(C[None, :2])[0]
@@ -70,7 +70,7 @@ def make_prior(sample: Sample, refmap: ReferenceMap, noise: PriorNoise, rng: np.
         pos = C[:2] + rng.normal(0.0, noise.position_m, 2) if noise.position_m > 0 else C[:2].copy()
         s = max(noise.position_m, 1.0)
         cov = np.eye(2) * s * s
-    return Prior(attitude=attitude_to_R(roll, tilt, yaw), altitude=alt, altitude_ref=altitude_ref,
+    return Prior(attitude=R_prior, altitude=alt, altitude_ref=altitude_ref,
                  position=pos, position_cov=cov)
 
 

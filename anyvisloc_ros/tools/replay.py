@@ -43,7 +43,7 @@ import numpy as np
 from pyproj.exceptions import ProjError
 
 from anyvisloc_ros import interfaces as itf
-from anyvisloc_ros.core.camera import Camera, Pose, R_to_attitude, R_to_quat_xyzw, attitude_to_R
+from anyvisloc_ros.core.camera import Camera, Pose, R_to_quat_xyzw, perturb_attitude
 from anyvisloc_ros.core.geo import GeoAnchor, GeoAnchorError
 from anyvisloc_ros.data.anyvisloc import (AnyVisLocFormatError, Sample, Scene, find_scenes, iter_samples,
                                           open_scene)
@@ -192,14 +192,6 @@ def parse_anchor(text: str) -> GeoAnchor:
 # ---------------------------------------------------------------------------------------------
 # the per-sample physics (no ROS types): what each message says
 # ---------------------------------------------------------------------------------------------
-
-def perturb_attitude(R_wc: np.ndarray, d_yaw_deg: float, d_pitch_deg: float) -> np.ndarray:
-    """The camera rotation with its optical axis tilted ``d_pitch`` further from nadir (about the
-    horizontal axis across the heading) and turned ``d_yaw`` clockwise about the vertical.  Roll
-    about the optical axis is kept.  The same parametrization as the evaluator's prior noise."""
-    roll, tilt, yaw = R_to_attitude(R_wc)
-    return attitude_to_R(roll, tilt + float(d_pitch_deg), yaw + float(d_yaw_deg))
-
 
 def camera_info_fields(camera: Camera) -> tuple[str, np.ndarray]:
     """(distortion_model, D) for CameraInfo.  OpenCV's 4/5 coefficients are plumb_bob (padded to
