@@ -387,6 +387,10 @@ def _png_memmap(path: Path, shape: tuple[int, int], cache_dir: Path) -> tuple[np
         log.warning("cache %s is unusable; rebuilding it", out)
     log.info("converting %s (%d x %d px) into a memory-mappable cache %s (once)", path, w, h, out)
     tmp = out.with_name(out.name + f".tmp{os.getpid()}")
+    import rasterio
+    # GDAL's block cache defaults to 5 % of RAM; a strip-by-strip copy needs none of it.
+    env = rasterio.Env(GDAL_CACHEMAX=64)
+    env.__enter__()
     ds = _open_rasterio(path, 'map image')
     try:
         if (ds.height, ds.width) != (h, w):
@@ -405,6 +409,7 @@ def _png_memmap(path: Path, shape: tuple[int, int], cache_dir: Path) -> tuple[np
         raise
     finally:
         ds.close()
+        env.__exit__(None, None, None)
     for stale in cache_dir.glob(f"{path.stem}-{tag}-*.rgb.npy"):
         if stale != out:
             stale.unlink(missing_ok=True)
