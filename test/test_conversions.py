@@ -4,14 +4,13 @@ import math
 import py_compile
 from pathlib import Path
 
-import cv2
 import numpy as np
 import pytest
 
 pytest.importorskip('rclpy', reason='the ROS message packages (ros-jazzy-common-interfaces) are not installed')
 
 from geometry_msgs.msg import PointStamped  # noqa: E402
-from sensor_msgs.msg import CameraInfo, CompressedImage, Image, Imu, NavSatFix, NavSatStatus, Range  # noqa: E402
+from sensor_msgs.msg import CompressedImage, Image, Imu, NavSatFix, NavSatStatus, Range  # noqa: E402
 
 from anyvisloc_ros import interfaces as itf  # noqa: E402
 from anyvisloc_ros.config import ConfigError  # noqa: E402

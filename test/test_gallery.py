@@ -10,7 +10,6 @@ import logging
 import math
 import zipfile
 
-import cv2
 import numpy as np
 import pytest
 

@@ -11,7 +11,6 @@ import pytest
 import rasterio
 from rasterio.transform import Affine
 
-from anyvisloc_ros.core.geo import GeoAnchor
 from anyvisloc_ros.core.refmap import RasterGrid, ReferenceMap, RefMapError
 from anyvisloc_ros.data.anyvisloc import AnyVisLocFormatError, MapMode, write_reference
 

@@ -31,7 +31,6 @@ import numpy as np
 import pyproj
 from pyproj.enums import TransformDirection
 
-from anyvisloc_ros.core.camera import local_to_map, map_to_local  # noqa: F401  (re-exported)
 from anyvisloc_ros.data.anyvisloc import AnyVisLocFormatError
 
 WGS84 = 'EPSG:4326'

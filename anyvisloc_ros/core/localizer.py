@@ -79,12 +79,6 @@ class Prior:
     position: np.ndarray | None = None       # map (x, y)
     position_cov: np.ndarray | None = None   # 2x2, m^2
 
-    @classmethod
-    def from_camera_attitude(cls, roll_deg: float, tilt_deg: float, yaw_deg: float, altitude: float,
-                             altitude_ref: str = 'agl', position=None, position_cov=None) -> Prior:
-        return cls(attitude=attitude_to_R(roll_deg, tilt_deg, yaw_deg), altitude=float(altitude),
-                   altitude_ref=altitude_ref, position=position, position_cov=position_cov)
-
     @property
     def camera_R(self) -> np.ndarray | None:
         return None if self.attitude is None else np.asarray(self.attitude) @ np.asarray(self.mount)
@@ -211,15 +205,12 @@ class Localizer:
         self._ground_median = float(np.nanmedian(gallery.heights)) if np.any(np.isfinite(gallery.heights)) else 0.0
         self._last_fix: tuple[float, np.ndarray] | None = None
         self._jump_rejections = 0
-        probe = None
-        if gallery.has_features and len(gallery):
-            probe = gallery.feature_kind
-        if probe and getattr(extractor, 'kind', probe) != probe and not probe.startswith(extractor.name):
-            log.warning("gallery features are %r but the extractor is %r: tiles will be re-extracted",
-                        probe, extractor.name)
-            self._use_cached = False
-        else:
-            self._use_cached = gallery.has_features
+        # Cached tile features are only usable when they come from this extractor's family.
+        kind = getattr(extractor, 'kind', gallery.feature_kind)
+        self._use_cached = gallery.has_features and gallery.feature_kind == kind
+        if gallery.has_features and not self._use_cached:
+            log.warning("gallery features are %r but the extractor gives %r: tiles will be re-extracted",
+                        gallery.feature_kind, kind)
 
     def reset(self):
         """Forget the last fix (e.g. after a relocalization request)."""
@@ -313,8 +304,7 @@ class Localizer:
             if prior.position_cov is not None:
                 sig = math.sqrt(max(np.linalg.eigvalsh(np.asarray(prior.position_cov)).max(), 0.0))
             radius = 3.0 * sig + self.gallery.levels[level].size_m
-        d = np.linalg.norm(self.gallery.centres[pool] - centre, axis=1)
-        return pool[d <= radius]
+        return self.gallery.tiles_near(centre, radius, level=level)
 
     def _agreement_2d(self, q_xy: np.ndarray, t_xy: np.ndarray, tile_px: int) -> int | None:
         """Matches agreeing on one 2D similarity between the rectified view and the tile (RANSAC,

@@ -192,7 +192,6 @@ class _RasterioRaster:
     """A GeoTIFF (or any GDAL raster) read through windows; one handle, reads under a lock."""
 
     def __init__(self, kind: str, path: Path, dataset):
-        import rasterio  # noqa: F401  (kept local: rasterio pulls in GDAL)
         self.kind, self.path, self.files = kind, path, (path,)
         self._ds, self._lock = dataset, threading.Lock()
         self._full, self._full_lock = None, threading.Lock()

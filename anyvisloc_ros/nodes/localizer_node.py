@@ -237,9 +237,7 @@ class LocalizerNode(Node):
         except conv.InputError as e:
             self._bad_input(e.reason, str(e))
             return
-        r = self.attitudes.push(conv.stamp_to_sec(msg.header.stamp), R)
-        if not r.accepted:
-            self._bad_input('imu_out_of_order', f"Imu {r.reason}")
+        self._push(self.attitudes, msg, R, 'imu', 'Imu')
 
     def _on_altitude(self, msg):
         try:
@@ -247,9 +245,12 @@ class LocalizerNode(Node):
         except conv.InputError as e:
             self._bad_input(e.reason, str(e))
             return
-        r = self.altitudes.push(conv.stamp_to_sec(msg.header.stamp), z)
+        self._push(self.altitudes, msg, z, 'altitude', 'altitude')
+
+    def _push(self, buffer, msg, value, key: str, what: str):
+        r = buffer.push(conv.stamp_to_sec(msg.header.stamp), value)
         if not r.accepted:
-            self._bad_input('altitude_out_of_order', f"altitude {r.reason}")
+            self._bad_input(f'{key}_out_of_order', f"{what} {r.reason}")
 
     def _on_odometry(self, msg: Odometry):
         if msg.header.frame_id != self.p['map_frame']:

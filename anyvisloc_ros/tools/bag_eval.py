@@ -241,17 +241,16 @@ def evaluate_bag(bag: Path, cfg: Config, out: Path, *, map_path: str, mode: str 
                                           'rate': rate, 'map': str(map_path), 'map_mode': mode})
     summary['latency_dds_ms'] = ({'p50': float(np.percentile(lat, 50)), 'p95': float(np.percentile(lat, 95))}
                                  if lat else {})
-    del summary['accuracy_ungated']  # the nodes publish only gated output
+    # The nodes publish gated output only; each record's error_ungated_m equals error_m, so the
+    # summary's ungated accuracy is the gated one.
     from anyvisloc_ros.core.refmap import ReferenceMap
     refmap = None
     try:
         refmap = ReferenceMap.open(Path(map_path), mode=mode)
     except Exception:  # the plot backdrop is optional
         pass
-    summary_u = dict(summary)
-    summary_u['accuracy_ungated'] = summary['accuracy']
-    ev.write_report(out, records, summary_u, refmap)
-    return summary_u
+    ev.write_report(out, records, summary, refmap)
+    return summary
 
 
 def _is_dataset_replay(bag: Path) -> bool:
