@@ -38,12 +38,14 @@ def run(args) -> int:
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     rows = []
+    localizers: dict = {}   # one gallery load for all noise levels: only the priors change
     grid = [('yaw', s, (s, 0.0, 0.0)) for s in args.yaw] + [('pitch', s, (0.0, s, 0.0)) for s in args.pitch if s]
     t0 = time.perf_counter()
     for axis, sigma, noise in grid:
         ns = argparse.Namespace(map=args.map, mode=args.mode, prior_noise=noise, position_prior=-1.0,
                                 altitude_ref='datum', seed=0)
-        records, summary, _, _ = ev.run_config(f"{axis}{sigma:g}", cfg, scenes, ns, progress=not args.no_progress)
+        records, summary, _, _ = ev.run_config(f"{axis}{sigma:g}", cfg, scenes, ns, progress=not args.no_progress,
+                                                    localizers=localizers)
         acc = summary['accuracy_ungated']
         accf = summary['accuracy']
         rows.append({'axis': axis, 'sigma_deg': sigma, 'samples': summary['samples'],

@@ -313,7 +313,9 @@ def collect_sample_paths(root: Path, limit: int | None) -> list[tuple[Path, list
     return out
 
 
-def run_config(name: str, cfg: Config, scenes, args, progress: bool = True):
+def run_config(name: str, cfg: Config, scenes, args, progress: bool = True, localizers: dict | None = None):
+    """Localize and score every sample.  ``localizers`` (map path -> (refmap, Localizer)) lets a caller
+    that runs one config many times (the prior-noise study) build each map's gallery and models once."""
     from tqdm import tqdm
 
     from anyvisloc_ros.core.pipeline import make_localizer, open_map
@@ -324,9 +326,15 @@ def run_config(name: str, cfg: Config, scenes, args, progress: bool = True):
     refmap = None
     for scene_dir, paths in scenes:
         map_path = resolve_map(scene_dir, args.map)
-        refmap = open_map(map_path, args.mode)
         t0 = time.perf_counter()
-        loc = make_localizer(refmap, cfg, progress=progress)
+        key = (str(map_path), args.mode)
+        if localizers is not None and key in localizers:
+            refmap, loc = localizers[key]
+        else:
+            refmap = open_map(map_path, args.mode)
+            loc = make_localizer(refmap, cfg, progress=progress)
+            if localizers is not None:
+                localizers[key] = (refmap, loc)
         build_s = time.perf_counter() - t0
         rng = np.random.default_rng(args.seed)
         for path, item in tqdm(iter_samples(paths), total=len(paths), desc=f"{name} {scene_dir.name}",
