@@ -78,6 +78,10 @@ class LocalizerConfig:
     strategy: str = _f('topn', "Candidate choice: top1, topn (re-rank by inliers), all, or none (direct search).",
                        choices=('top1', 'topn', 'all', 'none'))
     top_n: int = _f(5, "Candidates matched for 'topn'.", lo=1, hi=100)
+    shortlist: int = _f(100, "rectify + topn: retrieved tiles screened by a cheap 2D-agreement check (MNN on the "
+                            "strongest keypoints); the top_n best-agreeing are matched in full (0 = off: the "
+                            "top_n retrieved are).", lo=0, hi=2000)
+    shortlist_keypoints: int = _f(256, "Keypoints per image in the shortlist screen.", lo=32, hi=8192)
     extractor: str = _f('xfeat', "Local features: xfeat, aliked_n16rot, aliked_t16, sift, orb.",
                         choices=('xfeat', 'aliked_n16rot', 'aliked_t16', 'sift', 'orb'))
     matcher: str = _f('mnn', "Matcher: mnn, lighterglue (xfeat), lightglue (aliked), ratio (sift), hamming (orb).",
@@ -101,6 +105,9 @@ class LocalizerConfig:
     sigma_floor_m: float = _f(0.5, "Floor on the horizontal 1-sigma (DSM and map georeferencing error).", lo=0.0)
     sigma_gsd_px: float = _f(2.5, "Horizontal 1-sigma added in view pixels (matching error scales with the GSD).",
                              lo=0.0)
+    sigma_dsm_fraction: float = _f(0.15, "Horizontal 1-sigma added per metre of DSM cell size (a coarse DSM "
+                                          "misplaces roof and tree heights; calibrated on a 30 m satellite DSM).",
+                                   lo=0.0)
     gates: GateConfig = field(default_factory=GateConfig)
 
 
@@ -114,9 +121,11 @@ class Config:
 #: Documented presets: 'fast' meets the latency targets, 'accurate' the accuracy ones.
 PRESETS: dict[str, dict] = {
     'fast': {'localizer': {'extractor': 'xfeat', 'matcher': 'mnn', 'top_k': 2048, 'query_max_px': 640,
-                           'top_n': 5}},
+                           'top_n': 5, 'shortlist': 100}},
+    # The screen covers the whole tile level (up to 2000 tiles): about 1 s more at low altitude.
     'accurate': {'localizer': {'extractor': 'xfeat', 'matcher': 'mnn', 'refine_matcher': 'lighterglue',
-                               'refine_top': 2, 'top_k': 2048, 'query_max_px': 640, 'top_n': 10}},
+                               'refine_top': 2, 'top_k': 2048, 'query_max_px': 640, 'top_n': 10,
+                               'shortlist': 2000}},
     # LighterGlue on every one of the top-5 candidates: the slow upper bound of 'accurate'.
     'accurate-full': {'localizer': {'extractor': 'xfeat', 'matcher': 'lighterglue', 'top_k': 2048,
                                     'query_max_px': 640, 'top_n': 5}},

@@ -80,6 +80,11 @@ gallery:
     localizer.strategy: topn
     # Candidates matched for 'topn'.
     localizer.top_n: 5
+    # rectify + topn: retrieved tiles screened by a cheap 2D-agreement check (MNN on the strongest
+    # keypoints); the top_n best-agreeing are matched in full (0 = off: the top_n retrieved are).
+    localizer.shortlist: 100
+    # Keypoints per image in the shortlist screen.
+    localizer.shortlist_keypoints: 256
     # Local features: xfeat, aliked_n16rot, aliked_t16, sift, orb.
     localizer.extractor: xfeat
     # Matcher: mnn, lighterglue (xfeat), lightglue (aliked), ratio (sift), hamming (orb).
@@ -114,6 +119,9 @@ gallery:
     localizer.sigma_floor_m: 0.5
     # Horizontal 1-sigma added in view pixels (matching error scales with the GSD).
     localizer.sigma_gsd_px: 2.5
+    # Horizontal 1-sigma added per metre of DSM cell size (a coarse DSM misplaces roof and tree
+    # heights; calibrated on a 30 m satellite DSM).
+    localizer.sigma_dsm_fraction: 0.15
     # Fewest PnP inliers for a FIX.
     localizer.gates.min_inliers: 35
     # Fewest inliers / matches for a FIX.

@@ -135,6 +135,28 @@ def test_mnn_recovers_a_permutation_and_drops_non_mutual():
     assert strict.idx.tolist() == [[0, 0]]
 
 
+def test_batched_mnn_equals_one_matcher_call_per_block():
+    rng = np.random.default_rng(3)
+    q = rng.normal(size=(300, 64)).astype(np.float32)
+    q /= np.linalg.norm(q, axis=1, keepdims=True)
+    blocks = []
+    for n in (512, 37, 0, 300):
+        b = rng.normal(size=(n, 64)).astype(np.float32)
+        if n >= 300:   # plant true pairs among the noise
+            b[:150] = q[:150] + 0.05 * rng.normal(size=(150, 64))
+        b /= np.maximum(np.linalg.norm(b, axis=1, keepdims=True), 1e-9)
+        blocks.append(b.astype(np.float16))
+    got = F.mutual_nearest_batch(q, blocks)
+    m = F.MnnMatcher()
+    fq = Features(np.zeros((300, 2)), np.zeros(300), q, (64, 64), 'x')
+    for b, idx in zip(blocks, got):
+        fb = Features(np.zeros((len(b), 2)), np.zeros(len(b)), b, (64, 64), 'x')
+        want = m.match(fq, fb).idx
+        assert np.array_equal(idx, want)
+    assert len(got[0]) >= 150 and len(got[3]) >= 150 and len(got[2]) == 0
+    assert F.mutual_nearest_batch(q[:0], blocks)[0].shape == (0, 2)
+
+
 def test_mnn_is_fast_enough_shape_wise_on_4k():
     # 4096 x 4096: a matrix product and two arg-max passes; checks shape handling, not time
     rng = np.random.default_rng(2)

@@ -158,11 +158,16 @@ def test_cache_round_trip_with_features(refmap, feature_gallery):
     loaded = Gallery.load(path, expected=g.key)
     assert_same_gallery(g, loaded)
     assert loaded.manifest() == g.manifest()
-    # cached tile features are the extractor's output on the tile image
+    # cached tile features are the extractor's output on the tile image, stored strongest first
     tid = len(g) // 2
     f = loaded.tile_features(tid)
     direct = ext.extract(read_tile(refmap, g.centres[tid], g.levels[int(g.level_of[tid])]))
+    direct = direct.subset(np.argsort(-direct.scores, kind='stable'))
+    assert len(f) > 10 and np.all(np.diff(f.scores) <= 0)
     np.testing.assert_allclose(f.keypoints, direct.keypoints, atol=1e-4)
+    top = loaded.tile_features(tid, limit=10)     # the shortlist screen's slice: the 10 strongest
+    assert len(top) == 10 and np.array_equal(top.keypoints, direct.top(10).keypoints)
+    assert len(loaded.tile_features(tid, limit=10 ** 6)) == len(f)
     np.testing.assert_allclose(f.descriptors, direct.descriptors, atol=2e-3)  # cached as float16
     # descriptors are L2-normalized, and heights are the DSM at the tile centres
     np.testing.assert_allclose(np.linalg.norm(loaded.descriptors, axis=1), 1.0, atol=1e-5)

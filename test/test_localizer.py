@@ -130,6 +130,44 @@ def test_topn_with_position_prior(scene, view):
     assert len(res.candidates) <= 5 and res.retrieved
 
 
+class _FixedQuery:
+    """A global descriptor whose every query is [1, 0]: with the gallery descriptors below, the
+    retrieval ranks tiles by their distance from the truth, farthest first."""
+
+    model_id = 'fixed'
+
+    def describe(self, image):
+        return np.array([1.0, 0.0], np.float32)
+
+
+def test_shortlist_screen_finds_a_tile_retrieval_ranked_last(scene):
+    import dataclasses
+
+    x, y, agl, tilt, yaw = VIEWS[2]
+    pose = scene.pose((x, y), agl, tilt, yaw)
+    frame = scene.frame(pose)
+    prior = Prior(attitude=pose.R, altitude=agl)   # no position prior: the whole level is searched
+    g = scene.gallery
+    d = np.linalg.norm(g.centres - pose.C[:2], axis=1)
+    a = d / d.max()
+    gallery = dataclasses.replace(g, descriptors=np.stack([a, np.sqrt(1 - a * a)], axis=1).astype(np.float32))
+
+    def run(shortlist):
+        cfg = build_config({'localizer': {**BASE, 'strategy': 'topn', 'top_n': 3, 'search_radius_m': 0.0,
+                                          'shortlist': shortlist}}).localizer
+        return Localizer(scene.refmap, gallery, _FixedQuery(), scene.extractor, scene.matcher, cfg).localize(frame,
+                                                                                                            prior)
+
+    res = run(0)
+    pool = g.tiles_of_level(res.level)
+    assert len(pool) > 20     # a real search, not a handful of tiles
+    assert not res.ok and res.detail   # the three farthest tiles: no fix, and above all no wrong one
+    res = run(len(pool))
+    check_fix(res, pose, 'screened shortlist')
+    assert 'screen' in res.timings_ms and len(res.candidates) == 3
+    assert res.candidates[0].rank >= len(pool) - 10   # it came from the bottom of the retrieval list
+
+
 def test_baseline_geometry_runs(scene):
     x, y, agl, tilt, yaw = VIEWS[0]
     pose = scene.pose((x, y), agl, tilt, yaw)

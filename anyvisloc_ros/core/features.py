@@ -17,6 +17,7 @@ new input shape, so ONNX inputs are padded to a small fixed set of bucket sizes.
 from __future__ import annotations
 
 import logging
+from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Protocol, runtime_checkable
@@ -424,6 +425,39 @@ def mutual_nearest(sim: np.ndarray, min_similarity: float | None = None,
     if min_similarity is not None:
         mutual &= s > min_similarity
     return np.stack([i[mutual], nn01[mutual]], axis=1).astype(np.int64), s[mutual].astype(np.float32)
+
+
+def mutual_nearest_batch(q: np.ndarray, blocks: Sequence[np.ndarray],
+                         min_similarity: float | None = None) -> list[np.ndarray]:
+    """Mutual nearest neighbours of one float descriptor set (Nq, D) against each of ``blocks``.
+
+    One matrix product covers every block at once (the blocks are zero-padded to one length; a
+    padding column has similarity 0 and is dropped if it wins), which is several times faster
+    than a product pair per block when screening tens of gallery tiles.  Returns one (M, 2)
+    index array per block.
+    """
+    q = np.ascontiguousarray(q, dtype=np.float32)
+    n = max((len(b) for b in blocks), default=0)
+    if not len(q) or n == 0:
+        return [np.zeros((0, 2), np.int64) for _ in blocks]
+    t = np.zeros((len(blocks), n, q.shape[1]), dtype=np.float32)
+    valid = np.zeros((len(blocks), n), dtype=bool)
+    for i, b in enumerate(blocks):
+        t[i, :len(b)] = b
+        valid[i, :len(b)] = True
+    sim = q @ t.reshape(-1, q.shape[1]).T                        # (Nq, B * n)
+    nn_t = sim.argmax(axis=0).reshape(len(blocks), n)            # (B, n)
+    sim = sim.reshape(len(q), len(blocks), n)
+    nn_q = sim.argmax(axis=2)                                    # (Nq, B)
+    iq = np.arange(len(q))
+    out = []
+    for i in range(len(blocks)):
+        j = nn_q[:, i]
+        keep = valid[i, j] & (nn_t[i, j] == iq)
+        if min_similarity is not None:
+            keep &= sim[iq, i, j] > min_similarity
+        out.append(np.stack([iq[keep], j[keep]], axis=1).astype(np.int64))
+    return out
 
 
 class MnnMatcher:

@@ -103,10 +103,14 @@ class Gallery:
         h = lv.size_m / 2.0
         return cx - h, cy - h, cx + h, cy + h
 
-    def tile_features(self, tile_id: int) -> Features:
+    def tile_features(self, tile_id: int, limit: int | None = None) -> Features:
+        """The tile's cached features; with ``limit``, only its strongest ``limit`` keypoints
+        (they are stored strongest first, so this is a slice)."""
         if not self.has_features:
             raise GalleryCacheError("this gallery was built without cached local features")
         a, b = int(self.kp_offsets[tile_id]), int(self.kp_offsets[tile_id + 1])
+        if limit is not None:
+            b = min(b, a + int(limit))
         px = self.levels[int(self.level_of[tile_id])].tile_px
         return Features(keypoints=self.keypoints[a:b], scores=self.scores[a:b], descriptors=self.local_desc[a:b],
                         image_size=(px, px), kind=self.feature_kind)
@@ -343,6 +347,7 @@ def build_gallery(refmap: ReferenceMap, cfg: GalleryConfig, descriptor, extracto
         img = read_tile(refmap, centres[i], levels[level_of[i]])
         if want_features:
             f = extractor.extract(img)
+            f = f.subset(np.argsort(-f.scores, kind='stable'))   # strongest first: see tile_features(limit)
             kps.append(f.keypoints.astype(np.float32))
             scs.append(f.scores.astype(np.float32))
             # float16 halves the cache (hundreds of MB for a town); matching similarity is unaffected.

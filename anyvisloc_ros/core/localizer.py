@@ -20,7 +20,7 @@ import numpy as np
 from anyvisloc_ros.config import LocalizerConfig
 from anyvisloc_ros.core import pnp
 from anyvisloc_ros.core.camera import Camera, Pose, angle_between_rotations_deg, attitude_to_R, R_to_attitude
-from anyvisloc_ros.core.features import Extractor, Features, Matcher, validate_image
+from anyvisloc_ros.core.features import Extractor, Features, Matcher, Matches, mutual_nearest_batch, validate_image
 from anyvisloc_ros.core.gallery import Gallery, read_tile
 from anyvisloc_ros.core.rectify import (QueryGeometryError, QueryView, axis_ground_offset, baseline_query,
                                          footprint, rectify_query)
@@ -143,6 +143,7 @@ class Result:
     candidates: list[Candidate] = field(default_factory=list)
     retrieved: list[int] = field(default_factory=list)   # ranked tile ids (first hypothesis)
     level: int = -1
+    view_gsd_m: float = float('nan')          # ground resolution of the matched query view
     timings_ms: dict[str, float] = field(default_factory=dict)
     gates: dict[str, float] = field(default_factory=dict)
     stamp: float = 0.0
@@ -203,6 +204,7 @@ class Localizer:
         self._tile_feats: OrderedDict[int, Features] = OrderedDict()
         self._tile_cache = tile_cache
         self._ground_median = float(np.nanmedian(gallery.heights)) if np.any(np.isfinite(gallery.heights)) else 0.0
+        self._dsm_cell_m = float(max(refmap.dsm.res))
         self._last_fix: tuple[float, np.ndarray] | None = None
         self._jump_rejections = 0
         # Cached tile features are only usable when they come from this extractor's family.
@@ -320,6 +322,30 @@ class Localizer:
                                              confidence=0.99)
         return 0 if inl is None else int(inl.sum())
 
+    def _screens(self) -> bool:
+        # The screen reads cached float descriptors: extracting tens of tiles per frame, or binary
+        # (ORB) descriptors, are not what it is for.
+        return (self.cfg.strategy == 'topn' and self.cfg.geometry == 'rectify' and self.cfg.verify_2d
+                and self._use_cached and self.gallery.local_desc.dtype != np.uint8)
+
+    def _screen(self, hyp: _Hypothesis, tile_ids: np.ndarray) -> np.ndarray:
+        """Retrieval ranks of ``tile_ids`` re-ordered by 2D agreement on their strongest keypoints.
+
+        The ImageNet-trained global descriptor often ranks the right tile 10th-50th (measured on a
+        dev set of Autzen views: R@5 0.71, R@50 0.89); a north-up, GSD-matched rectified view lets
+        a 2D similarity on MNN matches of the strongest keypoints (about 1 ms a tile) find it there.  Ties keep
+        the retrieval order."""
+        n = self.cfg.shortlist_keypoints
+        qf = hyp.feats.top(n)
+        tiles = [self.gallery.tile_features(int(t), limit=n) for t in tile_ids]
+        pairs = mutual_nearest_batch(qf.descriptors, [tf.descriptors for tf in tiles])
+        score = np.zeros(len(tile_ids), dtype=np.int64)
+        for i, (tf, idx) in enumerate(zip(tiles, pairs)):
+            if len(idx) >= 3:
+                q_xy, t_xy = Matches(idx, np.zeros(len(idx))).points(qf, tf)
+                score[i] = self._agreement_2d(q_xy, t_xy, tf.image_size[0]) or 0
+        return np.argsort(-score, kind='stable')
+
     def _correspondences(self, hyp: _Hypothesis, tile_feats: Features, grid: RasterGrid, matcher=None,
                          cand: Candidate | None = None):
         m = (matcher or self.matcher).match(hyp.feats, tile_feats)
@@ -418,6 +444,7 @@ class Localizer:
                 timer.lap('pnp')
                 candidates.append(cand)
         else:
+            pending: list[tuple[Candidate, np.ndarray, np.ndarray]] = []
             for k, hy in enumerate(hyps):
                 pool = self._search_pool(level, hy.view, prior)
                 if len(pool) == 0:
@@ -425,20 +452,33 @@ class Localizer:
                 qd = self.descriptor.describe(hy.view.image)
                 timer.lap('describe')
                 n_take = {'top1': 1, 'topn': cfg.top_n, 'all': len(pool)}[cfg.strategy]
-                idx, sim = search(qd, self.gallery.descriptors[pool], min(max(n_take, 5), len(pool)))
+                n_screen = cfg.shortlist if self._screens() and cfg.shortlist > n_take else 0
+                idx, sim = search(qd, self.gallery.descriptors[pool], min(max(n_take, n_screen, 5), len(pool)))
                 ranked = pool[idx]
                 timer.lap('retrieve')
                 if k == 0:
                     retrieved = [int(t) for t in ranked]
-                for r, (tid, s) in enumerate(zip(ranked[:n_take], sim[:n_take])):
-                    cand = Candidate(tile_id=int(tid), rank=r, similarity=float(s), hypothesis=k)
+                ranks = np.arange(len(ranked))
+                if n_screen:
+                    ranks = self._screen(hy, ranked[:n_screen])
+                    timer.lap('screen')
+                for r in ranks[:n_take]:
+                    tid, s = ranked[r], sim[r]
+                    cand = Candidate(tile_id=int(tid), rank=int(r), similarity=float(s), hypothesis=k)
                     tf = self._tile_features(int(tid))
                     timer.lap('tile_features')
                     uv, X, _ = self._correspondences(hy, tf, self.gallery.tile_grid(int(tid)), cand=cand)
                     timer.lap('match')
+                    pending.append((cand, uv, X))
+            # RANSAC runs its full 2000 iterations on a wrong tile, so PnP is the costliest stage;
+            # a candidate whose 2D agreement is below half the ambiguity share of the best one's
+            # can neither win nor make the frame ambiguous (its agreement stands in as its score).
+            best_agree = max((c.n_agree for c, _, _ in pending), default=-1)
+            for cand, uv, X in pending:
+                if not (best_agree > 0 and 0 <= cand.n_agree < 0.5 * cfg.gates.ambiguity_ratio * best_agree):
                     self._evaluate_candidate(cand, uv, X, frame.camera)
-                    timer.lap('pnp')
-                    candidates.append(cand)
+                candidates.append(cand)
+            timer.lap('pnp')
         if not candidates:
             return Result(Status.NO_FIX, Reason.OFF_MAP, "no gallery tiles in the search region", level=level)
         candidates.sort(key=lambda c: c.n_inliers, reverse=True)
@@ -464,13 +504,16 @@ class Localizer:
         res.pose = sol.pose
         # The Jacobian covariance alone is far too confident (correlated matches, DSM and
         # rectification error); the calibrated model (docs/benchmarks.md, NEES) adds a term that
-        # scales with the view's ground resolution and a floor for the map's georeferencing.
+        # scales with the view's ground resolution, one that scales with the DSM's cell size and a
+        # floor for the map's georeferencing.
         cov = pnp.pose_covariance(sol.pose, frame.camera, best.inlier_uv, best.inlier_xyz) * cfg.covariance_scale
-        floor = cfg.sigma_floor_m ** 2 + (cfg.sigma_gsd_px * hyps[best.hypothesis].view.gsd) ** 2
+        floor = (cfg.sigma_floor_m ** 2 + (cfg.sigma_gsd_px * hyps[best.hypothesis].view.gsd) ** 2
+                 + (cfg.sigma_dsm_fraction * self._dsm_cell_m) ** 2)
         cov[0, 0] += floor
         cov[1, 1] += floor
         res.covariance = cov
         hyp = hyps[best.hypothesis]
+        res.view_gsd_m = float(hyp.view.gsd)
         self._gate(res, best, candidates, hyp, prior, frame, h)
         timer.lap('gates')
         return res

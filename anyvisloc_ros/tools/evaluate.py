@@ -115,6 +115,7 @@ class SampleRecord:
     sigma_xy_m: float
     mahalanobis2: float
     level: int
+    view_gsd_m: float = float('nan')
     recall1: float = float('nan')
     recall3: float = float('nan')
     recall5: float = float('nan')
@@ -144,7 +145,7 @@ def score_sample(sample: Sample, res: Result, loc: Localizer, refmap: ReferenceM
         pred_x=float(pred[0]), pred_y=float(pred[1]), true_x=float(true[0]), true_y=float(true[1]),
         altitude_m=float(true[2] - (ground if math.isfinite(ground) else 0.0)), pitch_deg=90.0 - tilt, yaw_deg=yaw,
         n_inliers=res.n_inliers, n_matches=res.n_matches, reproj_rms=res.reproj_rms, sigma_xy_m=res.sigma_xy,
-        mahalanobis2=m2, level=res.level, timings_ms=dict(res.timings_ms))
+        mahalanobis2=m2, level=res.level, view_gsd_m=res.view_gsd_m, timings_ms=dict(res.timings_ms))
     if res.retrieved and res.level >= 0:
         g = loc.gallery
         vc = view_centre(sample.pose, refmap)
@@ -198,6 +199,12 @@ def summarize(records: list[SampleRecord], cfg: Config, extra: dict | None = Non
             'within_2sigma': float(np.mean(m2 <= CHI2_2DOF_2SIGMA)),
             'nees': float(np.mean(m2[np.isfinite(m2)]) / 2.0) if np.any(np.isfinite(m2)) else float('nan'),
         }
+        # What the covariance model's sigma_gsd_px is calibrated from (docs/benchmarks.md): the
+        # error of the fixes in pixels of the view they were matched in.
+        gsd = np.array([r.view_gsd_m for r in records])[fixed]
+        px = ef[np.isfinite(gsd) & (gsd > 0)] / gsd[np.isfinite(gsd) & (gsd > 0)]
+        if px.size:
+            out['integrity']['error_in_view_px'] = {f"p{q}": float(np.percentile(px, q)) for q in (50, 90, 95)}
     stages: dict[str, list[float]] = {}
     for r in records:
         for k, v in r.timings_ms.items():
