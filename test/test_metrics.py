@@ -68,3 +68,11 @@ def test_recall_and_score_retrieval():
 def test_pdm_rejects_bad_widths():
     with pytest.raises(ValueError):
         m.pdm_at_k([1.0], [0.0], 1)
+
+
+def test_retrieval_score_reports_the_nearest_tiles_rank():
+    centres = np.array([[0.0, 0.0], [100.0, 0.0], [200.0, 0.0], [300.0, 0.0]])
+    widths = np.full(4, 100.0)
+    sc = m.score_retrieval([3, 2, 1], centres, widths, [205.0, 3.0])
+    assert sc.nearest_rank == 1 and not sc.recall[1] and sc.recall[3]
+    assert m.score_retrieval([3, 1], centres, widths, [205.0, 3.0]).nearest_rank == -1

@@ -78,6 +78,7 @@ class RetrievalScore:
     recall: dict[int, bool]
     pdm: dict[int, float]
     sdm: dict[int, float]
+    nearest_rank: int = -1     # where the nearest tile is in the ranked list (-1: not in it)
 
 
 def score_retrieval(retrieved_ids, tile_centres_xy, tile_widths_m, true_centre_xy,
@@ -95,8 +96,10 @@ def score_retrieval(retrieved_ids, tile_centres_xy, tile_widths_m, true_centre_x
     ids = np.asarray(retrieved_ids, dtype=int).ravel()
     d = np.linalg.norm(centres[ids] - truth, axis=1) if ids.size else np.zeros(0)
     w = widths[ids] if ids.size else np.zeros(0)
+    hit = np.flatnonzero(ids == nearest)
     return RetrievalScore(
         recall={k: recall_at_k(ids, nearest, k) for k in ks},
         pdm={k: pdm_at_k(d, w, k) for k in ks},
         sdm={k: sdm_at_k(d, k) for k in ks},
+        nearest_rank=int(hit[0]) if hit.size else -1,
     )

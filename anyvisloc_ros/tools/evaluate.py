@@ -122,6 +122,11 @@ class SampleRecord:
     pdm1: float = float('nan')
     pdm3: float = float('nan')
     pdm5: float = float('nan')
+    # Rank of the nearest tile in the global-descriptor ranking (-1: beyond the ranked list, which
+    # is as long as the shortlist screen; NaN: not scored).
+    retrieval_rank: float = float('nan')
+    retrieved_len: int = 0
+    retrieved_all: bool = False   # the ranked list held every tile of the level
     timings_ms: dict = field(default_factory=dict)
 
 
@@ -154,6 +159,8 @@ def score_sample(sample: Sample, res: Result, loc: Localizer, refmap: ReferenceM
                                          candidate_ids=g.tiles_of_level(res.level))
             rec.recall1, rec.recall3, rec.recall5 = (float(sc.recall[k]) for k in (1, 3, 5))
             rec.pdm1, rec.pdm3, rec.pdm5 = (sc.pdm[k] for k in (1, 3, 5))
+            rec.retrieval_rank, rec.retrieved_len = float(sc.nearest_rank), len(res.retrieved)
+            rec.retrieved_all = len(res.retrieved) >= len(g.tiles_of_level(res.level))
     return rec
 
 
@@ -183,6 +190,16 @@ def summarize(records: list[SampleRecord], cfg: Config, extra: dict | None = Non
         v = np.array([getattr(r, key) for r in records], dtype=np.float64)
         v = v[np.isfinite(v)]
         out[key.replace('recall', 'R@').replace('pdm', 'PDM@')] = float(v.mean()) if v.size else float('nan')
+    # Recall deeper than 5: what a longer shortlist could still find (only where every scored
+    # sample ranked at least K tiles).
+    rank = np.array([r.retrieval_rank for r in records], dtype=np.float64)
+    deep = np.array([r.retrieved_len for r in records])
+    whole = np.array([r.retrieved_all for r in records], dtype=bool)
+    scored = np.isfinite(rank)
+    if scored.any():
+        for k in (10, 20, 50, 100, 200):
+            if np.all((deep[scored] >= k) | whole[scored]):
+                out[f'R@{k}'] = float(np.mean((rank[scored] >= 0) & (rank[scored] < k)))
     reasons: dict[str, int] = {}
     for r in records:
         if r.status != 'FIX':
@@ -399,6 +416,7 @@ def print_summary(s: dict):
     print(f"[{s['name']}] {s['samples']} samples, {s['fixes']} FIX | "
           + ' '.join(f"{k}={v*100:.1f}%" for k, v in acc.items())
           + f" | median {s['median_error_m']:.2f} m | R@1 {s['R@1']:.2f} R@5 {s['R@5']:.2f}"
+          + ''.join(f" R@{k} {s[f'R@{k}']:.2f}" for k in (20, 100) if f'R@{k}' in s)
           + f" | p50 {s['timing_ms'].get('total', {}).get('p50', float('nan')):.0f} ms")
     if s.get('failures'):
         print(f"  NO_FIX reasons: {s['failures']}")
