@@ -174,6 +174,23 @@ def test_cache_round_trip_with_features(refmap, feature_gallery):
     np.testing.assert_allclose(loaded.heights, refmap.dsm_height(loaded.centres), atol=1e-9)
 
 
+def test_an_older_cache_with_unsorted_features_loads_strongest_first(tmp_path, feature_gallery):
+    import dataclasses
+
+    g, _, _ = feature_gallery
+    rng = np.random.default_rng(0)
+    perm = np.concatenate([a + rng.permutation(b - a) for a, b in zip(g.kp_offsets[:-1], g.kp_offsets[1:])])
+    old = dataclasses.replace(g, keypoints=g.keypoints[perm], scores=g.scores[perm], local_desc=g.local_desc[perm])
+    path = old.save(tmp_path / 'old.npz')
+    loaded = Gallery.load(path, expected=g.key)
+    for tid in range(len(g)):
+        a, b = loaded.tile_features(tid), g.tile_features(tid)
+        assert np.all(np.diff(a.scores) <= 0)
+        np.testing.assert_array_equal(np.sort(a.scores), np.sort(b.scores))
+    tid = int(np.argmax(np.diff(g.kp_offsets)))
+    np.testing.assert_array_equal(loaded.tile_features(tid, limit=5).scores, g.tile_features(tid, limit=5).scores)
+
+
 def test_cache_needs_no_pickle(feature_gallery):
     _, path, _ = feature_gallery
     with np.load(path, allow_pickle=False) as z:

@@ -196,7 +196,24 @@ class Gallery:
         if expected is not None and key != expected:
             diff = [f for f in asdict(key) if getattr(key, f) != getattr(expected, f)]
             raise GalleryCacheError(f"gallery cache {path} is stale: {', '.join(diff)} changed")
+        g._sort_features_strongest_first(path)
         return g
+
+    def _sort_features_strongest_first(self, path):
+        """Caches written before features were stored strongest first (SIFT, ORB) are sorted once
+        in memory, so that ``tile_features(limit=...)`` stays a slice of the strongest."""
+        if self.kp_offsets is None or len(self.scores) < 2:
+            return
+        d = np.diff(self.scores)
+        inside = np.ones(len(d), dtype=bool)
+        starts = self.kp_offsets[1:-1]
+        inside[starts[(starts > 0) & (starts < len(self.scores))] - 1] = False
+        if not np.any(d[inside] > 0):
+            return
+        tile = np.repeat(np.arange(len(self.centres)), np.diff(self.kp_offsets))
+        order = np.lexsort((-self.scores, tile))
+        self.keypoints, self.scores, self.local_desc = self.keypoints[order], self.scores[order], self.local_desc[order]
+        log.info("gallery cache %s: tile features re-ordered strongest first", path)
 
 
 # -- tiling -------------------------------------------------------------------------------
