@@ -154,6 +154,9 @@ def test_batched_mnn_equals_one_matcher_call_per_block():
         want = m.match(fq, fb).idx
         assert np.array_equal(idx, want)
     assert len(got[0]) >= 150 and len(got[3]) >= 150 and len(got[2]) == 0
+    # chunked (bounded memory) gives the same pairs
+    for a, b in zip(F.mutual_nearest_batch(q, blocks, chunk=3), got):
+        assert np.array_equal(a, b)
     assert F.mutual_nearest_batch(q[:0], blocks)[0].shape == (0, 2)
 
 

@@ -428,14 +428,17 @@ def mutual_nearest(sim: np.ndarray, min_similarity: float | None = None,
 
 
 def mutual_nearest_batch(q: np.ndarray, blocks: Sequence[np.ndarray],
-                         min_similarity: float | None = None) -> list[np.ndarray]:
+                         min_similarity: float | None = None, chunk: int = 64) -> list[np.ndarray]:
     """Mutual nearest neighbours of one float descriptor set (Nq, D) against each of ``blocks``.
 
-    One matrix product covers every block at once (the blocks are zero-padded to one length; a
-    padding column has similarity 0 and is dropped if it wins), which is several times faster
-    than a product pair per block when screening tens of gallery tiles.  Returns one (M, 2)
-    index array per block.
+    One matrix product covers ``chunk`` blocks at once (the blocks are zero-padded to one length;
+    a padding column has similarity 0 and is dropped if it wins), which is several times faster
+    than a product pair per block when screening many gallery tiles; the chunks bound the
+    similarity matrix (16 MB for 256 x 64 x 256).  Returns one (M, 2) index array per block.
     """
+    if len(blocks) > chunk:
+        return [m for i in range(0, len(blocks), chunk)
+                for m in mutual_nearest_batch(q, blocks[i:i + chunk], min_similarity, chunk)]
     q = np.ascontiguousarray(q, dtype=np.float32)
     n = max((len(b) for b in blocks), default=0)
     if not len(q) or n == 0:
