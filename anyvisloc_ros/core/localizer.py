@@ -20,7 +20,7 @@ import numpy as np
 from anyvisloc_ros.config import LocalizerConfig
 from anyvisloc_ros.core import pnp
 from anyvisloc_ros.core.camera import Camera, Pose, angle_between_rotations_deg, attitude_to_R, R_to_attitude
-from anyvisloc_ros.core.features import Extractor, Features, Matcher, Matches, mutual_nearest_batch, validate_image
+from anyvisloc_ros.core.features import Extractor, Features, Matcher, mutual_nearest_batch, validate_image
 from anyvisloc_ros.core.gallery import Gallery, read_tile
 from anyvisloc_ros.core.rectify import (QueryGeometryError, QueryView, axis_ground_offset, baseline_query,
                                          footprint, rectify_query)
@@ -331,10 +331,10 @@ class Localizer:
     def _screen(self, hyp: _Hypothesis, tile_ids: np.ndarray) -> np.ndarray:
         """Retrieval ranks of ``tile_ids`` re-ordered by 2D agreement on their strongest keypoints.
 
-        The ImageNet-trained global descriptor often ranks the right tile 10th-50th (measured on a
-        dev set of Autzen views: R@5 0.71, R@50 0.89); a north-up, GSD-matched rectified view lets
-        a 2D similarity on MNN matches of the strongest keypoints (about 1 ms a tile) find it there.  Ties keep
-        the retrieval order."""
+        The ImageNet-trained global descriptor often ranks the right tile far down (80 dev views
+        of Autzen: R@5 0.63, R@50 0.84, R@100 0.87); a north-up, GSD-matched rectified view lets a
+        2D similarity on MNN matches of the strongest keypoints (about 0.5 ms a tile) find it
+        there.  Ties keep the retrieval order."""
         n = self.cfg.shortlist_keypoints
         qf = hyp.feats.top(n)
         tiles = [self.gallery.tile_features(int(t), limit=n) for t in tile_ids]
@@ -342,8 +342,7 @@ class Localizer:
         score = np.zeros(len(tile_ids), dtype=np.int64)
         for i, (tf, idx) in enumerate(zip(tiles, pairs)):
             if len(idx) >= 3:
-                q_xy, t_xy = Matches(idx, np.zeros(len(idx))).points(qf, tf)
-                score[i] = self._agreement_2d(q_xy, t_xy, tf.image_size[0]) or 0
+                score[i] = self._agreement_2d(qf.keypoints[idx[:, 0]], tf.keypoints[idx[:, 1]], tf.image_size[0]) or 0
         return np.argsort(-score, kind='stable')
 
     def _correspondences(self, hyp: _Hypothesis, tile_feats: Features, grid: RasterGrid, matcher=None,
