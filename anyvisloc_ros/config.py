@@ -59,9 +59,7 @@ class GateConfig:
     min_inliers: int = _f(35, "Fewest PnP inliers for a FIX.", lo=4)
     min_inlier_ratio: float = _f(0.10, "Fewest inliers / matches for a FIX.", lo=0.0, hi=1.0)
     max_reproj_rms_px: float = _f(5.0, "Largest inlier reprojection RMS (raw pixels) for a FIX.", lo=0.1)
-    max_attitude_error_deg: float = _f(10.0, "Largest angle between PnP and IMU camera attitude (widened to 3 sigma of "
-                                               "the Imu's declared orientation covariance, at most 3 times this).",
-                                       lo=0.1, hi=180.0)
+    max_attitude_error_deg: float = _f(10.0, "Largest angle between PnP and IMU camera attitude.", lo=0.1, hi=180.0)
     max_altitude_error_m: float = _f(15.0, "Largest PnP-vs-prior altitude difference (plus 10 % of height).", lo=0.1)
     max_speed_mps: float = _f(40.0, "Largest speed implied by the jump from the last fix.", lo=0.1)
     ambiguity_ratio: float = _f(0.5, "NO_FIX when a distant runner-up has at least this share of the best inliers.",

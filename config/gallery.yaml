@@ -128,8 +128,7 @@ gallery:
     localizer.gates.min_inlier_ratio: 0.1
     # Largest inlier reprojection RMS (raw pixels) for a FIX.
     localizer.gates.max_reproj_rms_px: 5.0
-    # Largest angle between PnP and IMU camera attitude (widened to 3 sigma of the Imu's declared
-    # orientation covariance, at most 3 times this).
+    # Largest angle between PnP and IMU camera attitude.
     localizer.gates.max_attitude_error_deg: 10.0
     # Largest PnP-vs-prior altitude difference (plus 10 % of height).
     localizer.gates.max_altitude_error_m: 15.0

@@ -126,17 +126,6 @@ def test_imu_rotation_and_errors():
         conv.imu_rotation(m)
 
 
-def test_imu_attitude_sigma():
-    m = conv.rotation_to_imu(np.eye(3))
-    assert conv.imu_attitude_sigma_deg(m) is None                       # all zeros: unknown
-    cov = np.diag([np.radians(1.0) ** 2, np.radians(2.0) ** 2, np.radians(12.0) ** 2])
-    m.orientation_covariance = cov.ravel().tolist()
-    assert conv.imu_attitude_sigma_deg(m) == pytest.approx(12.0)        # the worst axis (yaw here)
-    for bad in (-1.0, float('nan')):
-        m.orientation_covariance[0] = bad
-        assert conv.imu_attitude_sigma_deg(m) is None
-
-
 def test_altitude_messages():
     p = PointStamped()
     p.point.z = 123.5

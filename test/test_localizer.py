@@ -358,32 +358,6 @@ def test_wrong_yaw_prior_is_rejected(scene):
             assert res.gates['attitude_error_deg'] == pytest.approx(40.0, abs=1.5)
 
 
-def test_attitude_gate_widens_with_the_declared_sigma_but_only_so_far(scene):
-    """Yaw off by 16 deg: refused with no declared sigma (gate 10), a FIX when the IMU declares
-    7 deg (gate 21), and refused again off by 40 deg even when it declares 20 (capped at 30)."""
-    x, y, agl, tilt, yaw = VIEWS[0]
-    pose = scene.pose((x, y), agl, tilt, yaw)
-    frame = scene.frame(pose)
-
-    def run(off, sigma):
-        p = prior_for(pose, agl, R=attitude_to_R(0.0, tilt, yaw + off))
-        return scene.localizer(prior='yp').localize(frame, Prior(p.attitude, p.altitude, position=p.position,
-                                                                 position_cov=p.position_cov,
-                                                                 attitude_sigma_deg=sigma))
-
-    res = run(16.0, None)
-    _no_fix(res, Reason.ATTITUDE_MISMATCH)
-    assert res.gates['attitude_limit_deg'] == 10.0
-    res = run(16.0, 7.0)
-    check_fix(res, pose, 'yaw 16 deg off, declared 7 deg')
-    assert res.gates['attitude_limit_deg'] == pytest.approx(21.0)
-    res = run(40.0, 20.0)
-    _no_fix(res, Reason.ATTITUDE_MISMATCH)
-    assert res.gates['attitude_limit_deg'] == pytest.approx(30.0)
-    bad = Prior(pose.R, agl, attitude_sigma_deg=float('nan'))
-    _no_fix(scene.localizer().localize(frame, bad), Reason.BAD_PRIOR)
-
-
 def test_pitch_only_prior_tries_four_yaws(scene):
     x, y, agl, tilt, yaw = VIEWS[0]
     pose = scene.pose((x, y), agl, tilt, yaw)

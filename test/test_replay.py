@@ -474,19 +474,3 @@ def test_views_folder_with_source_json_uses_its_scene(tmp_path):
     assert not info['scenes'][0]['anchor_is_placeholder'] and info['written'] == 3
     for f, pose in zip(bagio.iter_frames(tmp_path / 'bag'), default_poses(3)):
         assert f.altitude == pytest.approx(pose.C[2] - dsm_height(pose.C[0], pose.C[1]), abs=1e-3)
-
-
-def test_evaluator_prior_declares_its_attitude_noise_only_when_asked():
-    from anyvisloc_ros.core.refmap import ReferenceMap
-    from anyvisloc_ros.data.anyvisloc import Sample
-    from anyvisloc_ros.tools.evaluate import PriorNoise, make_prior
-
-    refmap = ReferenceMap.from_arrays(np.zeros((64, 64, 3), np.uint8), np.full((16, 16), 20.0, np.float32), 1.0, 4.0)
-    pose = Pose.from_attitude([30.0, -30.0, 120.0], 0.0, 30.0, 45.0)
-    s = Sample('x', 'L01', np.zeros((12, 16, 3), np.uint8), Camera.from_fov(16, 12, 60.0), pose,
-               np.zeros(3), np.zeros(3), (16, 12), 1.0)
-    rng = np.random.default_rng(0)
-    assert make_prior(s, refmap, PriorNoise(12.0, 3.0, 0.0), rng).attitude_sigma_deg is None
-    p = make_prior(s, refmap, PriorNoise(12.0, 3.0, 0.0, declare_attitude_sigma=True), rng)
-    assert p.attitude_sigma_deg == 12.0
-    assert make_prior(s, refmap, PriorNoise(declare_attitude_sigma=True), rng).attitude_sigma_deg is None

@@ -78,7 +78,6 @@ class Prior:
     mount: np.ndarray = field(default_factory=lambda: np.eye(3))
     position: np.ndarray | None = None       # map (x, y)
     position_cov: np.ndarray | None = None   # 2x2, m^2
-    attitude_sigma_deg: float | None = None  # declared 1-sigma of the attitude (e.g. the Imu's covariance)
 
     @property
     def camera_R(self) -> np.ndarray | None:
@@ -96,9 +95,6 @@ class Prior:
             if R.shape != (3, 3) or not np.all(np.isfinite(R)) or not np.allclose(R.T @ R, np.eye(3), atol=1e-3) \
                     or np.linalg.det(R) < 0:
                 raise ValueError(f"{name} prior is not a finite proper rotation")
-        if self.attitude_sigma_deg is not None and not (math.isfinite(self.attitude_sigma_deg)
-                                                        and self.attitude_sigma_deg >= 0.0):
-            raise ValueError(f"attitude sigma must be finite and >= 0, got {self.attitude_sigma_deg!r}")
         if self.position is not None:
             p = np.asarray(self.position, dtype=np.float64)
             if p.shape != (2,) or not np.all(np.isfinite(p)):
@@ -576,15 +572,8 @@ class Localizer:
             else:  # only the tilt is known
                 att = abs(R_to_attitude(pose.R)[1] - R_to_attitude(R_prior)[1])
             res.gates['attitude_error_deg'] = att
-            limit = g.max_attitude_error_deg
-            if prior.attitude_sigma_deg is not None:
-                # An IMU that declares a poor attitude should not have its correct PnP poses refused,
-                # but the gate never opens past three times its configured width.
-                limit = min(max(limit, 3.0 * prior.attitude_sigma_deg), 3.0 * g.max_attitude_error_deg)
-            res.gates['attitude_limit_deg'] = limit
-            if att > limit:
-                return fail(Reason.ATTITUDE_MISMATCH, f"PnP attitude is {att:.1f} deg from the IMU's "
-                                                      f"(limit {limit:.1f})")
+            if att > g.max_attitude_error_deg:
+                return fail(Reason.ATTITUDE_MISMATCH, f"PnP attitude is {att:.1f} deg from the IMU's")
         if prior.altitude_ref == 'agl':
             ground = self.refmap.dsm_height(pose.C[None, :2])[0]
             if not math.isfinite(ground):

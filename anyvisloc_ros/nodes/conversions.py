@@ -206,16 +206,6 @@ def imu_rotation(msg: Imu) -> np.ndarray:
         raise InputError('bad_attitude', f"Imu orientation: {e}") from None
 
 
-def imu_attitude_sigma_deg(msg: Imu) -> float | None:
-    """The Imu's declared orientation 1-sigma (its largest axis), degrees; None when unknown
-    (REP-145: an all-zero covariance means "unknown", -1 in [0] "no orientation")."""
-    c = np.asarray(msg.orientation_covariance, dtype=np.float64).reshape(3, 3)
-    d = np.diag(c)
-    if c[0, 0] == -1.0 or not np.all(np.isfinite(d)) or np.any(d < 0.0) or not np.any(d > 0.0):
-        return None
-    return float(np.degrees(np.sqrt(d.max())))
-
-
 def rotation_to_imu(R: np.ndarray, header: Header | None = None) -> Imu:
     msg = Imu()
     if header is not None:

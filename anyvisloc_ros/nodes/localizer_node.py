@@ -151,7 +151,6 @@ class LocalizerNode(Node):
         self.slot: LatestSlot = LatestSlot()
         tol_len = int(self.p['buffer_length'])
         self.attitudes = AttitudeBuffer(maxlen=tol_len)
-        self._attitude_sigma_deg: float | None = None
         self.altitudes = ScalarBuffer(maxlen=tol_len)
         self._camera = None
         self._camera_error: str | None = None
@@ -239,8 +238,6 @@ class LocalizerNode(Node):
             self._bad_input(e.reason, str(e))
             return
         self._push(self.attitudes, msg, R, 'imu', 'Imu')
-        # The covariance changes slowly: the newest one widens the attitude gate (Prior docs).
-        self._attitude_sigma_deg = conv.imu_attitude_sigma_deg(msg)
 
     def _on_altitude(self, msg):
         try:
@@ -417,7 +414,7 @@ class LocalizerNode(Node):
             position, position_cov = self._odom[1], self._odom[2]
         prior = Prior(attitude=itf.true_to_grid(self.convergence_deg) @ R_imu, altitude=alt,
                       altitude_ref='datum' if self.p['altitude_type'] == 'datum' else 'agl', mount=self.mount,
-                      position=position, position_cov=position_cov, attitude_sigma_deg=self._attitude_sigma_deg)
+                      position=position, position_cov=position_cov)
         res = self.localizer.localize(Frame(image=image, camera=camera, stamp=t), prior)
         if not res.ok:
             reason = res.reason.value if res.reason else 'no_fix'

@@ -48,30 +48,21 @@ def run(args) -> int:
                                                     localizers=localizers)
         acc = summary['accuracy_ungated']
         accf = summary['accuracy']
-        # The same priors again, now declaring their noise as an Imu covariance would: only the
-        # attitude gate's width changes.
-        ns.declare_attitude_sigma = True
-        _, summary_d, _, _ = ev.run_config(f"{axis}{sigma:g}-declared", cfg, scenes, ns,
-                                           progress=not args.no_progress, localizers=localizers)
         rows.append({'axis': axis, 'sigma_deg': sigma, 'samples': summary['samples'],
                      'A@5m': acc['A@5m'], 'A@10m': acc['A@10m'], 'A@20m': acc['A@20m'],
                      'A@5m_fix': accf['A@5m'], 'fix_rate': summary['fixes'] / max(summary['samples'], 1),
-                     'fixes_over_20m': summary.get('integrity', {}).get('fixes_over_20m', float('nan')),
-                     'A@5m_fix_declared': summary_d['accuracy']['A@5m'],
-                     'fixes_over_20m_declared': summary_d.get('integrity', {}).get('fixes_over_20m', float('nan'))})
+                     'fixes_over_20m': summary.get('integrity', {}).get('fixes_over_20m', float('nan'))})
         print(f"{axis} sigma {sigma:>4g} deg: A@5/10/20 = {acc['A@5m']*100:.1f} / {acc['A@10m']*100:.1f} / "
               f"{acc['A@20m']*100:.1f} (ungated), FIX-only A@5 {accf['A@5m']*100:.1f}", flush=True)
     base = next((r['A@5m'] for r in rows if r['sigma_deg'] == 0), float('nan'))
     lines = ['| prior | sigma (deg) | A@5m | A@10m | A@20m | A@5m loss (points) | paper A@5m loss | FIX A@5m | '
-             'fixes > 20 m | FIX A@5m, sigma declared | fixes > 20 m, declared |',
-             '|---|---|---|---|---|---|---|---|---|---|---|']
+             'fixes > 20 m |', '|---|---|---|---|---|---|---|---|---|']
     for r in rows:
         paper = PAPER_YAW_LOSS.get(int(r['sigma_deg'])) if r['axis'] == 'yaw' else None
         lines.append(f"| {r['axis']} | {r['sigma_deg']:g} | {r['A@5m']*100:.1f} | {r['A@10m']*100:.1f} | "
                      f"{r['A@20m']*100:.1f} | {(base - r['A@5m'])*100:.1f} | "
                      f"{'' if paper is None else f'{paper:.1f}'} | {r['A@5m_fix']*100:.1f} | "
-                     f"{r['fixes_over_20m']*100:.1f}% | {r['A@5m_fix_declared']*100:.1f} | "
-                     f"{r['fixes_over_20m_declared']*100:.1f}% |")
+                     f"{r['fixes_over_20m']*100:.1f}% |")
     table = '\n'.join(lines) + '\n'
     (out / 'prior_noise.md').write_text(table)
     (out / 'prior_noise.json').write_text(json.dumps(rows, indent=2))

@@ -51,7 +51,6 @@ class PriorNoise:
     pitch_deg: float = 0.0
     altitude_m: float = 0.0
     position_m: float = -1.0    # < 0: no position prior
-    declare_attitude_sigma: bool = False   # the prior declares its attitude noise (as an Imu covariance would)
 
 
 def make_prior(sample: Sample, refmap: ReferenceMap, noise: PriorNoise, rng: np.random.Generator,
@@ -71,9 +70,8 @@ def make_prior(sample: Sample, refmap: ReferenceMap, noise: PriorNoise, rng: np.
         pos = C[:2] + rng.normal(0.0, noise.position_m, 2) if noise.position_m > 0 else C[:2].copy()
         s = max(noise.position_m, 1.0)
         cov = np.eye(2) * s * s
-    declared = max(noise.yaw_deg, noise.pitch_deg)
-    return Prior(attitude=R_prior, altitude=alt, altitude_ref=altitude_ref, position=pos, position_cov=cov,
-                 attitude_sigma_deg=declared if noise.declare_attitude_sigma and declared > 0 else None)
+    return Prior(attitude=R_prior, altitude=alt, altitude_ref=altitude_ref,
+                 position=pos, position_cov=cov)
 
 
 def view_centre(pose: Pose, refmap: ReferenceMap) -> np.ndarray:
@@ -348,8 +346,7 @@ def run_config(name: str, cfg: Config, scenes, args, progress: bool = True, loca
 
     records: list[SampleRecord] = []
     bad: list[dict] = []
-    noise = PriorNoise(*args.prior_noise, position_m=args.position_prior,
-                       declare_attitude_sigma=getattr(args, 'declare_attitude_sigma', False))
+    noise = PriorNoise(*args.prior_noise, position_m=args.position_prior)
     refmap = None
     for scene_dir, paths in scenes:
         map_path = resolve_map(scene_dir, args.map)
@@ -448,9 +445,6 @@ def configure(p):
                    metavar=('YAW_DEG', 'PITCH_DEG', 'ALT_M'), help='Gaussian sigma added to the priors')
     p.add_argument('--position-prior', type=float, default=-1.0, metavar='SIGMA_M',
                    help='give a position prior with this sigma (default: none, search the whole map)')
-    p.add_argument('--declare-attitude-sigma', action='store_true',
-                   help='the prior declares the --prior-noise attitude sigma (as an Imu covariance would), '
-                        'which widens the attitude gate')
     p.add_argument('--altitude-ref', default='datum', choices=('datum', 'agl'))
     p.add_argument('--seed', type=int, default=0)
     p.add_argument('--no-progress', action='store_true')
