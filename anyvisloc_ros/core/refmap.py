@@ -387,28 +387,26 @@ def _png_memmap(path: Path, shape: tuple[int, int], cache_dir: Path) -> tuple[np
     log.info("converting %s (%d x %d px) into a memory-mappable cache %s (once)", path, w, h, out)
     tmp = out.with_name(out.name + f".tmp{os.getpid()}")
     import rasterio
+    from rasterio.windows import Window
     # GDAL's block cache defaults to 5 % of RAM; a strip-by-strip copy needs none of it.
-    env = rasterio.Env(GDAL_CACHEMAX=64)
-    env.__enter__()
-    ds = _open_rasterio(path, 'map image')
-    try:
-        if (ds.height, ds.width) != (h, w):
-            raise RefMapError(f"{path}: size changed while opening ({ds.height}x{ds.width} vs {h}x{w})")
-        mm = np.lib.format.open_memmap(tmp, mode='w+', dtype=np.uint8, shape=(h, w, 3))
-        from rasterio.windows import Window
-        step = max(1, _STRIP_BYTES // (w * 3))
-        for r in range(0, h, step):   # top to bottom: the order a PNG decoder reads in
-            n = min(step, h - r)
-            mm[r:r + n] = _rgb_from_bands(ds.read(window=Window(0, r, w, n)), path)
-        mm.flush()
-        del mm
-        os.replace(tmp, out)
-    except BaseException:
-        tmp.unlink(missing_ok=True)
-        raise
-    finally:
-        ds.close()
-        env.__exit__(None, None, None)
+    with rasterio.Env(GDAL_CACHEMAX=64):
+        ds = _open_rasterio(path, 'map image')
+        try:
+            if (ds.height, ds.width) != (h, w):
+                raise RefMapError(f"{path}: size changed while opening ({ds.height}x{ds.width} vs {h}x{w})")
+            mm = np.lib.format.open_memmap(tmp, mode='w+', dtype=np.uint8, shape=(h, w, 3))
+            step = max(1, _STRIP_BYTES // (w * 3))
+            for r in range(0, h, step):   # top to bottom: the order a PNG decoder reads in
+                n = min(step, h - r)
+                mm[r:r + n] = _rgb_from_bands(ds.read(window=Window(0, r, w, n)), path)
+            mm.flush()
+            del mm
+            os.replace(tmp, out)
+        except BaseException:
+            tmp.unlink(missing_ok=True)
+            raise
+        finally:
+            ds.close()
     for stale in cache_dir.glob(f"{path.stem}-{tag}-*.rgb.npy"):
         if stale != out:
             stale.unlink(missing_ok=True)
