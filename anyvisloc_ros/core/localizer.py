@@ -249,24 +249,21 @@ class Localizer:
         _, tilt, yaw = R_to_attitude(R_wc)
         q_gsd = h / max(math.cos(math.radians(tilt)), 0.05) / camera.fx
         slant_size = q_gsd * min(camera.width, camera.height)
-        if cfg.geometry == 'rectify':
-            if cfg.view_extent == 'tile':
-                # A tile-sized square around the optical axis's ground point: the query then looks
-                # like a tile to the global descriptor (no black, trapezoid-shaped margins).
-                level = g.level_for_size(slant_size)
-                lv = g.levels[level]
-                view = rectify_query(image, camera, R_wc, h, lv.gsd, max_px=cfg.query_max_px,
-                                     max_degradation=cfg.max_gsd_degradation, size_m=lv.size_m,
-                                     centre=axis_ground_offset(R_wc, h))
-                return view, level
+        if cfg.geometry == 'rectify' and cfg.view_extent == 'footprint':
             pts = footprint(camera, R_wc, h, cfg.max_gsd_degradation)
             level = g.level_for_size(float(np.max(pts.max(axis=0) - pts.min(axis=0))))
             view = rectify_query(image, camera, R_wc, h, g.levels[level].gsd, max_px=cfg.query_max_px,
                                  max_degradation=cfg.max_gsd_degradation)
             return view, level
-        size = slant_size
-        level = g.level_for_size(size)
+        level = g.level_for_size(slant_size)
         lv = g.levels[level]
+        if cfg.geometry == 'rectify':
+            # A tile-sized square around the optical axis's ground point: the query then looks
+            # like a tile to the global descriptor (no black, trapezoid-shaped margins).
+            view = rectify_query(image, camera, R_wc, h, lv.gsd, max_px=cfg.query_max_px,
+                                 max_degradation=cfg.max_gsd_degradation, size_m=lv.size_m,
+                                 centre=axis_ground_offset(R_wc, h))
+            return view, level
         return baseline_query(image, camera, yaw, tilt, h, lv.gsd, lv.tile_px), level
 
     def _view_features(self, view: QueryView) -> Features:
@@ -322,6 +319,13 @@ class Localizer:
                                              confidence=0.99)
         return 0 if inl is None else int(inl.sum())
 
+    @property
+    def _min_agreement(self) -> int:
+        """Fewest 2D-agreeing matches for a candidate to get PnP.  Measured on the dev town: most
+        wrong tiles reach 8-17 agreeing matches at 1 % of the tile width, right ones 29-480; half
+        the inlier gate keeps a margin for parallax."""
+        return max(6, self.cfg.gates.min_inliers // 2)
+
     def _screens(self) -> bool:
         # The screen reads cached float descriptors: extracting tens of tiles per frame, or binary
         # (ORB) descriptors, are not what it is for.
@@ -356,9 +360,7 @@ class Localizer:
         agree = self._agreement_2d(q_xy, t_xy, grid.shape[0])
         if cand is not None and agree is not None:
             cand.n_agree = agree
-        # Measured on the dev town: most wrong tiles reach 8-17 agreeing matches at 1 % of the tile
-        # width, right ones 29-480.  Half the inlier gate keeps a margin for parallax.
-        if agree is not None and agree < max(6, self.cfg.gates.min_inliers // 2):
+        if agree is not None and agree < self._min_agreement:
             return np.zeros((0, 2)), np.zeros((0, 3)), len(m)
         XY = grid.pixel_to_map(t_xy.astype(np.float64))
         Z = self.refmap.dsm_height(XY)
@@ -491,7 +493,7 @@ class Localizer:
         if best.solution is None:
             if best.n_matches < 6:
                 res.reason, res.detail = Reason.FEW_MATCHES, f"best candidate: {best.n_matches} matches"
-            elif all(0 <= c.n_agree < max(6, cfg.gates.min_inliers // 2) for c in candidates):
+            elif all(0 <= c.n_agree < self._min_agreement for c in candidates):
                 # Every retrieved tile failed the 2D check: most likely the right tile was not retrieved.
                 res.reason = Reason.NO_CONSISTENT_CANDIDATE
                 res.detail = (f"no candidate's matches agree on one 2D similarity (best: "

@@ -261,11 +261,19 @@ def machine_info(threads: int) -> dict:
         'onnxruntime': onnxruntime.__version__, 'opencv': cv2.__version__, 'numpy': np.__version__,
         'date': _dt.datetime.now(_dt.timezone.utc).strftime('%Y-%m-%d %H:%M UTC'),
         # a shared machine's load inflates every figure: record it beside them
-        'load_average_start': _loadavg(),
+        'load_average_start': load_average(),
     }
 
 
-def _loadavg() -> list[float] | None:
+def emit_json(out: dict, path: str | None, saved: dict | None = None) -> None:
+    """Print a benchmark's figures as JSON and, with ``path``, write them there (``saved``, when
+    given, is what the file gets instead: e.g. the figures plus a full trace)."""
+    print(json.dumps(out, indent=2))
+    if path:
+        Path(path).write_text(json.dumps(out if saved is None else saved, indent=2))
+
+
+def load_average() -> list[float] | None:
     try:
         return [round(v, 2) for v in os.getloadavg()]
     except (AttributeError, OSError):
@@ -332,7 +340,7 @@ def run_models(args) -> int:
                 results.append(_fill(t, times))
                 _progress(results[-1])
 
-    info['load_average_end'] = _loadavg()
+    info['load_average_end'] = load_average()
     table = markdown_table(results)
     print()
     print(f"machine: {info['cpu']}, {info['cores']} cores; onnxruntime {info['onnxruntime']}, "

@@ -7,10 +7,11 @@ pressure).  The map's in-memory size (H x W x 3 bytes + DSM) is printed beside t
 """
 from __future__ import annotations
 
-import json
 import threading
 import time
 from pathlib import Path
+
+from anyvisloc_ros.tools.bench import emit_json
 
 
 def configure(p):
@@ -83,12 +84,10 @@ def run(args) -> int:
            'build_s': build_s, 'generate_s': gen_s, 'rss_anon_before_mib': base_anon / 1024,
            'peak_rss_anon_mib': mem.peak_anon / 1024, 'peak_vm_rss_mib': mem.peak_rss / 1024,
            'overrides': args.set, 'date': time.strftime('%Y-%m-%d')}
-    print(json.dumps(out, indent=2))
+    emit_json(out, args.out)
     print(f"\n{h}x{w} px map ({whole_mib:.0f} MiB if loaded whole): {len(g)} tiles in {build_s:.0f} s, "
           f"peak heap (RssAnon) {mem.peak_anon / 1024:.0f} MiB, peak RSS incl. mapped map pages "
           f"{mem.peak_rss / 1024:.0f} MiB")
-    if args.out:
-        Path(args.out).write_text(json.dumps(out, indent=2))
     return 0
 
 
@@ -131,7 +130,5 @@ def run_onnx(args) -> int:
     out = {'frames': len(trace), 'extractor': args.extractor, 'matcher': args.matcher,
            'rss_anon_mib_after_20': warm, 'rss_anon_mib_last': trace[-1], 'rss_anon_mib_max': max(trace),
            'growth_after_warmup_mib': trace[-1] - warm, 'date': time.strftime('%Y-%m-%d')}
-    print(json.dumps(out, indent=2))
-    if args.out:
-        Path(args.out).write_text(json.dumps({'summary': out, 'trace_mib': trace}, indent=2))
+    emit_json(out, args.out, saved={'summary': out, 'trace_mib': trace})
     return 0

@@ -7,13 +7,13 @@ attitude and altitude priors and no position prior, so retrieval searches the wh
 """
 from __future__ import annotations
 
-import json
 import logging
-import platform
 import time
 from pathlib import Path
 
 import numpy as np
+
+from anyvisloc_ros.tools.bench import load_average, emit_json, machine_info
 
 
 def configure(p):
@@ -44,8 +44,6 @@ def retrieval_latency(dim: int, n: int = 10_000, repeats: int = 200, k: int = 20
 
 
 def run(args) -> int:
-    import onnxruntime as ort
-
     from anyvisloc_ros.core.localizer import Frame
     from anyvisloc_ros.core.pipeline import make_localizer, open_map
     from anyvisloc_ros.data.anyvisloc import iter_samples, open_scene
@@ -53,6 +51,7 @@ def run(args) -> int:
 
     logging.basicConfig(level=logging.WARNING)
     cfg = config_from_args(args.preset, None, args.set)
+    machine = machine_info(cfg.models.threads)   # before the run: its load average is the start's
     scene = Path(args.scene)
     refmap = open_map(resolve_map(scene, args.map), args.mode)
     t0 = time.perf_counter()
@@ -74,8 +73,7 @@ def run(args) -> int:
         for k, v in res.timings_ms.items():
             stages.setdefault(k, []).append(v)
     out = {
-        'machine': {'cpu': platform.processor() or platform.machine(), 'cores': __import__('os').cpu_count(),
-                    'onnxruntime': ort.__version__, 'date': time.strftime('%Y-%m-%d')},
+        'machine': machine,
         'preset': args.preset, 'overrides': args.set, 'tiles': len(loc.gallery),
         'cached_tile_features': loc.gallery.has_features, 'frames': len(totals), 'fixes': fixes,
         'query_size': f"{s.camera.width}x{s.camera.height}", 'gallery_build_s': build_s,
@@ -84,10 +82,9 @@ def run(args) -> int:
         'stages_ms_p50': {k: float(np.median(v)) for k, v in stages.items()},
         'retrieval_10k': retrieval_latency(int(loc.gallery.descriptors.shape[1])),
     }
-    print(json.dumps(out, indent=2))
+    out['machine']['load_average_end'] = load_average()
+    emit_json(out, args.out)
     print(f"\nper frame: p50 {out['per_frame_ms']['p50']:.0f} ms, p95 {out['per_frame_ms']['p95']:.0f} ms over "
           f"{len(totals)} frames ({len(loc.gallery)} tiles, {args.preset}); retrieval over 10k tiles: "
           f"p50 {out['retrieval_10k']['p50_ms']:.2f} ms")
-    if args.out:
-        Path(args.out).write_text(json.dumps(out, indent=2))
     return 0

@@ -155,12 +155,12 @@ def score_sample(sample: Sample, res: Result, loc: Localizer, refmap: ReferenceM
         g = loc.gallery
         vc = view_centre(sample.pose, refmap)
         if np.all(np.isfinite(vc)):
-            sc = metrics.score_retrieval(res.retrieved, g.centres, g.sizes_m, vc,
-                                         candidate_ids=g.tiles_of_level(res.level))
+            level_tiles = g.tiles_of_level(res.level)
+            sc = metrics.score_retrieval(res.retrieved, g.centres, g.sizes_m, vc, candidate_ids=level_tiles)
             rec.recall1, rec.recall3, rec.recall5 = (float(sc.recall[k]) for k in (1, 3, 5))
             rec.pdm1, rec.pdm3, rec.pdm5 = (sc.pdm[k] for k in (1, 3, 5))
             rec.retrieval_rank, rec.retrieved_len = float(sc.nearest_rank), len(res.retrieved)
-            rec.retrieved_all = len(res.retrieved) >= len(g.tiles_of_level(res.level))
+            rec.retrieved_all = len(res.retrieved) >= len(level_tiles)
     return rec
 
 
