@@ -327,8 +327,33 @@ def test_onnx_bucketing_bounds_session_shapes(texture):
     for w, h in [(640, 480), (600, 470), (630, 420), (577, 455), (320, 240), (300, 230)]:
         f = ex.extract(np.ascontiguousarray(texture[:h, :w]))
         assert f.image_size == (w, h) and f.keypoints[:, 0].max() < w and f.keypoints[:, 1].max() < h
-    assert ex.shapes_seen <= {(1, 3, 512, 640), (1, 3, 256, 320), (1, 3, 512, 512), (1, 3, 256, 384)}
-    assert len(ex.shapes_seen) <= 3
+    # each image is enlarged until its longer side fills its bucket: two session shapes for six sizes
+    assert ex.shapes_seen == {(1, 3, 512, 640), (1, 3, 384, 384)}
+
+
+@pytest.mark.models
+def test_onnx_small_low_contrast_image_keeps_its_keypoints(texture):
+    """A small tile (low map levels are capped at the map's GSD) must not lose its keypoints to the
+    canvas padding: XFeat instance-normalizes the whole canvas, and a black margin once cut a
+    160-px, low-contrast crop to 132 keypoints against 1489 filled (regression)."""
+    _need('xfeat_2048')
+    ex = create_extractor('xfeat', FeatureConfig(top_k=2048, threads=2, max_size=None))
+    crop = (texture[:160, :160].astype(np.float32) * 0.25 + 100).astype(np.uint8)
+    filled = cv2.resize(crop, (256, 256), interpolation=cv2.INTER_CUBIC)   # the canvas, no padding
+    n_small, n_filled = len(ex.extract(crop)), len(ex.extract(filled))
+    assert n_filled > 500 and n_small >= 0.8 * n_filled
+
+
+def test_prepare_fills_the_bucket_and_pads_by_reflection():
+    img = np.random.default_rng(0).integers(1, 255, (160, 100, 3), dtype=np.uint8)
+    prep = F.prepare(img, max_size=None)
+    assert prep.canvas.shape[:2] == (256, 256) and prep.content_size == (160, 256)
+    np.testing.assert_allclose(prep.scale, (1.6, 1.6))
+    # the margin mirrors the content (no black band): column 160 + i is column 158 - i
+    np.testing.assert_array_equal(prep.canvas[:, 160:], prep.canvas[:, 158:62:-1])
+    np.testing.assert_allclose(prep.to_original(np.array([[-0.5, -0.5], [159.5, 255.5]])), [[-0.5, -0.5], [99.5, 159.5]])
+    # never enlarged beyond max_size
+    assert F.prepare(img, max_size=200).content_size == (125, 200)
 
 
 @pytest.mark.parametrize('extractor, matcher, model', [

@@ -33,6 +33,10 @@ MIN_IMAGE_SIDE = 32
 #: input shapes -> the onnxruntime arena stops growing after the first frames.
 DEFAULT_BUCKETS = (256, 384, 512, 640, 768, 1024, 1280, 1536, 2048, 2560, 3072, 4096)
 
+#: How :func:`prepare` fits an image to its canvas; part of every ONNX extractor's model id, so
+#: cached tile features made another way are rebuilt.
+PREPROCESSING = 'fill-reflect'
+
 EXTRACTOR_NAMES = ('xfeat', 'aliked_n16rot', 'aliked_t16', 'sift', 'orb')
 MATCHER_NAMES = ('mnn', 'lighterglue', 'lightglue', 'ratio', 'hamming')
 
@@ -224,7 +228,7 @@ def bucket_side(n: int, buckets: tuple[int, ...] = DEFAULT_BUCKETS) -> int:
 
 @dataclass(frozen=True)
 class Prepared:
-    """An image resized and zero-padded for a network, and the map back to original pixels."""
+    """An image fitted to a network's canvas (see :func:`prepare`), and the map back to original pixels."""
 
     canvas: np.ndarray          # (Hc, Wc, 3) uint8, content in the top-left corner
     content_size: tuple[int, int]  # (w, h) of the resized content inside the canvas
@@ -253,16 +257,30 @@ def resize_for(image: np.ndarray, max_size: int | None) -> tuple[np.ndarray, tup
 
 
 def prepare(image: np.ndarray, max_size: int | None, buckets: tuple[int, ...] = DEFAULT_BUCKETS) -> Prepared:
-    """Resize (longest side <= max_size) and zero-pad to bucketed sides (multiples of 32)."""
+    """Fit the image to bucketed sides (multiples of 32): shrink it so the longest side is at most
+    ``max_size``, or enlarge it so the longest side fills its bucket (never beyond ``max_size``),
+    then pad the rest of the canvas with the image's own reflection.
+
+    Why not zero padding: XFeat instance-normalizes its input over the whole canvas, so a black
+    margin flattens the content's contrast and its keypoints fall below the detection threshold.
+    A 160-px tile padded to 256 gave a quarter of the keypoints it gives filled (dev views of
+    Autzen, docs/benchmarks.md).  Keypoints on the padding are dropped (``Prepared.inside``)."""
     img = validate_image(image)
     h0, w0 = img.shape[:2]
     res, scale = resize_for(img, max_size)
     h, w = res.shape[:2]
+    target = bucket_side(max(h, w), buckets)
+    if max_size is not None:
+        target = min(target, int(max_size))
+    if target > max(h, w):
+        s = target / max(h, w)
+        nw, nh = max(MIN_IMAGE_SIDE, int(round(w * s))), max(MIN_IMAGE_SIDE, int(round(h * s)))
+        res = cv2.resize(res, (nw, nh), interpolation=cv2.INTER_CUBIC)
+        scale = (scale[0] * nw / w, scale[1] * nh / h)
+        h, w = nh, nw
     H, W = bucket_side(h, buckets), bucket_side(w, buckets)
-    # Zero padding matches what the networks' own convolutions see at the image border.
-    canvas = np.zeros((H, W, 3), np.uint8)
-    canvas[:h, :w] = res
-    return Prepared(canvas=canvas, content_size=(w, h), scale=scale, original_size=(w0, h0))
+    canvas = cv2.copyMakeBorder(res, 0, H - h, 0, W - w, cv2.BORDER_REFLECT_101) if (H, W) != (h, w) else res
+    return Prepared(canvas=np.ascontiguousarray(canvas), content_size=(w, h), scale=scale, original_size=(w0, h0))
 
 
 def to_tensor(rgb: np.ndarray) -> np.ndarray:
@@ -303,7 +321,7 @@ class OnnxExtractor:
     def model_id(self) -> str:
         """Changes whenever the features would (weights, resize cap, keypoint budget): a cache key."""
         sha = (getattr(self.spec, 'sha256', '') or 'unknown')[:16]
-        return f"{self.name}:{sha}:max{self.cfg.max_size}:k{self.cfg.top_k}"
+        return f"{self.name}:{sha}:max{self.cfg.max_size}:k{self.cfg.top_k}:{PREPROCESSING}"
 
     def extract(self, image: np.ndarray) -> Features:
         prep = prepare(image, self.cfg.max_size, self.cfg.buckets)
