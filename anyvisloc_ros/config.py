@@ -105,7 +105,7 @@ class LocalizerConfig:
     sigma_floor_m: float = _f(0.5, "Floor on the horizontal 1-sigma (DSM and map georeferencing error).", lo=0.0)
     sigma_gsd_px: float = _f(2.5, "Horizontal 1-sigma added in view pixels (matching error scales with the GSD).",
                              lo=0.0)
-    sigma_dsm_fraction: float = _f(0.15, "Horizontal 1-sigma added per metre of DSM cell size (a coarse DSM "
+    sigma_dsm_fraction: float = _f(0.2, "Horizontal 1-sigma added per metre of DSM cell size (a coarse DSM "
                                           "misplaces roof and tree heights; calibrated on a 30 m satellite DSM).",
                                    lo=0.0)
     gates: GateConfig = field(default_factory=GateConfig)

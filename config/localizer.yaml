@@ -166,7 +166,7 @@ localizer:
     localizer.sigma_gsd_px: 2.5
     # Horizontal 1-sigma added per metre of DSM cell size (a coarse DSM misplaces roof and tree
     # heights; calibrated on a 30 m satellite DSM).
-    localizer.sigma_dsm_fraction: 0.15
+    localizer.sigma_dsm_fraction: 0.2
     # Fewest PnP inliers for a FIX.
     localizer.gates.min_inliers: 35
     # Fewest inliers / matches for a FIX.
