@@ -262,9 +262,10 @@ def prepare(image: np.ndarray, max_size: int | None, buckets: tuple[int, ...] = 
     then pad the rest of the canvas with the image's own reflection.
 
     Why not zero padding: XFeat instance-normalizes its input over the whole canvas, so a black
-    margin flattens the content's contrast and its keypoints fall below the detection threshold.
-    A 160-px tile padded to 256 gave a quarter of the keypoints it gives filled (dev views of
-    Autzen, docs/benchmarks.md).  Keypoints on the padding are dropped (``Prepared.inside``)."""
+    margin flattens the content's contrast and its keypoints fall below the detection threshold:
+    a 160-px crop of the test texture padded to 256 gave 465 keypoints against 1464 filled, and
+    132 against 1489 at a quarter of the contrast (the low map levels' tiles are that small;
+    docs/benchmarks.md).  Keypoints on the padding are dropped (``Prepared.inside``)."""
     img = validate_image(image)
     h0, w0 = img.shape[:2]
     res, scale = resize_for(img, max_size)
