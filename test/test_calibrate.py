@@ -57,3 +57,5 @@ def test_a_run_without_covariance_columns_is_refused(tmp_path):
     (tmp_path / 'samples.csv').write_text('sample_id,status,pred_x,pred_y,true_x,true_y\ns0,FIX,1,1,1,1\n')
     with pytest.raises(ValueError, match='covariance columns'):
         load_fixes(tmp_path, 'dsm')
+    # the CLI says why and exits 2 instead of a traceback (no summary.json here either)
+    assert main(['calibrate', str(tmp_path)]) == 2

@@ -92,10 +92,14 @@ def configure(p):
 
 def run(args) -> int:
     key = TERMS[args.term][0]
-    summary = json.loads((args.run_dir / 'summary.json').read_text())
-    base = float(summary['config']['localizer'][key])
-    f = load_fixes(args.run_dir, args.term)
-    value = fit(f, base, args.target)
+    try:
+        summary = json.loads((args.run_dir / 'summary.json').read_text())
+        base = float(summary['config']['localizer'][key])
+        f = load_fixes(args.run_dir, args.term)
+        value = fit(f, base, args.target)
+    except (OSError, KeyError, ValueError) as e:
+        print(f"anyvisloc calibrate: {args.run_dir}: {e!r}")
+        return 2
     inside, nees = coverage(f, base, base)
     print(f"{args.run_dir}: {len(f)} fixes; {key} = {base:g} (the run's): {inside * 100:.1f} % inside 2σ, NEES {nees:.2f}")
     for v in sorted({0.5 * value, 0.75 * value, value, 1.25 * value, 1.5 * value}):
