@@ -264,8 +264,8 @@ def prepare(image: np.ndarray, max_size: int | None, buckets: tuple[int, ...] = 
     Why not zero padding: XFeat instance-normalizes its input over the whole canvas, so a black
     margin flattens the content's contrast and its keypoints fall below the detection threshold:
     a 160-px crop of the test texture padded to 256 gave 465 keypoints against 1464 filled, and
-    132 against 1489 at a quarter of the contrast (the low map levels' tiles are that small;
-    docs/benchmarks.md).  Keypoints on the padding are dropped (``Prepared.inside``)."""
+    132 against 1489 at a quarter of the contrast (a one-off check; the low map levels' tiles are
+    that small, docs/benchmarks.md).  Keypoints on the padding are dropped (``Prepared.inside``)."""
     img = validate_image(image)
     h0, w0 = img.shape[:2]
     res, scale = resize_for(img, max_size)
