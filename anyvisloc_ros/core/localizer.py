@@ -204,7 +204,6 @@ class Localizer:
         self._tile_feats: OrderedDict[int, Features] = OrderedDict()
         self._tile_cache = tile_cache
         self._ground_median = float(np.nanmedian(gallery.heights)) if np.any(np.isfinite(gallery.heights)) else 0.0
-        self._dsm_cell_m = float(max(refmap.dsm.res))
         self._last_fix: tuple[float, np.ndarray] | None = None
         self._jump_rejections = 0
         # Cached tile features are only usable when they come from this extractor's family.
@@ -509,7 +508,7 @@ class Localizer:
         # floor for the map's georeferencing.
         cov = pnp.pose_covariance(sol.pose, frame.camera, best.inlier_uv, best.inlier_xyz) * cfg.covariance_scale
         floor = (cfg.sigma_floor_m ** 2 + (cfg.sigma_gsd_px * hyps[best.hypothesis].view.gsd) ** 2
-                 + (cfg.sigma_dsm_fraction * self._dsm_cell_m) ** 2)
+                 + (cfg.sigma_dsm_fraction * self.refmap.dsm_cell_m) ** 2)
         cov[0, 0] += floor
         cov[1, 1] += floor
         res.covariance = cov

@@ -619,6 +619,11 @@ class ReferenceMap:
         """(xmin, ymin, xmax, ymax) of the ortho in the map frame (outer pixel edges)."""
         return self.ortho.bounds
 
+    @property
+    def dsm_cell_m(self) -> float:
+        """The DSM's coarser cell side (m): what the covariance model's DSM term scales with."""
+        return float(max(self.dsm.res))
+
     def read_ortho(self, col0: int, row0: int, width: int, height: int) -> np.ndarray:
         """RGB uint8 (height, width, 3) window of ortho pixels; pixels outside the map are 0."""
         col0, row0, width, height = int(col0), int(row0), int(width), int(height)

@@ -156,7 +156,7 @@ def score_sample(sample: Sample, res: Result, loc: Localizer, refmap: ReferenceM
         pred_x=float(pred[0]), pred_y=float(pred[1]), true_x=float(true[0]), true_y=float(true[1]),
         altitude_m=float(true[2] - (ground if math.isfinite(ground) else 0.0)), pitch_deg=90.0 - tilt, yaw_deg=yaw,
         n_inliers=res.n_inliers, n_matches=res.n_matches, reproj_rms=res.reproj_rms, sigma_xy_m=res.sigma_xy,
-        mahalanobis2=m2, level=res.level, view_gsd_m=res.view_gsd_m, dsm_cell_m=float(max(refmap.dsm.res)),
+        mahalanobis2=m2, level=res.level, view_gsd_m=res.view_gsd_m, dsm_cell_m=refmap.dsm_cell_m,
         timings_ms=dict(res.timings_ms))
     if res.covariance is not None:
         rec.cov_xx, rec.cov_xy, rec.cov_yy = (float(res.covariance[i, j]) for i, j in ((0, 0), (0, 1), (1, 1)))
