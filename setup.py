@@ -29,12 +29,15 @@ setup(
         'tqdm>=4.60',
         'matplotlib>=3.7',
         'scipy>=1.10',
+        'pymavlink>=2.4.40',
         'setuptools',
     ],
     extras_require={
         # On a machine with a ROS 2 Jazzy install these come from apt; in a venv, from PyPI.
         'ros': ['ros-jazzy-rclpy[fastrtps]', 'ros-jazzy-common-interfaces'],
-        'test': ['pytest>=7', 'pytest-timeout>=2'],
+        'test': ['pytest>=7', 'pytest-timeout>=2', 'hypothesis>=6.100', 'import-linter>=2.1'],
+        # Scale-out evaluation on a Ray cluster (optional).
+        'scale': ['ray>=2.30'],
     },
     zip_safe=True,
     maintainer='anyvisloc_ros developers',
