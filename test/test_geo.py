@@ -8,7 +8,7 @@ import pytest
 
 from anyvisloc_ros.core.camera import local_to_map, map_to_local
 from anyvisloc_ros.core.geo import GeoAnchor, GeoAnchorError, validate_crs
-from anyvisloc_ros.data.anyvisloc import AnyVisLocFormatError
+from anyvisloc_ros.errors import AnyVisLocFormatError
 
 SHARED = Path(__file__).resolve().parents[2] / 'shared'
 AUTZEN_JSON = SHARED / 'data' / 'autzen' / 'anyvisloc' / 'Scene_01' / 'L01_reference.json'

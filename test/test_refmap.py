@@ -11,8 +11,11 @@ import pytest
 import rasterio
 from rasterio.transform import Affine
 
-from anyvisloc_ros.core.refmap import RasterGrid, ReferenceMap, RefMapError
-from anyvisloc_ros.data.anyvisloc import AnyVisLocFormatError, MapMode, write_reference
+from anyvisloc_ros.core.raster import RasterGrid
+from anyvisloc_ros.core.refmap import ReferenceMap
+from anyvisloc_ros.data.anyvisloc import MapMode, write_reference
+from anyvisloc_ros.data.maps import open_anyvisloc, open_map
+from anyvisloc_ros.errors import AnyVisLocFormatError, RefMapError
 
 SHARED = Path(__file__).resolve().parents[2] / 'shared'
 AUTZEN = SHARED / 'data' / 'autzen'
@@ -193,7 +196,7 @@ def test_anyvisloc_scene_grids_and_same_pixels_as_arrays(tmp_path):
     ortho, dsm = random_ortho(), ramp_dsm()
     geo = {'crs': 'EPSG:32633', 'origin_easting': 400000.25, 'origin_northing': 5000000.75}
     write_scene(tmp_path / 's', ortho, dsm, geo=geo)
-    with ReferenceMap.open(tmp_path / 's') as m:
+    with open_map(tmp_path / 's') as m:
         assert m.name == 'L07' and m.mode == 'aerial' and m.anchor.source == 'reference-json'
         assert m.anchor.origin_easting == 400000.25
         assert m.ortho == RasterGrid((60, 80), (0.5, 0.5), (0.0, 0.0))
@@ -208,12 +211,12 @@ def test_png_memmap_cache_forced_identical_and_reused(tmp_path, caplog):
     ortho = random_ortho(90, 70, seed=3)
     write_scene(tmp_path / 's', ortho, ramp_dsm())
     cache = tmp_path / 'cache'
-    with caplog.at_level(logging.INFO, logger='anyvisloc_ros.core.refmap'):
-        m1 = ReferenceMap.open_anyvisloc(tmp_path / 's', cache_dir=cache, memmap_threshold_px=0)
+    with caplog.at_level(logging.INFO, logger='anyvisloc_ros.core.raster'):
+        m1 = open_anyvisloc(tmp_path / 's', cache_dir=cache, memmap_threshold_px=0)
     assert m1.ortho_cache_path is not None and m1.ortho_cache_path.parent == cache
     assert 'converting' in caplog.text
     assert isinstance(m1._ortho_src.array, np.memmap)
-    plain = ReferenceMap.open_anyvisloc(tmp_path / 's')
+    plain = open_anyvisloc(tmp_path / 's')
     assert np.array_equal(m1.read_ortho(-3, 5, 80, 90), plain.read_ortho(-3, 5, 80, 90))
     assert np.array_equal(m1.read_ortho(0, 0, 70, 90), ortho)
     r1, _ = m1.read_ortho_region(2, -30, 20, -3, 1.3)
@@ -222,8 +225,8 @@ def test_png_memmap_cache_forced_identical_and_reused(tmp_path, caplog):
     assert m1.content_hash() == plain.content_hash()       # the hash is of the PNG, not the cache
     mtime = m1.ortho_cache_path.stat().st_mtime_ns
     caplog.clear()
-    with caplog.at_level(logging.INFO, logger='anyvisloc_ros.core.refmap'):
-        m2 = ReferenceMap.open_anyvisloc(tmp_path / 's', cache_dir=cache, memmap_threshold_px=0)
+    with caplog.at_level(logging.INFO, logger='anyvisloc_ros.core.raster'):
+        m2 = open_anyvisloc(tmp_path / 's', cache_dir=cache, memmap_threshold_px=0)
     assert 'reusing' in caplog.text and 'converting' not in caplog.text
     assert m2.ortho_cache_path == m1.ortho_cache_path and m2.ortho_cache_path.stat().st_mtime_ns == mtime
     # an edited PNG gets a fresh cache and the stale one goes
@@ -231,7 +234,7 @@ def test_png_memmap_cache_forced_identical_and_reused(tmp_path, caplog):
     edited[0, 0] = 255 - edited[0, 0]
     cv2.imwrite(str(tmp_path / 's' / 'aerial_map.png'), cv2.cvtColor(edited, cv2.COLOR_RGB2BGR))
     os.utime(tmp_path / 's' / 'aerial_map.png', ns=(mtime + 10**9, mtime + 10**9))
-    m3 = ReferenceMap.open_anyvisloc(tmp_path / 's', cache_dir=cache, memmap_threshold_px=0)
+    m3 = open_anyvisloc(tmp_path / 's', cache_dir=cache, memmap_threshold_px=0)
     assert m3.ortho_cache_path != m1.ortho_cache_path
     assert np.array_equal(m3.read_ortho(0, 0, 70, 90), edited)
     assert sorted(p.name for p in cache.iterdir()) == [m3.ortho_cache_path.name]
@@ -240,14 +243,14 @@ def test_png_memmap_cache_forced_identical_and_reused(tmp_path, caplog):
 def test_png_cache_default_dirs(tmp_path, monkeypatch):
     scene = tmp_path / 'writable'
     write_scene(scene, random_ortho(), ramp_dsm())
-    m = ReferenceMap.open_anyvisloc(scene, memmap_threshold_px=0)
+    m = open_anyvisloc(scene, memmap_threshold_px=0)
     assert m.ortho_cache_path.parent == scene / '.anyvisloc_cache'
     ro = tmp_path / 'readonly'
     write_scene(ro, random_ortho(seed=5), ramp_dsm())
     monkeypatch.setenv('XDG_CACHE_HOME', str(tmp_path / 'xdg'))
     ro.chmod(0o555)
     try:
-        m2 = ReferenceMap.open_anyvisloc(ro, memmap_threshold_px=0)
+        m2 = open_anyvisloc(ro, memmap_threshold_px=0)
         assert str(m2.ortho_cache_path).startswith(str(tmp_path / 'xdg'))
         assert not (ro / '.anyvisloc_cache').exists()
         assert np.array_equal(m2.read_ortho(0, 0, 80, 60), random_ortho(seed=5))
@@ -258,36 +261,44 @@ def test_png_cache_default_dirs(tmp_path, monkeypatch):
 def test_content_hash_stable_and_sensitive(tmp_path):
     dsm = ramp_dsm()
     write_scene(tmp_path / 's', random_ortho(), dsm)
-    h1 = ReferenceMap.open(tmp_path / 's').content_hash()
-    m = ReferenceMap.open(tmp_path / 's')
+    h1 = open_map(tmp_path / 's').content_hash()
+    m = open_map(tmp_path / 's')
     assert m.content_hash() == h1 == m.content_hash() and len(h1) == 64
     dsm2 = dsm.copy()
     dsm2[5, 5] += 0.01
     np.save(tmp_path / 's' / 'aerial_dsm.npy', dsm2)
-    assert ReferenceMap.open(tmp_path / 's').content_hash() != h1
+    assert open_map(tmp_path / 's').content_hash() != h1
     a = ReferenceMap.from_arrays(random_ortho(), dsm, 0.5, 1.0)
     b = ReferenceMap.from_arrays(random_ortho(), dsm, 0.5, 1.0)
     c = ReferenceMap.from_arrays(random_ortho(), dsm, 0.5, 1.0, dsm_origin=(0.1, 0.0))   # grid change
     assert a.content_hash() == b.content_hash() != c.content_hash()
 
 
+def test_old_entry_points_open_the_same_map(tmp_path):
+    """ReferenceMap.open / open_anyvisloc still work (they hand over to data.maps) until callers move."""
+    write_scene(tmp_path / 's', random_ortho(), ramp_dsm())
+    h = open_map(tmp_path / 's').content_hash()
+    assert ReferenceMap.open(tmp_path / 's').content_hash() == h
+    assert ReferenceMap.open_anyvisloc(tmp_path / 's', memmap_threshold_px=0).content_hash() == h
+
+
 def test_missing_and_bad_files(tmp_path):
     with pytest.raises(FileNotFoundError, match='reference map not found'):
-        ReferenceMap.open(tmp_path / 'nope')
+        open_map(tmp_path / 'nope')
     write_scene(tmp_path / 's', random_ortho(), ramp_dsm())
     (tmp_path / 's' / 'aerial_dsm.npy').unlink()
     with pytest.raises(AnyVisLocFormatError, match='dsm_path'):
-        ReferenceMap.open_anyvisloc(tmp_path / 's')
+        open_anyvisloc(tmp_path / 's')
     np.save(tmp_path / 's' / 'aerial_dsm.npy', np.zeros((2, 3, 4), np.float32))
     with pytest.raises(AnyVisLocFormatError, match='2-D'):
-        ReferenceMap.open_anyvisloc(tmp_path / 's')
+        open_anyvisloc(tmp_path / 's')
     with pytest.raises(AnyVisLocFormatError, match="no mode 'satellite'"):
-        ReferenceMap.open_anyvisloc(tmp_path / 's', mode='satellite')
+        open_anyvisloc(tmp_path / 's', mode='satellite')
     with pytest.raises(FileNotFoundError, match='ortho GeoTIFF not found'):
         ReferenceMap.open_geotiff(tmp_path / 'o.tif', tmp_path / 'd.tif')
     with pytest.raises(ValueError, match='dsm_path'):
         write_geotiff(tmp_path / 'o.tif', random_ortho(), Affine(1, 0, 1000, 0, -1, 2000))
-        ReferenceMap.open(tmp_path / 'o.tif')
+        open_map(tmp_path / 'o.tif')
     with pytest.raises(ValueError, match='uint8'):
         ReferenceMap.from_arrays(np.zeros((4, 4, 3), np.float32), np.zeros((2, 2)), 1, 1)
 
@@ -302,7 +313,7 @@ def test_geotiff_pair_matches_anyvisloc_scene(tmp_path):
     e0, n0 = 400000.0, 5000000.0                # outer corner of ortho pixel (0, 0)
     write_geotiff(tmp_path / 'ortho.tif', ortho, Affine(0.5, 0, e0, 0, -0.5, n0))
     write_geotiff(tmp_path / 'dsm.tif', dsm, Affine(1.0, 0, e0, 0, -1.0, n0), nodata=-9999.0)
-    g = ReferenceMap.open(tmp_path)             # folder with ortho.tif + dsm.tif
+    g = open_map(tmp_path)             # folder with ortho.tif + dsm.tif
     assert g.anchor.source == 'geotiff' and g.anchor.crs == 'EPSG:32633'
     assert (g.anchor.origin_easting, g.anchor.origin_northing) == (e0 + 0.25, n0 - 0.25)
     assert g.dsm.origin == (0.25, -0.25)
@@ -310,7 +321,7 @@ def test_geotiff_pair_matches_anyvisloc_scene(tmp_path):
     dsm_nan[7, 9] = np.nan
     geo = {'crs': 'EPSG:32633', 'origin_easting': e0 + 0.25, 'origin_northing': n0 - 0.25}
     write_scene(tmp_path / 's', ortho, dsm_nan, geo=geo)
-    a = ReferenceMap.open(tmp_path / 's')
+    a = open_map(tmp_path / 's')
     assert a.ortho == g.ortho and a.dsm == g.dsm
     assert a.anchor.to_dict() | {'source': 'geotiff'} == g.anchor.to_dict()
     assert np.array_equal(g.read_ortho(-4, 100, 50, 40), a.read_ortho(-4, 100, 50, 40))
@@ -344,7 +355,7 @@ def test_geotiff_reads_are_thread_safe(tmp_path):
 def test_geotiff_dsm_point_queries_all_read_paths(tmp_path, monkeypatch):
     """Small GeoTIFF DSMs are decoded once; big ones are read by bounding window or by tiles.
     All three paths must give the same heights."""
-    from anyvisloc_ros.core import refmap
+    from anyvisloc_ros.core.raster import geotiff
     dsm = np.random.default_rng(2).normal(50, 10, size=(1100, 1300)).astype(np.float32)
     dsm[500:520, 600:650] = -9999.0
     write_geotiff(tmp_path / 'o.tif', random_ortho(16, 16), Affine(100, 0, 1000, 0, -100, 2000))
@@ -354,8 +365,8 @@ def test_geotiff_dsm_point_queries_all_read_paths(tmp_path, monkeypatch):
     pts += [-50.0, 50.0]   # offsets from the DSM's corner -> map frame (origin: ortho pixel (0,0) centre)
     heights = []
     for in_memory, window in ((10**9, 10**9), (0, 10**9), (0, 1000)):
-        monkeypatch.setattr(refmap, '_DSM_IN_MEMORY_PX', in_memory)
-        monkeypatch.setattr(refmap, '_GATHER_WINDOW_PX', window)
+        monkeypatch.setattr(geotiff, 'DSM_IN_MEMORY_PX', in_memory)
+        monkeypatch.setattr(geotiff, 'GATHER_WINDOW_PX', window)
         with ReferenceMap.open_geotiff(tmp_path / 'o.tif', tmp_path / 'd.tif') as g:
             heights.append(g.dsm_height(pts))
     a = ReferenceMap.from_arrays(random_ortho(16, 16), np.where(dsm == -9999.0, np.nan, dsm), 100.0, 1.0,
@@ -396,7 +407,7 @@ def autzen():
     scene, tifs = AUTZEN / 'anyvisloc' / 'Scene_01', AUTZEN / 'geotiff'
     if not (scene.exists() and (tifs / 'ortho.tif').exists()):
         pytest.skip(f"shared autzen data not found under {AUTZEN}")
-    a = ReferenceMap.open(scene)
+    a = open_map(scene)
     g = ReferenceMap.open_geotiff(tifs / 'ortho.tif', tifs / 'dsm.tif')
     yield a, g
     a.close()

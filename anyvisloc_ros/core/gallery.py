@@ -22,17 +22,15 @@ import numpy as np
 
 from anyvisloc_ros.config import GalleryConfig
 from anyvisloc_ros.core.features import Features
+from anyvisloc_ros.core.raster import dir_writable  # one writability rule for the map and gallery caches
 from anyvisloc_ros.core.refmap import RasterGrid, ReferenceMap
+from anyvisloc_ros.errors import GalleryCacheError
 
 log = logging.getLogger(__name__)
 
 CACHE_VERSION = 4
 #: The rectified oblique footprint reaches about this many nadir footprints (clipped at 4x GSD loss).
 OBLIQUE_FOOTPRINT_FACTOR = 2.5
-
-
-class GalleryCacheError(RuntimeError):
-    """A cache file is stale or corrupt; callers rebuild."""
 
 
 @dataclass(frozen=True)
@@ -293,13 +291,11 @@ def _restore_codebook(descriptor, g: Gallery):
 
 def default_cache_path(refmap: ReferenceMap, cfg: GalleryConfig, key: GalleryKey) -> Path:
     """``cache_dir`` if set; else ``<map folder>/.anyvisloc_cache`` when writable; else the user cache."""
-    from anyvisloc_ros.core.refmap import _dir_writable  # noqa: PLC0415 - one rule for both caches
-
     name = f"gallery_{refmap.name}_{refmap.mode}_{hashlib.sha256(key.to_json().encode()).hexdigest()[:12]}.npz"
     if cfg.cache_dir:
         return Path(cfg.cache_dir) / name
     src = getattr(refmap, 'ortho_path', None)
-    if src is not None and _dir_writable(Path(src).parent):
+    if src is not None and dir_writable(Path(src).parent):
         return Path(src).parent / '.anyvisloc_cache' / name
     base = Path(os.environ.get('XDG_CACHE_HOME', Path.home() / '.cache')) / 'anyvisloc_ros'
     return base / name

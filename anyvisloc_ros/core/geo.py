@@ -31,14 +31,10 @@ import numpy as np
 import pyproj
 from pyproj.enums import TransformDirection
 
-from anyvisloc_ros.data.anyvisloc import AnyVisLocFormatError
+from anyvisloc_ros.errors import AnyVisLocFormatError, GeoAnchorError
 
 WGS84 = 'EPSG:4326'
 GEO_SOURCES = ('reference-json', 'geotiff', 'parameter')
-
-
-class GeoAnchorError(ValueError):
-    """A CRS or anchor value is unusable.  The message names the field or parameter."""
 
 
 # -- cached pyproj objects ---------------------------------------------------------------

@@ -1,19 +1,13 @@
 """Reference map: orthophoto + DSM in the ENU ``map`` frame, read in windows.
 
-Two on-disk forms give the same :class:`ReferenceMap`:
+The map is format-free: it holds two raster sources (:mod:`anyvisloc_ros.core.raster`) and their
+grids.  :meth:`ReferenceMap.open_geotiff` and :meth:`ReferenceMap.from_arrays` build one here;
+the AnyVisLoc scene loader and the path dispatcher live in :mod:`anyvisloc_ros.data.maps`
+(docs/design.md, Reference map).
 
-* an **AnyVisLoc scene** (``Lxx_reference.json`` + PNG map + ``.npy`` DSM, scene-local frame
-  x east / y south; DESIGN.md section 4), optionally with a ``geo`` block;
-* a **GeoTIFF pair** (ortho RGB + DSM), north-up, in a projected CRS.
-
-Grid convention (both forms, both rasters): integer pixel coordinates are pixel *centres*;
-rows go south.  Pixel (r, c) of a :class:`RasterGrid` has its centre at
-``(x0 + c*rx, y0 - r*ry)`` in the map frame.  The ortho's pixel (0, 0) centre is the map
-origin for AnyVisLoc scenes (``map_origin_local`` is honoured) and for GeoTIFFs.
-
-Reads never load a whole large map: GeoTIFFs are read through rasterio windows; a PNG (which
-cannot be read in windows) is loaded whole only below ``memmap_threshold_px`` and is
-otherwise converted once into a memory-mappable ``.npy`` cache.
+Grid convention (both rasters): integer pixel coordinates are pixel *centres*; rows go south.
+Pixel (r, c) of a :class:`RasterGrid` has its centre at ``(x0 + c*rx, y0 - r*ry)`` in the map
+frame, and the ortho's pixel (0, 0) centre is the map origin.
 
 Images are RGB uint8 everywhere.  Outside the map, ortho pixels are 0 and DSM values NaN.
 """
@@ -21,422 +15,21 @@ from __future__ import annotations
 
 import hashlib
 import json
-import logging
 import math
-import os
 import threading
-import warnings
-from dataclasses import dataclass
 from pathlib import Path
 
-import cv2
 import numpy as np
 
-from anyvisloc_ros.core.camera import local_to_map
 from anyvisloc_ros.core.geo import GeoAnchor
-from anyvisloc_ros.data.anyvisloc import AnyVisLocFormatError, read_reference
+from anyvisloc_ros.core.raster import (ArrayRaster, RasterGrid, RasterioRaster, bilinear_separable, check_north_up,
+                                       iter_file, open_rasterio, snap, split_index)
+from anyvisloc_ros.errors import RefMapError
 
-log = logging.getLogger(__name__)
+__all__ = ['MAX_REGION_PX', 'RasterGrid', 'RefMapError', 'ReferenceMap']
 
-#: A PNG larger than this (pixels) is converted into a memory-mapped cache instead of loaded.
-DEFAULT_MEMMAP_THRESHOLD_PX = 64_000_000
 #: Refuse region reads whose output would exceed this many pixels (an accidental whole-map read).
 MAX_REGION_PX = 1 << 28
-#: A GeoTIFF DSM up to this size is decoded once for point queries (64 MB as float32).
-_DSM_IN_MEMORY_PX = 16_000_000
-#: Larger DSMs: point queries read their bounding window up to this size, else 512 px tiles.
-_GATHER_WINDOW_PX = 4_000_000
-_STRIP_BYTES = 32 << 20   # working-set size for strip-wise conversion and block averaging
-_GEOTIFF_SUFFIXES = ('.tif', '.tiff')
-
-
-class RefMapError(ValueError):
-    """A reference map file is missing, unreadable or unsupported.  The message names it."""
-
-
-# ---------------------------------------------------------------------------------------
-@dataclass(frozen=True)
-class RasterGrid:
-    """Georeferencing of one north-up raster in the map frame (see the module docstring)."""
-
-    shape: tuple[int, int]
-    res: tuple[float, float]
-    origin: tuple[float, float]
-
-    def __post_init__(self):
-        h, w = (int(v) for v in self.shape)
-        rx, ry = (float(v) for v in self.res)
-        x0, y0 = (float(v) for v in self.origin)
-        if h <= 0 or w <= 0:
-            raise ValueError(f"raster shape must be positive (H, W), got {self.shape}")
-        if not (rx > 0 and ry > 0 and math.isfinite(rx) and math.isfinite(ry)):
-            raise ValueError(f"raster resolution must be finite and > 0 (rx, ry), got {self.res}")
-        if not (math.isfinite(x0) and math.isfinite(y0)):
-            raise ValueError(f"raster origin must be finite, got {self.origin}")
-        object.__setattr__(self, 'shape', (h, w))
-        object.__setattr__(self, 'res', (rx, ry))
-        object.__setattr__(self, 'origin', (x0 + 0.0, y0 + 0.0))  # + 0.0: no -0.0 in manifests
-
-    @property
-    def height(self) -> int:
-        return self.shape[0]
-
-    @property
-    def width(self) -> int:
-        return self.shape[1]
-
-    def pixel_to_map(self, cr) -> np.ndarray:
-        """(..., 2) (col, row) -> (..., 2) map (x, y) of those (fractional) pixel positions."""
-        cr = np.asarray(cr, dtype=np.float64)
-        x = self.origin[0] + cr[..., 0] * self.res[0]
-        y = self.origin[1] - cr[..., 1] * self.res[1]
-        return np.stack([x, y], axis=-1)
-
-    def map_to_pixel(self, xy) -> np.ndarray:
-        """(..., 2) map (x, y) -> (..., 2) fractional (col, row); integers are pixel centres."""
-        xy = np.asarray(xy, dtype=np.float64)
-        c = (xy[..., 0] - self.origin[0]) / self.res[0]
-        r = (self.origin[1] - xy[..., 1]) / self.res[1]
-        return np.stack([c, r], axis=-1)
-
-    @property
-    def bounds(self) -> tuple[float, float, float, float]:
-        """(xmin, ymin, xmax, ymax) of the outer pixel edges."""
-        (h, w), (rx, ry), (x0, y0) = self.shape, self.res, self.origin
-        return (x0 - 0.5 * rx, y0 - (h - 0.5) * ry, x0 + (w - 0.5) * rx, y0 + 0.5 * ry)
-
-    def contains(self, xy) -> np.ndarray:
-        xy = np.asarray(xy, dtype=np.float64)
-        xmin, ymin, xmax, ymax = self.bounds
-        return (xy[..., 0] >= xmin) & (xy[..., 0] <= xmax) & (xy[..., 1] >= ymin) & (xy[..., 1] <= ymax)
-
-    def to_dict(self) -> dict:
-        return {'shape': list(self.shape), 'res': list(self.res), 'origin': list(self.origin)}
-
-
-# ---------------------------------------------------------------------------------------
-# Raster sources.  ``read`` and ``read_blocks`` are only called with in-bounds windows;
-# ReferenceMap does the clipping and padding.  ortho -> (h, w, 3) uint8, dsm -> (h, w) float32.
-
-class _ArrayRaster:
-    """A numpy array or memmap (possibly loaded lazily on first access)."""
-
-    def __init__(self, kind: str, shape: tuple[int, int], array=None, loader=None, nodata=None,
-                 files: tuple[Path, ...] = ()):
-        self.kind, self.shape, self.files, self.nodata = kind, shape, files, nodata
-        self._array, self._loader, self._lock = array, loader, threading.Lock()
-
-    @property
-    def array(self) -> np.ndarray:
-        if self._array is None:
-            with self._lock:
-                if self._array is None:
-                    a = self._loader()
-                    if tuple(a.shape[:2]) != tuple(self.shape):
-                        raise RefMapError(f"{self.files[0] if self.files else 'raster'}: decoded shape "
-                                          f"{a.shape[:2]} differs from its header {self.shape}")
-                    self._array = a
-        return self._array
-
-    def _finish(self, a: np.ndarray) -> np.ndarray:
-        if self.kind == 'ortho':
-            return np.ascontiguousarray(a)
-        a = np.array(a, dtype=np.float32)
-        if self.nodata is not None and not np.isnan(self.nodata):
-            a[a == self.nodata] = np.nan
-        a[~np.isfinite(a)] = np.nan
-        return a
-
-    def read(self, r0: int, c0: int, h: int, w: int) -> np.ndarray:
-        return self._finish(self.array[r0:r0 + h, c0:c0 + w])
-
-    def gather(self, rows: np.ndarray, cols: np.ndarray) -> np.ndarray:
-        # Fancy indexing a memmap only touches the pages it needs.
-        return self._finish(self.array[rows, cols])
-
-    def read_blocks(self, br0: int, bc0: int, nbr: int, nbc: int, ky: int, kx: int) -> np.ndarray:
-        """Means of ky x kx blocks aligned to pixel (0, 0), read in strips to bound memory."""
-        a = self.array
-        bands = a.shape[2] if a.ndim == 3 else 1
-        out = np.empty((nbr, nbc, bands), dtype=np.float32)
-        rows_per_strip = max(1, _STRIP_BYTES // max(1, ky * kx * nbc * bands * 4))
-        for s in range(0, nbr, rows_per_strip):
-            n = min(rows_per_strip, nbr - s)
-            r = (br0 + s) * ky
-            strip = self._finish(a[r:r + n * ky, bc0 * kx:(bc0 + nbc) * kx]).astype(np.float32)
-            strip = strip.reshape(n, ky, nbc, kx, bands)
-            if self.kind == 'ortho':
-                out[s:s + n] = strip.mean(axis=(1, 3))
-            else:  # mean of the valid samples; NaN only where the whole block is no-data
-                valid = np.isfinite(strip)
-                cnt = valid.sum(axis=(1, 3))
-                tot = np.where(valid, strip, 0.0).sum(axis=(1, 3))
-                with np.errstate(invalid='ignore', divide='ignore'):
-                    out[s:s + n] = np.where(cnt > 0, tot / np.maximum(cnt, 1), np.nan)
-        if self.kind == 'ortho':
-            return np.clip(np.rint(out), 0, 255).astype(np.uint8)
-        return out[..., 0]
-
-    def iter_bytes(self):
-        a = self.array
-        step = max(1, _STRIP_BYTES // max(1, a[0].nbytes))
-        for r in range(0, a.shape[0], step):
-            yield np.ascontiguousarray(a[r:r + step]).tobytes()
-
-    def close(self):
-        if self._loader is not None:  # a decoded image can be decoded again; free its memory
-            self._array = None
-
-
-class _RasterioRaster:
-    """A GeoTIFF (or any GDAL raster) read through windows; one handle, reads under a lock."""
-
-    def __init__(self, kind: str, path: Path, dataset):
-        self.kind, self.path, self.files = kind, path, (path,)
-        self._ds, self._lock = dataset, threading.Lock()
-        self._full, self._full_lock = None, threading.Lock()
-        self.shape = (dataset.height, dataset.width)
-        self.nodata = dataset.nodata
-        if kind == 'ortho':
-            if dataset.count not in (1, 3, 4):
-                raise RefMapError(f"{path}: an ortho needs 1, 3 or 4 bands (grey/RGB/RGBA), "
-                                  f"has {dataset.count}")
-            if dataset.dtypes[0] != 'uint8':
-                raise RefMapError(f"{path}: ortho must be 8-bit, is {dataset.dtypes[0]}; convert it, e.g. "
-                                  "gdal_translate -ot Byte -scale")
-            self._indexes = [1, 1, 1] if dataset.count == 1 else [1, 2, 3]
-        else:
-            self._indexes = [1]
-
-    def _finish(self, a: np.ndarray) -> np.ndarray:
-        if self.kind == 'ortho':
-            return np.ascontiguousarray(np.moveaxis(a, 0, -1))
-        a = a[0].astype(np.float32)
-        if self.nodata is not None and not np.isnan(self.nodata):
-            a[a == np.float32(self.nodata)] = np.nan
-        a[~np.isfinite(a)] = np.nan
-        return a
-
-    def read(self, r0: int, c0: int, h: int, w: int) -> np.ndarray:
-        from rasterio.windows import Window
-        with self._lock:
-            a = self._ds.read(self._indexes, window=Window(c0, r0, w, h))
-        return self._finish(a)
-
-    def read_blocks(self, br0: int, bc0: int, nbr: int, nbc: int, ky: int, kx: int) -> np.ndarray:
-        # GDAL averages while decimating (and uses overviews when the file has them).
-        from rasterio.enums import Resampling
-        from rasterio.windows import Window
-        with self._lock:
-            a = self._ds.read(self._indexes, window=Window(bc0 * kx, br0 * ky, nbc * kx, nbr * ky),
-                              out_shape=(len(self._indexes), nbr, nbc), resampling=Resampling.average)
-        return self._finish(a)
-
-    def gather(self, rows: np.ndarray, cols: np.ndarray) -> np.ndarray:
-        if self.kind == 'dsm' and self.shape[0] * self.shape[1] <= _DSM_IN_MEMORY_PX:
-            # Point queries come every frame; decoding windows each time would dominate, and a
-            # DSM this size is a few tens of MB, so keep it decoded once.
-            if self._full is None:
-                with self._full_lock:
-                    if self._full is None:
-                        self._full = self.read(0, 0, *self.shape)
-            return self._full[rows, cols]
-        out = np.empty(rows.shape, dtype=np.float32 if self.kind == 'dsm' else np.uint8)
-        if rows.size == 0:
-            return out
-        r0, r1, c0, c1 = rows.min(), rows.max(), cols.min(), cols.max()
-        if (r1 - r0 + 1) * (c1 - c0 + 1) <= _GATHER_WINDOW_PX:
-            win = self.read(int(r0), int(c0), int(r1 - r0 + 1), int(c1 - c0 + 1))
-            return win[rows - r0, cols - c0]
-        tile = 512  # scattered queries over a big raster: read only the tiles that are hit
-        key = (rows // tile) * (self.shape[1] // tile + 1) + cols // tile
-        for k in np.unique(key):
-            sel = key == k
-            rr, cc = rows[sel], cols[sel]
-            tr, tc = int(rr.min()), int(cc.min())
-            win = self.read(tr, tc, int(rr.max()) - tr + 1, int(cc.max()) - tc + 1)
-            out[sel] = win[rr - tr, cc - tc]
-        return out
-
-    def iter_bytes(self):
-        yield from _iter_file(self.path)
-
-    def close(self):
-        with self._lock:
-            self._ds.close()
-
-
-def _iter_file(path: Path, chunk: int = 1 << 20):
-    with open(path, 'rb') as f:
-        while True:
-            b = f.read(chunk)
-            if not b:
-                return
-            yield b
-
-
-# ---------------------------------------------------------------------------------------
-# Sampling helpers
-
-def _snap(u: np.ndarray) -> np.ndarray:
-    """Snap coordinates within 1e-9 px of an integer, so a pixel centre does not pick up a
-    zero-weight (possibly NaN) neighbour through floating-point noise."""
-    r = np.rint(u)
-    return np.where(np.abs(u - r) < 1e-9, r, u)
-
-
-def _split(u: np.ndarray, n: int) -> tuple[np.ndarray, np.ndarray]:
-    """Integer base index in [0, n-2] and fraction in [0, 1] for coordinates already clamped."""
-    if n == 1:
-        return np.zeros(u.shape, dtype=np.int64), np.zeros(u.shape)
-    i0 = np.clip(np.floor(u).astype(np.int64), 0, n - 2)
-    return i0, u - i0
-
-
-def _lerp(a0: np.ndarray, a1: np.ndarray, f: np.ndarray) -> np.ndarray:
-    # Zero-weight samples are left out entirely (0 * NaN would poison the result).
-    return np.where(f <= 0.0, a0, np.where(f >= 1.0, a1, a0 * (1.0 - f) + a1 * f))
-
-
-def _bilinear_separable(win: np.ndarray, u: np.ndarray, v: np.ndarray) -> np.ndarray:
-    """Sample ``win`` (h, w[, C]) at columns ``u`` (out_w,) x rows ``v`` (out_h,), clamped to the
-    window; NaN in any sample with non-zero weight gives NaN."""
-    h, w = win.shape[:2]
-    a = win.astype(np.float32) if win.dtype != np.float32 else win
-    u = np.clip(_snap(u), 0, w - 1)
-    v = np.clip(_snap(v), 0, h - 1)
-    vi, vf = _split(v, h)
-    ui, uf = _split(u, w)
-    extra = (1,) * (a.ndim - 2)
-    vf = vf.reshape((-1, 1) + extra).astype(np.float32)
-    uf = uf.reshape((1, -1) + extra).astype(np.float32)
-    rows = _lerp(a[vi], a[np.minimum(vi + 1, h - 1)], vf)             # (out_h, w[, C])
-    return _lerp(rows[:, ui], rows[:, np.minimum(ui + 1, w - 1)], uf)  # (out_h, out_w[, C])
-
-
-def _dir_writable(d: Path) -> bool:
-    """Whether we may write under ``d``.  A directory without write bits (like /work/shared,
-    mode 555) counts as read-only even for root, who would otherwise be allowed to write."""
-    p = Path(d)
-    while not p.exists():
-        if p.parent == p:
-            return False
-        p = p.parent
-    try:
-        st = os.statvfs(p)
-        if st.f_flag & os.ST_RDONLY:
-            return False
-        return os.access(p, os.W_OK) and bool(p.stat().st_mode & 0o222)
-    except OSError:
-        return False
-
-
-def _xdg_cache_dir() -> Path:
-    base = os.environ.get('XDG_CACHE_HOME') or str(Path.home() / '.cache')
-    return Path(base) / 'anyvisloc_ros' / 'map_cache'
-
-
-def _open_rasterio(path: Path, what: str):
-    import rasterio
-    from rasterio.errors import NotGeoreferencedWarning, RasterioIOError
-    if not path.exists():
-        raise FileNotFoundError(f"{what} not found: {path}")
-    try:
-        with warnings.catch_warnings():
-            warnings.simplefilter('ignore', NotGeoreferencedWarning)
-            return rasterio.open(path)
-    except RasterioIOError as e:
-        raise RefMapError(f"{path}: cannot open the {what}: {e}") from None
-
-
-def _rgb_from_bands(a: np.ndarray, path: Path) -> np.ndarray:
-    """(bands, h, w) raster block -> (h, w, 3) uint8 RGB, the way cv2.IMREAD_COLOR decodes."""
-    if a.dtype == np.uint16:
-        a = (a >> 8).astype(np.uint8)
-    elif a.dtype != np.uint8:
-        raise RefMapError(f"{path}: map pixels must be 8- or 16-bit, are {a.dtype}")
-    if a.shape[0] == 1:
-        a = np.repeat(a, 3, axis=0)
-    elif a.shape[0] >= 3:
-        a = a[:3]
-    else:
-        raise RefMapError(f"{path}: map has {a.shape[0]} bands; need grey, RGB or RGBA")
-    return np.moveaxis(a, 0, -1)
-
-
-def _png_memmap(path: Path, shape: tuple[int, int], cache_dir: Path) -> tuple[np.ndarray, Path]:
-    """Memory-map ``path`` as an (H, W, 3) RGB uint8 ``.npy``, converting it once if needed.
-
-    The cache name carries the PNG's path hash, size and mtime, so an edited PNG gets a new
-    cache (and the stale one is removed).  Conversion streams row strips through GDAL's PNG
-    driver, so peak memory is one strip, not the image."""
-    st = path.stat()
-    tag = hashlib.sha256(str(path.resolve()).encode()).hexdigest()[:16]
-    cache_dir.mkdir(parents=True, exist_ok=True)
-    out = cache_dir / f"{path.stem}-{tag}-{st.st_size}-{st.st_mtime_ns}.rgb.npy"
-    h, w = shape
-    if out.exists():
-        try:
-            arr = np.load(out, mmap_mode='r')
-            if arr.shape == (h, w, 3) and arr.dtype == np.uint8:
-                log.info("reusing the memory-mapped cache %s for %s", out, path)
-                return arr, out
-        except (OSError, ValueError):
-            pass
-        log.warning("cache %s is unusable; rebuilding it", out)
-    log.info("converting %s (%d x %d px) into a memory-mappable cache %s (once)", path, w, h, out)
-    tmp = out.with_name(out.name + f".tmp{os.getpid()}")
-    import rasterio
-    from rasterio.windows import Window
-    # GDAL's block cache defaults to 5 % of RAM; a strip-by-strip copy needs none of it.
-    with rasterio.Env(GDAL_CACHEMAX=64):
-        ds = _open_rasterio(path, 'map image')
-        try:
-            if (ds.height, ds.width) != (h, w):
-                raise RefMapError(f"{path}: size changed while opening ({ds.height}x{ds.width} vs {h}x{w})")
-            mm = np.lib.format.open_memmap(tmp, mode='w+', dtype=np.uint8, shape=(h, w, 3))
-            step = max(1, _STRIP_BYTES // (w * 3))
-            for r in range(0, h, step):   # top to bottom: the order a PNG decoder reads in
-                n = min(step, h - r)
-                mm[r:r + n] = _rgb_from_bands(ds.read(window=Window(0, r, w, n)), path)
-            mm.flush()
-            del mm
-            os.replace(tmp, out)
-        except BaseException:
-            tmp.unlink(missing_ok=True)
-            raise
-        finally:
-            ds.close()
-    for stale in cache_dir.glob(f"{path.stem}-{tag}-*.rgb.npy"):
-        if stale != out:
-            stale.unlink(missing_ok=True)
-    return np.load(out, mmap_mode='r'), out
-
-
-def _load_image_rgb(path: Path) -> np.ndarray:
-    img = cv2.imread(str(path), cv2.IMREAD_COLOR)  # BGR
-    if img is None:
-        raise RefMapError(f"{path}: OpenCV could not decode the map image")
-    return cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
-
-
-def _image_size(path: Path) -> tuple[int, int]:
-    """(H, W) from the header only (GDAL reads just the PNG IHDR)."""
-    ds = _open_rasterio(path, 'map image')
-    try:
-        return ds.height, ds.width
-    finally:
-        ds.close()
-
-
-def _check_north_up(ds, path: Path):
-    t = ds.transform
-    if abs(t.b) > 1e-12 * abs(t.a) or abs(t.d) > 1e-12 * abs(t.e):
-        raise RefMapError(f"{path}: rotated/sheared geotransform {tuple(t)[:6]} is not supported; "
-                          "warp it north-up first (gdalwarp)")
-    if not (t.a > 0 and t.e < 0):
-        raise RefMapError(f"{path}: geotransform must be north-up (pixel width > 0, height < 0), "
-                          f"got a={t.a}, e={t.e}; warp it north-up first (gdalwarp)")
 
 
 # ---------------------------------------------------------------------------------------
@@ -461,61 +54,6 @@ class ReferenceMap:
 
     # -- construction ---------------------------------------------------------------------
     @classmethod
-    def open_anyvisloc(cls, scene, mode: str = 'aerial', cache_dir=None, anchor: GeoAnchor | None = None,
-                       memmap_threshold_px: int = DEFAULT_MEMMAP_THRESHOLD_PX) -> ReferenceMap:
-        """Open one mode of an AnyVisLoc scene (folder or ``*_reference.json``).
-
-        The anchor is ``anchor`` if given, else the JSON's ``geo`` block, else None.  A map
-        image above ``memmap_threshold_px`` pixels is cached as a memory-mappable ``.npy`` in
-        ``cache_dir`` (default ``<scene>/.anyvisloc_cache``, or the XDG cache directory when
-        the scene folder is read-only)."""
-        ref = read_reference(scene)
-        m = ref.mode(mode)
-        if anchor is None and ref.geo is not None:
-            anchor = GeoAnchor.from_geo_block(ref.geo, ref.path, source='reference-json')
-        # Local (x east, y south) -> map (x east, y north); both grids count rows southwards.
-        ox, oy = local_to_map(np.array(m.map_origin_local))
-        dx, dy = local_to_map(np.array(m.map_origin_local) + np.array(m.dsm_origin_local))
-
-        map_path = m.map_path
-        cache_path = None
-        if map_path.suffix.lower() in _GEOTIFF_SUFFIXES:
-            osrc = _RasterioRaster('ortho', map_path, _open_rasterio(map_path, 'map image'))
-        else:
-            h, w = _image_size(map_path)
-            if h * w > memmap_threshold_px:
-                if cache_dir is None:
-                    cache_dir = ref.folder / '.anyvisloc_cache'
-                    if not _dir_writable(ref.folder):
-                        cache_dir = _xdg_cache_dir()
-                arr, cache_path = _png_memmap(map_path, (h, w), Path(cache_dir))
-                osrc = _ArrayRaster('ortho', (h, w), array=arr, files=(map_path,))
-            else:
-                osrc = _ArrayRaster('ortho', (h, w), loader=lambda p=map_path: _load_image_rgb(p),
-                                    files=(map_path,))
-        ortho = RasterGrid(osrc.shape, m.map_resolution, (ox, oy))
-
-        dsm_path = m.dsm_path
-        if dsm_path.suffix.lower() in _GEOTIFF_SUFFIXES:
-            dsrc = _RasterioRaster('dsm', dsm_path, _open_rasterio(dsm_path, 'DSM'))
-        else:
-            try:
-                d = np.load(dsm_path, mmap_mode='r', allow_pickle=False)
-            except (OSError, ValueError) as e:
-                raise AnyVisLocFormatError(ref.path, f"modes.{mode}.dsm_path",
-                                           f"cannot read {dsm_path}: {e}") from None
-            if d.ndim == 3 and d.shape[2] == 1:
-                d = d[..., 0]
-            if d.ndim != 2 or not np.issubdtype(d.dtype, np.number):
-                raise AnyVisLocFormatError(ref.path, f"modes.{mode}.dsm_path",
-                                           f"{dsm_path}: DSM must be a 2-D numeric array, "
-                                           f"got {d.dtype} {d.shape}")
-            dsrc = _ArrayRaster('dsm', d.shape, array=d, files=(dsm_path,))
-        dsm = RasterGrid(dsrc.shape, m.dsm_resolution, (dx, dy))
-        return cls(name=ref.scene_id, mode=mode, anchor=anchor, ortho=ortho, dsm=dsm, ortho_src=osrc,
-                   dsm_src=dsrc, ortho_path=map_path, dsm_path=dsm_path, ortho_cache_path=cache_path)
-
-    @classmethod
     def open_geotiff(cls, ortho_path, dsm_path, mode: str = 'aerial', geoid_undulation: float | None = None,
                      name: str | None = None) -> ReferenceMap:
         """Open an ortho + DSM GeoTIFF pair (north-up, same projected CRS).
@@ -525,9 +63,9 @@ class ReferenceMap:
         GTIFF_POINT_GEO_IGNORE is set), so pixel centres are at +0.5 px.  The map origin (and
         the anchor origin) is the centre of ortho pixel (0, 0)."""
         ortho_path, dsm_path = Path(ortho_path), Path(dsm_path)
-        ods = _open_rasterio(ortho_path, 'ortho GeoTIFF')
+        ods = open_rasterio(ortho_path, 'ortho GeoTIFF')
         try:
-            dds = _open_rasterio(dsm_path, 'DSM GeoTIFF')
+            dds = open_rasterio(dsm_path, 'DSM GeoTIFF')
         except Exception:
             ods.close()
             raise
@@ -535,7 +73,7 @@ class ReferenceMap:
             for ds, p in ((ods, ortho_path), (dds, dsm_path)):
                 if ds.crs is None:
                     raise RefMapError(f"{p}: the GeoTIFF has no CRS")
-                _check_north_up(ds, p)
+                check_north_up(ds, p)
             if ods.crs != dds.crs:
                 raise RefMapError(f"{dsm_path}: DSM CRS {dds.crs.to_string()} differs from the ortho's "
                                   f"{ods.crs.to_string()} ({ortho_path}); reproject one of them")
@@ -552,8 +90,8 @@ class ReferenceMap:
             ortho = RasterGrid((ods.height, ods.width), (to.a, -to.e), (0.0, 0.0))
             dsm = RasterGrid((dds.height, dds.width), (td.a, -td.e),
                              (td.c + 0.5 * td.a - e0, td.f + 0.5 * td.e - n0))
-            osrc = _RasterioRaster('ortho', ortho_path, ods)
-            dsrc = _RasterioRaster('dsm', dsm_path, dds)
+            osrc = RasterioRaster('ortho', ortho_path, ods)
+            dsrc = RasterioRaster('dsm', dsm_path, dds)
         except Exception:
             ods.close()
             dds.close()
@@ -583,25 +121,22 @@ class ReferenceMap:
         ortho = RasterGrid(o.shape[:2], pair(ortho_res, 'ortho_res'), (0.0, 0.0))
         dgrid = RasterGrid(d.shape, pair(dsm_res, 'dsm_res'), pair(dsm_origin, 'dsm_origin'))
         return cls(name=name, mode=mode, anchor=anchor, ortho=ortho, dsm=dgrid,
-                   ortho_src=_ArrayRaster('ortho', o.shape[:2], array=o),
-                   dsm_src=_ArrayRaster('dsm', d.shape, array=d))
+                   ortho_src=ArrayRaster('ortho', o.shape[:2], array=o),
+                   dsm_src=ArrayRaster('dsm', d.shape, array=d))
+
+    # The AnyVisLoc loader and the path dispatcher moved to data.maps (a lower layer must not
+    # import a higher one); these two entry points stay until their callers import data.maps.
+    @classmethod
+    def open_anyvisloc(cls, scene, mode: str = 'aerial', **kw) -> ReferenceMap:
+        """Deprecated: :func:`anyvisloc_ros.data.maps.open_anyvisloc`."""
+        from anyvisloc_ros.data import maps  # noqa: PLC0415
+        return maps.open_anyvisloc(scene, mode=mode, **kw)
 
     @classmethod
     def open(cls, path, mode: str = 'aerial', dsm_path=None, **kw) -> ReferenceMap:
-        """Auto-detect: a scene folder / ``*_reference.json`` (AnyVisLoc), an ortho ``.tif``
-        with ``dsm_path``, or a folder holding ``ortho.tif`` and ``dsm.tif``."""
-        p = Path(path)
-        if not p.exists():
-            raise FileNotFoundError(f"reference map not found: {p}")
-        if p.is_file() and p.suffix.lower() in _GEOTIFF_SUFFIXES:
-            if dsm_path is None:
-                raise ValueError(f"{p}: a GeoTIFF ortho needs dsm_path (the DSM GeoTIFF)")
-            return cls.open_geotiff(p, dsm_path, mode=mode, **kw)
-        if p.is_dir() and not list(p.glob('*_reference.json')):
-            o, d = p / 'ortho.tif', p / 'dsm.tif'
-            if o.exists() and d.exists():
-                return cls.open_geotiff(o, d, mode=mode, **kw)
-        return cls.open_anyvisloc(p, mode=mode, **kw)
+        """Deprecated: :func:`anyvisloc_ros.data.maps.open_map`."""
+        from anyvisloc_ros.data import maps  # noqa: PLC0415
+        return maps.open_map(path, mode=mode, dsm_path=dsm_path, **kw)
 
     def close(self):
         for s in (self._ortho_src, self._dsm_src):
@@ -696,7 +231,7 @@ class ReferenceMap:
             win = src.read(r_lo, c_lo, r_hi - r_lo + 1, c_hi - c_lo + 1)
         else:
             win = src.read_blocks(r_lo, c_lo, r_hi - r_lo + 1, c_hi - c_lo + 1, ky, kx)
-        vals = _bilinear_separable(win, u - c_lo, v - r_lo)
+        vals = bilinear_separable(win, u - c_lo, v - r_lo)
         if ortho:
             vals = np.clip(np.rint(vals), 0, 255).astype(np.uint8)
         else:
@@ -721,10 +256,10 @@ class ReferenceMap:
         ok = self.dsm.contains(pts) & np.all(np.isfinite(pts), axis=1)
         if ok.any():
             cr = self.dsm.map_to_pixel(pts[ok])
-            c = np.clip(_snap(cr[:, 0]), 0, W - 1)
-            r = np.clip(_snap(cr[:, 1]), 0, H - 1)
-            ci, cf = _split(c, W)
-            ri, rf = _split(r, H)
+            c = np.clip(snap(cr[:, 0]), 0, W - 1)
+            r = np.clip(snap(cr[:, 1]), 0, H - 1)
+            ci, cf = split_index(c, W)
+            ri, rf = split_index(r, H)
             c1, r1 = np.minimum(ci + 1, W - 1), np.minimum(ri + 1, H - 1)
             rows = np.stack([ri, ri, r1, r1], axis=1)
             cols = np.stack([ci, c1, ci, c1], axis=1)
@@ -747,7 +282,7 @@ class ReferenceMap:
                                       sort_keys=True).encode())
                 for src in (self._ortho_src, self._dsm_src):
                     files = getattr(src, 'files', ())
-                    chunks = (b for f in files for b in _iter_file(f)) if files else src.iter_bytes()
+                    chunks = (b for f in files for b in iter_file(f)) if files else src.iter_bytes()
                     hsh.update(b'\0raster\0')
                     for b in chunks:
                         hsh.update(b)
