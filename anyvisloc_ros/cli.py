@@ -1,5 +1,7 @@
-"""``anyvisloc`` -- the user CLI.  Each subcommand lives in its own module and is imported lazily,
-so a broken optional part never stops the others from running."""
+"""``anyvisloc`` -- the user CLI.
+
+Each subcommand lives in its own module, named here as a string, so no command module imports
+another."""
 from __future__ import annotations
 
 import argparse
@@ -16,6 +18,9 @@ COMMANDS = {
     'bench': ('anyvisloc_ros.tools.bench', 'benchmarks (models, localizer, prior noise)'),
     'demo': ('anyvisloc_ros.tools.demo', 'run the main job on the embedded demo scene'),
 }
+#: (subcommand, option) -> the module that runs the subcommand when the option is given:
+#: ``evaluate --bag`` goes through the real nodes instead of the in-process core.
+ROUTES = {('evaluate', 'bag'): 'anyvisloc_ros.tools.bag_eval'}
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -24,12 +29,7 @@ def build_parser() -> argparse.ArgumentParser:
     for name, (module, help_text) in COMMANDS.items():
         p = sub.add_parser(name, help=help_text, description=help_text)
         p.set_defaults(_module=module)
-        try:
-            importlib.import_module(module).configure(p)
-        except ModuleNotFoundError as e:
-            if e.name != module:
-                raise
-            p.set_defaults(_missing=True)
+        importlib.import_module(module).configure(p)
     return parser
 
 
@@ -39,10 +39,9 @@ def main(argv=None) -> int:
     if not args.command:
         parser.print_help()
         return 2
-    if getattr(args, '_missing', False):
-        print(f"anyvisloc {args.command}: not available in this build", file=sys.stderr)
-        return 2
-    return int(importlib.import_module(args._module).run(args) or 0)
+    module = next((m for (cmd, opt), m in ROUTES.items() if cmd == args.command and getattr(args, opt, None)),
+                  args._module)
+    return int(importlib.import_module(module).run(args) or 0)
 
 
 if __name__ == '__main__':

@@ -11,7 +11,12 @@ import threading
 import time
 from pathlib import Path
 
-from anyvisloc_ros.tools.bench import emit_json
+from anyvisloc_ros.core.pipeline import make_gallery
+from anyvisloc_ros.data.anyvisloc import find_reference_json
+from anyvisloc_ros.data.maps import open_map
+from anyvisloc_ros.data.synthetic.town import TownSpec, generate_town
+from anyvisloc_ros.tools.benchkit import emit_json, procedural_texture
+from anyvisloc_ros.tools.runner import config_from_args
 
 
 def configure(p):
@@ -54,11 +59,6 @@ class MemorySampler:
 
 
 def run(args) -> int:
-    from anyvisloc_ros.core.pipeline import make_gallery, open_map
-    from anyvisloc_ros.data.anyvisloc import find_reference_json
-    from anyvisloc_ros.data.synthetic.town import TownSpec, generate_town
-    from anyvisloc_ros.tools.evaluate import config_from_args
-
     root = Path(args.dir)
     scene = root / f"town_{args.size_px}"
     t0 = time.perf_counter()
@@ -91,7 +91,7 @@ def run(args) -> int:
     return 0
 
 
-# -- onnxruntime memory over many input shapes (DESIGN.md section 6) -------------------------
+# -- onnxruntime memory over many input shapes (docs/design.md, Memory) ---------------------
 
 def configure_onnx(p):
     p.add_argument('--frames', type=int, default=300)
@@ -105,7 +105,6 @@ def run_onnx(args) -> int:
     import numpy as np
 
     from anyvisloc_ros.core.features import FeatureConfig, create_extractor, create_matcher
-    from anyvisloc_ros.tools.bench import procedural_texture
 
     rng = np.random.default_rng(0)
     cfg = FeatureConfig(max_size=None, top_k=2048)

@@ -13,7 +13,16 @@ from pathlib import Path
 
 import numpy as np
 
-from anyvisloc_ros.tools.bench import load_average, emit_json, machine_info
+from anyvisloc_ros.core.localizer import Frame
+from anyvisloc_ros.core.pipeline import make_localizer
+from anyvisloc_ros.core.retrieval import l2_normalize, search
+from anyvisloc_ros.data.anyvisloc import iter_samples, open_scene
+from anyvisloc_ros.data.maps import open_map, resolve_map
+from anyvisloc_ros.data.priors import PriorNoise, make_prior
+from anyvisloc_ros.tools.benchkit import emit_json, load_average, machine_info
+from anyvisloc_ros.tools.runner import config_from_args
+
+__all__ = ['configure', 'retrieval_latency', 'run']
 
 
 def configure(p):
@@ -28,8 +37,6 @@ def configure(p):
 
 
 def retrieval_latency(dim: int, n: int = 10_000, repeats: int = 200, k: int = 20) -> dict:
-    from anyvisloc_ros.core.retrieval import l2_normalize, search
-
     rng = np.random.default_rng(0)
     db = l2_normalize(rng.normal(size=(n, dim)).astype(np.float32))
     q = l2_normalize(rng.normal(size=dim).astype(np.float32))
@@ -44,11 +51,6 @@ def retrieval_latency(dim: int, n: int = 10_000, repeats: int = 200, k: int = 20
 
 
 def run(args) -> int:
-    from anyvisloc_ros.core.localizer import Frame
-    from anyvisloc_ros.core.pipeline import make_localizer, open_map
-    from anyvisloc_ros.data.anyvisloc import iter_samples, open_scene
-    from anyvisloc_ros.tools.evaluate import PriorNoise, config_from_args, make_prior, resolve_map
-
     logging.basicConfig(level=logging.WARNING)
     cfg = config_from_args(args.preset, None, args.set)
     machine = machine_info(cfg.models.threads)   # before the run: its load average is the start's
@@ -57,14 +59,15 @@ def run(args) -> int:
     t0 = time.perf_counter()
     loc = make_localizer(refmap, cfg)
     build_s = time.perf_counter() - t0
-    rng = np.random.default_rng(0)
+    noise = PriorNoise()
+    rng = noise.rng()
     paths = open_scene(scene).sample_paths[: args.frames + args.warmup]
     totals, stages, fixes = [], {}, 0
     for i, (_, s) in enumerate(iter_samples(paths)):
         if isinstance(s, Exception):
             continue
         loc.reset()
-        prior = make_prior(s, refmap, PriorNoise(), rng)
+        prior = make_prior(s, refmap, noise, rng)
         res = loc.localize(Frame(image=s.image, camera=s.camera), prior)
         if i < args.warmup:
             continue

@@ -6,14 +6,18 @@ noise model is the replayer's (``core.camera.perturb_attitude``): tilt and headi
 """
 from __future__ import annotations
 
-import argparse
-import json
 import time
 from pathlib import Path
 
+from anyvisloc_ros.data.priors import PriorNoise
+from anyvisloc_ros.tools.report import write_json
+from anyvisloc_ros.tools.runner import collect_sample_paths, config_from_args, run_config
+
+__all__ = ['configure', 'run']
+
 YAW_SIGMAS = (0, 5, 10, 20, 30, 50, 60)
 PITCH_SIGMAS = (0, 3, 5, 7, 10, 20, 30)
-#: AnyVisLoc paper, aerial map, CAMP + RoMa + Top-5: A@5 loss at yaw sigma 30 and 60 (DESIGN.md 7).
+#: AnyVisLoc paper, aerial map, CAMP + RoMa + Top-5: A@5 loss at yaw sigma 30 and 60 (docs/design.md, Evaluation).
 PAPER_YAW_LOSS = {30: 4.1, 60: 25.7}
 
 
@@ -31,10 +35,8 @@ def configure(p):
 
 
 def run(args) -> int:
-    from anyvisloc_ros.tools import evaluate as ev
-
-    cfg = ev.config_from_args(args.preset, None, args.set)
-    scenes = ev.collect_sample_paths(Path(args.scene), args.limit)
+    cfg = config_from_args(args.preset, None, args.set)
+    scenes = collect_sample_paths(Path(args.scene), args.limit)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     rows = []
@@ -42,10 +44,9 @@ def run(args) -> int:
     grid = [('yaw', s, (s, 0.0, 0.0)) for s in args.yaw] + [('pitch', s, (0.0, s, 0.0)) for s in args.pitch if s]
     t0 = time.perf_counter()
     for axis, sigma, noise in grid:
-        ns = argparse.Namespace(map=args.map, mode=args.mode, prior_noise=noise, position_prior=-1.0,
-                                altitude_ref='datum', seed=0)
-        records, summary, _, _ = ev.run_config(f"{axis}{sigma:g}", cfg, scenes, ns, progress=not args.no_progress,
-                                                    localizers=localizers)
+        _, summary, _, _ = run_config(f"{axis}{sigma:g}", cfg, scenes, map_arg=args.map, mode=args.mode,
+                                      noise=PriorNoise(*noise), progress=not args.no_progress,
+                                      localizers=localizers)
         acc = summary['accuracy_ungated']
         accf = summary['accuracy']
         rows.append({'axis': axis, 'sigma_deg': sigma, 'samples': summary['samples'],
@@ -65,7 +66,7 @@ def run(args) -> int:
                      f"{r['fixes_over_20m']*100:.1f}% |")
     table = '\n'.join(lines) + '\n'
     (out / 'prior_noise.md').write_text(table)
-    (out / 'prior_noise.json').write_text(json.dumps(rows, indent=2))
+    write_json(out / 'prior_noise.json', rows)
     print(table)
     print(f"({time.perf_counter() - t0:.0f} s; {out})")
     return 0

@@ -17,7 +17,9 @@ from pathlib import Path
 
 import numpy as np
 
-from anyvisloc_ros.tools.evaluate import CHI2_2DOF_2SIGMA
+from anyvisloc_ros.tools.report import CHI2_2DOF_2SIGMA
+
+__all__ = ['TERMS', 'Fixes', 'configure', 'coverage', 'fit', 'load_fixes', 'run']
 
 #: term -> (config key under localizer, the per-fix quantity the value multiplies)
 TERMS = {'dsm': ('sigma_dsm_fraction', 'dsm_cell_m'), 'gsd': ('sigma_gsd_px', 'view_gsd_m'),

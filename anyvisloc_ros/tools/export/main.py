@@ -46,10 +46,6 @@ def _image_dyn():
     return {'image': {2: 32 * h, 3: 32 * w}}, {'image': {2: 'H', 3: 'W'}}
 
 
-def _np(d: dict) -> dict:
-    return {k: v.detach().cpu().numpy() for k, v in d.items()}
-
-
 # --------------------------------------------------------------------------- extractors
 def _extractor_entry(out: Path, name: str, module, reference, top_k: int, dim: int,
                      source: dict, license_: str) -> tuple[dict, dict]:
