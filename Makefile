@@ -21,6 +21,7 @@ demo: models
 	$(VENV)/bin/anyvisloc demo
 
 test: models
+	$(VENV)/bin/lint-imports
 	$(PY) -m pytest -q -m "not slow" test
 
 test-all: models

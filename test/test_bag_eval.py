@@ -26,14 +26,14 @@ def bag_setup(tmp_path_factory):
             raise ModelError('no effnet_lite0_gem in the manifest')
     except ModelError as e:
         pytest.skip(f"the global descriptor model is missing ({e}); run `anyvisloc export-models`")
-    from anyvisloc_ros.core.refmap import ReferenceMap
+    from anyvisloc_ros.data.maps import open_anyvisloc
     from anyvisloc_ros.data.synthetic.town import TownSpec, generate_town
     from anyvisloc_ros.data.synthetic.views import ViewSamplingConfig, render_views, sample_views
     from anyvisloc_ros.tools.replay import ReplayOptions, replay
 
     root = tmp_path_factory.mktemp('bag_eval')
     scene = generate_town(TownSpec(seed=4, size_px=800, gsd=0.5, dsm_gsd=1.0), root / 'scene')
-    refmap = ReferenceMap.open_anyvisloc(scene, 'aerial')
+    refmap = open_anyvisloc(scene, 'aerial')
     views = sample_views(refmap, ViewSamplingConfig(n=4, seed=3, altitude_range=(100.0, 140.0),
                                                     pitch_range=(60.0, 90.0), width=480, height=360))
     samples = root / 'views'
@@ -45,15 +45,15 @@ def bag_setup(tmp_path_factory):
 
 
 def test_bag_through_the_nodes(bag_setup, monkeypatch):
-    from anyvisloc_ros.tools import bag_eval
-    from anyvisloc_ros.tools.evaluate import config_from_args
+    from anyvisloc_ros.tools.dds_eval import evaluate_bag
+    from anyvisloc_ros.tools.runner import config_from_args
 
     root, scene, bag, views = bag_setup
     monkeypatch.setenv('ROS_DOMAIN_ID', str(150 + os.getpid() % 80))
     cfg = config_from_args('sift', None, ['gallery.altitude_min_m=90', 'gallery.altitude_max_m=150',
                                           f"gallery.cache_dir={root / 'cache'}"])
     out = root / 'report'
-    s = bag_eval.evaluate_bag(bag, cfg, out, map_path=str(scene), mode='aerial', rate='max', progress=False,
+    s = evaluate_bag(bag, cfg, out, map_path=str(scene), mode='aerial', rate='max', progress=False,
                               answer_timeout_s=60.0, startup_timeout_s=240.0)
     assert s['samples'] == len(views)
     # Every frame got an answer from the localizer (FIX or NO_FIX), and the fixes are right.
@@ -68,3 +68,18 @@ def test_bag_through_the_nodes(bag_setup, monkeypatch):
     topics = bag_topics(out / 'outputs')
     assert topics['/localizer/fix'][1] == len(views)
     assert topics['/localizer/pose'][1] == s['fixes']
+    summary = json.loads((out / 'summary.json').read_text(), parse_constant=_no_nan)
+    assert summary['samples'] == len(views) and summary['fixes'] == s['fixes']
+
+
+def _no_nan(name):
+    raise ValueError(f"summary.json is not strict JSON: {name}")
+
+
+def test_evaluate_bag_is_routed_to_the_bag_evaluation(tmp_path, capsys):
+    """`anyvisloc evaluate --bag` runs bag_eval (the CLI dispatches; evaluate does not import it)."""
+    from anyvisloc_ros.cli import main
+
+    (tmp_path / 'bag').mkdir()
+    assert main(['evaluate', '--bag', str(tmp_path / 'bag')]) == 2
+    assert 'names no reference scene; pass --map' in capsys.readouterr().err
