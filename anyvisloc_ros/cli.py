@@ -8,6 +8,8 @@ import argparse
 import importlib
 import sys
 
+__all__ = ['COMMANDS', 'ROUTES', 'build_parser', 'main']
+
 # subcommand -> module.  Each module defines ``configure(parser)`` and ``run(args) -> int``.
 COMMANDS = {
     'synth': ('anyvisloc_ros.data.synthetic.cli', 'generate a synthetic town scene and views'),

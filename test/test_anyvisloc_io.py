@@ -14,7 +14,7 @@ import numpy as np
 import pytest
 
 from anyvisloc_ros.core.camera import FLIP_Y, Camera, Pose, angle_between_rotations_deg
-from anyvisloc_ros.data.anyvisloc import (AnyVisLocFormatError, MapMode, PoseForm, Sample, Scene,
+from anyvisloc_ros.data.anyvisloc import (AnyVisLocFormatError, MapMode, PoseForm, Sample,
                                           find_scenes, iter_samples, open_scene, read_sample,
                                           sample_from_pose, write_reference, write_sample)
 
@@ -80,9 +80,7 @@ def _assert_refused(path: Path, field: str | None, *, contains: str = '', **read
         read_sample(path, **read_kw)
     err = info.value
     assert err.field == field, str(err)
-    assert path.name in str(err)
-    if field is not None:
-        assert f"[{field}]" in str(err)
+    assert str(err).startswith(f"{path} [{field}]: " if field is not None else f"{path}: "), str(err)
     assert contains in str(err)
     return err
 
@@ -388,7 +386,6 @@ def test_open_scene_sorts_samples_numerically_and_ignores_other_npz(tmp_path, sa
         write_sample(folder / f"{sid}.npz", sample_from_pose(sid, 1, image, camera, pose))
     np.savez(folder / 'gallery_cache.npz', x=np.zeros(3))
     scene = open_scene(folder)
-    assert isinstance(scene, Scene)
     assert scene.reference.scene_id == 'L01' and scene.scene_id == 'L01'
     assert scene.folder == folder
     assert scene.reference.mode('aerial').dsm_origin_local == (0.25, 0.25)
@@ -419,7 +416,8 @@ def test_iter_samples_passes_read_options(tmp_path, npz):
     [(_, strict)] = iter_samples([bad])
     [(_, lax)] = iter_samples([bad], check_pose=False)
     assert isinstance(strict, AnyVisLocFormatError) and strict.field == 'euler_deg'
-    assert isinstance(lax, Sample)
+    assert lax.path == bad
+    np.testing.assert_allclose(lax.euler_deg, euler)
 
 
 def test_find_scenes(tmp_path):

@@ -39,10 +39,10 @@ def test_snyder_transverse_mercator_example():
     e, n = t.transform(-73.5, 40.5)
     xy = anchor.projected_to_map([e, n])
     assert abs(xy[0]) < 0.06 and abs(xy[1]) < 0.06
-    # ... and the inverse the anchor uses (grid -> the CRS's own geographic base) gives it back
-    from anyvisloc_ros.core.geo import _to_geodetic
-    lon, lat = _to_geodetic(anchor.crs).transform(627106.5, 4484124.4)
-    assert lon == pytest.approx(-73.5, abs=1e-6) and lat == pytest.approx(40.5, abs=1e-6)
+    # ... and the convergence is taken at the point's own geographic coordinates (the CRS's
+    # NAD27 base, not WGS84: the datum shift of tens of metres would move it by ~3e-4 deg)
+    gamma = pyproj.Proj(anchor.crs).get_factors(-73.5, 40.5).meridian_convergence
+    assert anchor.grid_convergence_deg(xy) == pytest.approx(gamma, abs=1e-7)
     k = pyproj.Proj(anchor.crs).get_factors(-73.5, 40.5).meridional_scale
     assert k == pytest.approx(0.9997989, abs=1e-7)
 

@@ -18,6 +18,8 @@ from anyvisloc_ros.data.synthetic.town import TownSpec, generate_town
 from anyvisloc_ros.tools.benchkit import emit_json, procedural_texture
 from anyvisloc_ros.tools.runner import config_from_args
 
+__all__ = ['MemorySampler', 'configure', 'configure_onnx', 'run', 'run_onnx']
+
 
 def configure(p):
     p.add_argument('--dir', default='runs/bigmap', help='where the generated map lives (kept for reruns)')
