@@ -7,6 +7,7 @@ descriptor, so YAML keys, ROS parameter names and this file never drift apart.
 from __future__ import annotations
 
 import dataclasses
+import math
 import types
 import typing
 from dataclasses import dataclass, field
@@ -137,10 +138,15 @@ def _hints(cls) -> dict:
     return typing.get_type_hints(cls)
 
 
-def _coerce(value, typ, name: str, meta: dict):
+def coerce(value, typ, name: str, meta: dict):
+    """``value`` as ``typ`` (bool, int, float, str, or a list of floats), checked against ``meta``
+    (``choices``, ``min``, ``max``, ``length`` of a list, ``allow_nan`` for a float meaning
+    "unknown").  The one validator of config leaves and node parameters alike; raises ConfigError
+    naming the parameter."""
     origin = typing.get_origin(typ)
     if origin in (typing.Union, types.UnionType):
         typ = next(a for a in typing.get_args(typ) if a is not type(None))
+    typ = typing.get_origin(typ) or typ
     try:
         if typ is bool:
             if isinstance(value, str):
@@ -155,24 +161,49 @@ def _coerce(value, typ, name: str, meta: dict):
                 raise ValueError
             value = int(value)
         elif typ is float:
-            if isinstance(value, bool):
-                raise ValueError
-            value = float(value)
-            if value != value:
-                raise ValueError
+            value = _finite(value, meta.get('allow_nan', False))
         elif typ is str:
             if not isinstance(value, (str, Path)):
                 raise ValueError
             value = str(value)
+        elif typ in (list, tuple):
+            if isinstance(value, (str, bytes)):
+                raise ValueError
+            value = [_finite(v, False) for v in value]
     except (TypeError, ValueError):
-        raise ConfigError(f"parameter '{name}': expected {typ.__name__}, got {value!r}") from None
+        expected = 'a list of finite numbers' if typ in (list, tuple) else typ.__name__
+        raise ConfigError(f"parameter '{name}': expected {expected}, got {value!r}") from None
+    if 'length' in meta and len(value) != meta['length']:
+        raise ConfigError(f"parameter '{name}': expected {meta['length']} numbers, got {len(value)}")
     if 'choices' in meta and value not in meta['choices']:
         raise ConfigError(f"parameter '{name}': {value!r} is not one of {list(meta['choices'])}")
-    if 'min' in meta and value < meta['min']:
+    if 'min' in meta and value == value and value < meta['min']:
         raise ConfigError(f"parameter '{name}': {value!r} is below the minimum {meta['min']}")
-    if 'max' in meta and value > meta['max']:
+    if 'max' in meta and value == value and value > meta['max']:
         raise ConfigError(f"parameter '{name}': {value!r} is above the maximum {meta['max']}")
     return value
+
+
+def _finite(value, allow_nan: bool) -> float:
+    if isinstance(value, bool):
+        raise ValueError
+    value = float(value)
+    if math.isinf(value) or (math.isnan(value) and not allow_nan):
+        raise ValueError
+    return value
+
+
+def field_meta(cls) -> dict[str, tuple[type, dict]]:
+    """Dotted leaf names -> (type, metadata) of a config dataclass tree (for ROS descriptors)."""
+    out: dict[str, tuple[type, dict]] = {}
+    hints = _hints(cls)
+    for f in dataclasses.fields(cls):
+        t = hints[f.name]
+        if dataclasses.is_dataclass(t):
+            out.update({f"{f.name}.{k}": v for k, v in field_meta(t).items()})
+        else:
+            out[f.name] = (t, dict(f.metadata))
+    return out
 
 
 def _apply(obj, data: dict, prefix: str):
@@ -188,7 +219,7 @@ def _apply(obj, data: dict, prefix: str):
         if dataclasses.is_dataclass(cur):
             _apply(cur, value, name + '.')
         else:
-            setattr(obj, key, _coerce(value, hints[key], name, names[key].metadata))
+            setattr(obj, key, coerce(value, hints[key], name, names[key].metadata))
 
 
 def _check_cross(cfg: Config):

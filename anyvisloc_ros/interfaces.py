@@ -11,7 +11,7 @@ topic                           type                                        mean
 /camera/camera_info             sensor_msgs/CameraInfo (plumb_bob)          intrinsics
 /imu/data                       sensor_msgs/Imu                             attitude, ENU (REP-145)
 /altitude                       geometry_msgs/PointStamped (``datum``)      z = height above map datum
-                                or sensor_msgs/Range (``range``)            range = height above ground
+                                or sensor_msgs/Range (``agl``)              range = height above ground
 /odometry/filtered              nav_msgs/Odometry (optional)                EKF position prior
 /ground_truth/pose              geometry_msgs/PoseStamped (map)             replayer only
 /ground_truth/fix               sensor_msgs/NavSatFix                       replayer only
@@ -28,6 +28,8 @@ convergence; :func:`imu_to_camera_R` and :func:`camera_R_to_imu` apply it.
 """
 from __future__ import annotations
 
+from enum import Enum
+
 import numpy as np
 from scipy.spatial.transform import Rotation
 
@@ -41,6 +43,25 @@ TOPIC_GT_POSE = '/ground_truth/pose'
 TOPIC_GT_FIX = '/ground_truth/fix'
 TOPIC_GALLERY = '/anyvisloc/gallery'
 TOPIC_GALLERY_MANIFEST = '/anyvisloc/gallery_manifest'
+
+
+
+class AltitudeRef(str, Enum):
+    """What an altitude value is measured from: the one word for it in the node parameter
+    ``altitude_type``, the replayer's ``--altitude``, the codec and core's ``Prior.altitude_ref``."""
+
+    DATUM = 'datum'   # geometry_msgs/PointStamped z: height above the map's vertical datum
+    AGL = 'agl'       # sensor_msgs/Range: height above the ground under the camera
+
+    @classmethod
+    def parse(cls, value, field: str = 'altitude_type') -> AltitudeRef:
+        """``value`` as an AltitudeRef; ValueError naming ``field`` otherwise."""
+        try:
+            return cls(value)
+        except ValueError:
+            hint = " (a range finder's height above ground is 'agl')" if value == 'range' else ''
+            raise ValueError(f"{field}: {value!r} is not one of {[r.value for r in cls]}{hint}") from None
+
 
 FRAME_MAP = 'map'
 FRAME_BASE = 'base_link'

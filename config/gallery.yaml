@@ -41,6 +41,8 @@ gallery:
     manifest_topic: '/anyvisloc/gallery_manifest'
     # frame_id of the gallery cloud (the ENU map frame).
     frame_id: map
+    # Period of /diagnostics.
+    diagnostics_period_s: 1.0
 
     # ---- the config tree (anyvisloc_ros/config.py; the same keys as the CLI tools' YAML) ----
     # Folder holding manifest.json and the ONNX files ('' = $ANYVISLOC_MODELS or <repo>/models).

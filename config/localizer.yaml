@@ -37,7 +37,7 @@ localizer:
     camera_info_topic: '/camera/camera_info'
     # sensor_msgs/Imu topic (orientation in true-north ENU, REP-145).
     imu_topic: '/imu/data'
-    # Altitude topic: PointStamped (datum) or Range (range).
+    # Altitude topic: PointStamped (datum) or Range (agl).
     altitude_topic: '/altitude'
     # nav_msgs/Odometry used as position prior (use_position_prior).
     odometry_topic: '/odometry/filtered'
@@ -45,8 +45,8 @@ localizer:
     gallery_topic: '/anyvisloc/gallery'
     # Gallery manifest from the gallery node (latched).
     manifest_topic: '/anyvisloc/gallery_manifest'
-    # 'datum': PointStamped z = height above the map datum; 'range': sensor_msgs/Range = height
-    # above ground. One of: datum, range.
+    # 'datum': PointStamped z = height above the map datum; 'agl': sensor_msgs/Range = height
+    # above ground. One of: datum, agl.
     altitude_type: datum
     # Rotation base_link (the Imu frame) -> camera optical frame as ROS roll, pitch, yaw in degrees
     # (default: REP-103 camera_link -> optical, i.e. the Imu reports the camera head's forward-left-
@@ -84,6 +84,8 @@ localizer:
     diagnostics_period_s: 1.0
     # Diagnostics stay WARN this long after a bad input.
     diagnostics_warn_hold_s: 3.0
+    # No image for this long: the inputs diagnostics go STALE.
+    frame_timeout_s: 3.0
     # Each bad-input reason is logged at most once per this period.
     log_throttle_s: 2.0
 

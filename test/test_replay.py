@@ -230,7 +230,7 @@ def test_imu_convention_against_rep103_by_hand(tmp_path):
 
 
 def test_optical_axis_hits_the_rendered_image_centre(bag, samples, scene):
-    render = pytest.importorskip('anyvisloc_ros.data.synthetic.render')
+    from anyvisloc_ros.data.synthetic import render
     from anyvisloc_ros.core.refmap import ReferenceMap
     a = anchor()
     with ReferenceMap.open_anyvisloc(scene) as refmap:
@@ -339,7 +339,7 @@ def test_scene_with_anchor_records_no_placeholder(bag):
     info = bagio.read_replay_info(bag)
     assert info['placeholder_anchor'] is None and not info['scenes'][0]['anchor_is_placeholder']
     assert info['scenes'][0]['anchor']['origin_easting'] == GEO['origin_easting']
-    assert info['noise'] == {'yaw_deg': 0.0, 'pitch_deg': 0.0, 'alt_m': 0.0, 'seed': 0}
+    assert info['noise'] == {'yaw_deg': 0.0, 'pitch_deg': 0.0, 'altitude_m': 0.0, 'seed': 0}
 
 
 def test_mcap_is_ros2_profile_with_ros2msg_schemas_and_cdr(bag):
@@ -370,7 +370,7 @@ def test_mcap_is_ros2_profile_with_ros2msg_schemas_and_cdr(bag):
 
 
 def test_range_altitude_and_raw_images(tmp_path, scene, samples):
-    assert replay(scene, tmp_path / 'bag', '--altitude', 'range', '--raw', '--limit', '3') == 0
+    assert replay(scene, tmp_path / 'bag', '--altitude', 'agl', '--raw', '--limit', '3') == 0
     topics = bagio.bag_topics(tmp_path / 'bag')
     assert topics[itf.TOPIC_ALTITUDE] == ('sensor_msgs/msg/Range', 3)
     assert topics[itf.TOPIC_IMAGE_RAW] == ('sensor_msgs/msg/Image', 3)
@@ -429,15 +429,22 @@ def test_existing_output_and_bad_options_are_refused(tmp_path, scene, capsys):
     assert not (tmp_path / 'x').exists() and not (tmp_path / 'y').exists()
 
 
+def test_altitude_vocabulary_is_datum_or_agl():
+    from anyvisloc_ros.tools.replay import ReplayError, ReplayOptions
+    assert ReplayOptions(altitude='agl').altitude is itf.AltitudeRef.AGL
+    assert ReplayOptions().to_json()['altitude'] == 'datum'
+    with pytest.raises(ReplayError, match="'range' is not one of \\['datum', 'agl'\\].*'agl'"):
+        ReplayOptions(altitude='range')
+
+
 def test_real_jazzy_typesupport_decodes_every_message(bag):
     """The C type support of the Jazzy message packages (what ``ros2 bag play`` republishes
     through) decodes each CDR payload to the same values rosbags wrote, at the same size."""
-    serialization = pytest.importorskip('rclpy.serialization')
-    pytest.importorskip('sensor_msgs.msg')
     import array
     import importlib
 
     from mcap.reader import make_reader
+    from rclpy import serialization
 
     def plain(v):
         if hasattr(v, 'get_fields_and_field_types'):
@@ -467,7 +474,7 @@ def test_views_folder_with_source_json_uses_its_scene(tmp_path):
     for p in sorted(other.glob('L01_*.npz')):
         p.rename(views / p.name)
     (views / 'source.json').write_text(json.dumps({'scene': str(scene), 'scene_id': 'L01'}))
-    assert replay(views, tmp_path / 'bag', '--altitude', 'range') == 0
+    assert replay(views, tmp_path / 'bag', '--altitude', 'agl') == 0
     info = bagio.read_replay_info(tmp_path / 'bag')
     assert info['scenes'][0]['folder'] == str(views)
     assert info['scenes'][0]['reference'] == str(scene / 'L01_reference.json')

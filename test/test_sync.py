@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from anyvisloc_ros.nodes.sync import AttitudeBuffer, LatestSlot, ScalarBuffer, StampBuffer
+from anyvisloc_ros.session.sync import AttitudeBuffer, LatestSlot, ScalarBuffer, StampBuffer
 
 
 def _rz(deg):

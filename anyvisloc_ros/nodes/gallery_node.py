@@ -3,9 +3,12 @@
 Topics (reliable, transient local, depth 1: a localizer started later still gets both):
 
 * ``/anyvisloc/gallery`` (sensor_msgs/PointCloud2): one point per tile, see
-  :mod:`anyvisloc_ros.nodes.conversions`;
+  :mod:`anyvisloc_ros.codec.gallery_cloud`;
 * ``/anyvisloc/gallery_manifest`` (std_msgs/String): JSON saying what the gallery is (map
   content hash, model ids, tiling, levels, geo anchor, cache file).
+
+``/diagnostics`` (diagnostic_msgs/DiagnosticArray) every ``diagnostics_period_s``: one status
+"<node>: gallery" with the build state, tiles, cache state and file, and the publication count.
 
 Service ``~/rebuild`` (std_srvs/Trigger): re-open the map and rebuild the gallery from scratch in
 a worker thread, then republish.  The build runs off the executor thread so the node keeps
@@ -22,18 +25,20 @@ from pathlib import Path
 
 import rclpy
 from rclpy.node import Node
+from diagnostic_msgs.msg import DiagnosticArray
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 from sensor_msgs.msg import PointCloud2
 from std_msgs.msg import String
 from std_srvs.srv import Trigger
 
+from anyvisloc_ros import codec
 from anyvisloc_ros import interfaces as itf
 from anyvisloc_ros.config import ConfigError
 from anyvisloc_ros.core.gallery import default_cache_path
 from anyvisloc_ros.core.pipeline import make_descriptor, make_extractor, make_gallery
-from anyvisloc_ros.nodes import conversions as conv
-from anyvisloc_ros.nodes.params import MAP_PARAMS, NodeParam, declare_all, open_reference_map, read_all, \
-    resolve_path
+from anyvisloc_ros.nodes import messages
+from anyvisloc_ros.nodes.params import MAP_PARAMS, NodeParam, declare_all, open_reference_map, read_all
+from anyvisloc_ros.session import GalleryBuild, resolve_path
 
 #: Latched: reliable + transient local, one message kept for late joiners.
 LATCHED_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1, reliability=ReliabilityPolicy.RELIABLE,
@@ -45,6 +50,7 @@ GALLERY_PARAMS = MAP_PARAMS + [
     NodeParam('gallery_topic', itf.TOPIC_GALLERY, "Where the tiles are published."),
     NodeParam('manifest_topic', itf.TOPIC_GALLERY_MANIFEST, "Where the manifest is published."),
     NodeParam('frame_id', itf.FRAME_MAP, "frame_id of the gallery cloud (the ENU map frame)."),
+    NodeParam('diagnostics_period_s', 1.0, "Period of /diagnostics.", lo=0.05),
 ]
 
 
@@ -86,12 +92,12 @@ class GalleryNode(Node):
         self._models = self._make_models()
         self.pub_cloud = self.create_publisher(PointCloud2, self.p['gallery_topic'], LATCHED_QOS)
         self.pub_manifest = self.create_publisher(String, self.p['manifest_topic'], LATCHED_QOS)
+        self.pub_diag = self.create_publisher(DiagnosticArray, '/diagnostics', 10)
         self.srv = self.create_service(Trigger, '~/rebuild', self._on_rebuild)
-        self._lock = threading.Lock()
-        self._building = False
+        self.build_state = GalleryBuild()
         self.gallery = None
         self.cache_file: Path | None = None
-        self.build_error: str | None = None
+        self.create_timer(self.p['diagnostics_period_s'], self._publish_diagnostics)
         self._start_build(force=False)
 
     # -- building ---------------------------------------------------------------------------
@@ -108,11 +114,12 @@ class GalleryNode(Node):
                               f"{e}") from None
         return descriptor, extractor
 
+    def _cache_path(self) -> Path | None:
+        return resolve_path(self.p['cache_path']) if self.p['cache_path'] else None
+
     def _start_build(self, force: bool) -> bool:
-        with self._lock:
-            if self._building:
-                return False
-            self._building = True
+        if not self.build_state.begin():
+            return False
         threading.Thread(target=self._build, args=(force,), name='gallery-build', daemon=True).start()
         return True
 
@@ -127,33 +134,36 @@ class GalleryNode(Node):
                     self.cache_file.unlink()
             # A rebuild starts from fresh models (a VLAD codebook is learnt again from the new map).
             descriptor, extractor = self._make_models() if force else self._models
-            cache = resolve_path(self.p['cache_path']) if self.p['cache_path'] else None
+            cache = self._cache_path()
             log.info(f"gallery: {'rebuilding' if force else 'loading or building'} "
                      f"(descriptor {descriptor.model_id}, features "
                      f"{extractor.name if extractor else 'not cached'}); progress on stderr")
             g = make_gallery(self.refmap, self.cfg, descriptor, extractor, cache_path=cache, progress=True)
             self.cache_file = cache or default_cache_path(self.refmap, self.cfg.gallery, g.key)
             self.gallery = g
-            self.build_error = None
+            self.build_state.done(len(g), len(g.levels), self.cache_file)
             log.info(f"gallery: {len(g)} tiles in {len(g.levels)} levels, descriptor dim "
                      f"{g.descriptors.shape[1]}, cache {self.cache_file} ({time.monotonic() - t0:.1f} s)")
             self.publish()
         except Exception as e:  # noqa: BLE001 - a failed build must be reported, not kill the node
-            self.build_error = f"{type(e).__name__}: {e}"
-            log.error(f"gallery build failed: {self.build_error}")
-        finally:
-            with self._lock:
-                self._building = False
+            error = f"{type(e).__name__}: {e}"
+            self.build_state.failed(error)
+            log.error(f"gallery build failed: {error}")
 
     def publish(self):
         g = self.gallery
         stamp = self.get_clock().now().to_msg()
-        manifest = conv.gallery_manifest(g, self.refmap, self.cache_file, self.p['frame_id'])
+        manifest = codec.gallery_manifest(g, self.refmap, self.cache_file, self.p['frame_id'])
         # Manifest first: a subscriber that sees the cloud can check it against the manifest at once.
         self.pub_manifest.publish(String(data=json.dumps(manifest)))
-        self.pub_cloud.publish(conv.gallery_to_cloud(g, stamp, self.p['frame_id']))
+        self.pub_cloud.publish(messages.gallery_cloud(g, stamp, self.p['frame_id']))
+        self.build_state.published()
         self.get_logger().info(f"published gallery ({len(g)} tiles) on {self.p['gallery_topic']} and its manifest "
                                f"on {self.p['manifest_topic']}")
+
+    def _publish_diagnostics(self):
+        status = self.build_state.status(f"{self.get_name()}: gallery", f"{self.refmap.name}/{self.refmap.mode}")
+        self.pub_diag.publish(messages.diagnostic_array([status], self.get_clock().now().to_msg()))
 
     def _on_rebuild(self, request, response):
         response.success = self._start_build(force=True)

@@ -2,24 +2,32 @@
 
 Every leaf of :class:`~anyvisloc_ros.config.Config` is declared under its dotted name
 (``localizer.top_n``) with its description, so ``ros2 param describe`` documents it.  The
-values are then validated by :func:`~anyvisloc_ros.config.build_config`, which names the
-parameter in its error.  Parameters are declared with dynamic typing so that ``overlap: 0``
-in a YAML file is coerced to a float by the one validator instead of being refused by rclpy
-with a less helpful message.  A parameter given in the file but declared by nobody (a typo)
-is an error too: silently ignoring it would run the node with a setting the user did not ask
-for.
+values are then validated by :func:`~anyvisloc_ros.config.coerce`, the one validator, which
+names the parameter in its error.  Parameters are declared with dynamic typing so that
+``overlap: 0`` in a YAML file is coerced to a float by that validator instead of being refused
+by rclpy with a less helpful message.  A parameter given in the file but declared by nobody (a
+typo) is an error too: silently ignoring it would run the node with a setting the user did not
+ask for.
+
+Every parameter is read once at start, so each is declared ``read_only`` (with the integer or
+floating-point range of its bounds): ``ros2 param set`` then fails loudly instead of being
+accepted and ignored (docs/design.md, Parameters).
 """
 from __future__ import annotations
 
 import math
+import sys
 from dataclasses import dataclass
 
-from rcl_interfaces.msg import ParameterDescriptor
+from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescriptor
+from rclpy.exceptions import InvalidParameterValueException
 
-from anyvisloc_ros.config import Config, ConfigError, build_config, describe, flatten, unflatten
+from anyvisloc_ros.config import Config, ConfigError, build_config, coerce, field_meta, flatten, unflatten
+from anyvisloc_ros.session import resolve_path
 
 #: Parameters rclpy declares by itself, or that configure rclpy itself.
 _BUILTIN_PREFIXES = ('use_sim_time', 'qos_overrides.', 'start_type_description_service')
+_INT64_MAX = 2**63 - 1
 
 
 @dataclass(frozen=True)
@@ -35,63 +43,62 @@ class NodeParam:
     allow_nan: bool = False     # NaN = "unknown" (ROS parameters have no None)
     length: int | None = None   # for list parameters
 
+    @property
+    def type(self) -> type:
+        return list if isinstance(self.default, (list, tuple)) else type(self.default)
 
-def coerce(p: NodeParam, value):
-    """``value`` checked against ``p``; raises ConfigError naming the parameter."""
-    d = p.default
-
-    def bad(why):
-        return ConfigError(f"parameter '{p.name}': {why}")
-
-    if isinstance(d, bool):
-        if not isinstance(value, bool):
-            raise bad(f"expected true or false, got {value!r}")
-    elif isinstance(d, int):
-        if isinstance(value, bool) or not isinstance(value, int):
-            raise bad(f"expected an integer, got {value!r}")
-    elif isinstance(d, float):
-        if isinstance(value, bool) or not isinstance(value, (int, float)):
-            raise bad(f"expected a number, got {value!r}")
-        value = float(value)
-        if math.isnan(value) and not p.allow_nan:
-            raise bad("must not be NaN")
-        if math.isinf(value):
-            raise bad("must be finite")
-    elif isinstance(d, str):
-        if not isinstance(value, str):
-            raise bad(f"expected a string, got {value!r}")
-    elif isinstance(d, (list, tuple)):
-        if not isinstance(value, (list, tuple)) or not all(isinstance(v, (int, float)) and not isinstance(v, bool)
-                                                           for v in value):
-            raise bad(f"expected a list of numbers, got {value!r}")
-        value = [float(v) for v in value]
-        if p.length is not None and len(value) != p.length:
-            raise bad(f"expected {p.length} numbers, got {len(value)}")
-        if not all(math.isfinite(v) for v in value):
-            raise bad("values must be finite")
-    if p.choices and value not in p.choices:
-        raise bad(f"{value!r} is not one of {list(p.choices)}")
-    if p.lo is not None and isinstance(value, (int, float)) and not math.isnan(value) and value < p.lo:
-        raise bad(f"{value!r} is below the minimum {p.lo}")
-    if p.hi is not None and isinstance(value, (int, float)) and not math.isnan(value) and value > p.hi:
-        raise bad(f"{value!r} is above the maximum {p.hi}")
-    return value
+    @property
+    def meta(self) -> dict:
+        """The bounds in the config's metadata form (see :func:`~anyvisloc_ros.config.coerce`)."""
+        meta = {'doc': self.doc}
+        for key, v in (('choices', self.choices or None), ('min', self.lo), ('max', self.hi),
+                       ('length', self.length)):
+            if v is not None:
+                meta[key] = v
+        if self.allow_nan:
+            meta['allow_nan'] = True
+        return meta
 
 
-def _doc(text: str, choices=()) -> ParameterDescriptor:
-    if choices:
-        text = f"{text} One of: {', '.join(map(str, choices))}."
-    return ParameterDescriptor(description=text, dynamic_typing=True)
+def descriptor(typ, meta: dict) -> ParameterDescriptor:
+    """A read-only descriptor with the description, the choices and the range of ``meta``."""
+    text = meta.get('doc', '')
+    if meta.get('choices'):
+        text = f"{text} One of: {', '.join(map(str, meta['choices']))}."
+    d = ParameterDescriptor(description=text, dynamic_typing=True, read_only=True)
+    lo, hi = meta.get('min'), meta.get('max')
+    # NaN ("unknown") is outside any range, so a parameter that may be NaN carries none.
+    if (lo is not None or hi is not None) and not meta.get('allow_nan'):
+        if typ is int:
+            d.integer_range = [IntegerRange(from_value=int(lo if lo is not None else -_INT64_MAX - 1),
+                                            to_value=int(hi if hi is not None else _INT64_MAX), step=0)]
+        elif typ is float:
+            d.floating_point_range = [FloatingPointRange(
+                from_value=float(lo if lo is not None else -sys.float_info.max),
+                to_value=float(hi if hi is not None else sys.float_info.max), step=0.0)]
+    return d
+
+
+def _declare(node, name: str, default, typ, meta: dict):
+    try:
+        node.declare_parameter(name, default, descriptor(typ, meta))
+    except InvalidParameterValueException as e:
+        # rclpy refused an override outside the range: say it as the validator does.
+        override = getattr(node, '_parameter_overrides', {}).get(name)
+        if override is not None:
+            coerce(override.value, typ, name, meta)
+        raise ConfigError(f"parameter '{name}': {e}") from None
 
 
 def declare_all(node, specs: list[NodeParam]):
-    """Declare the config tree's leaves and ``specs`` on ``node``."""
-    docs = describe(Config())
+    """Declare the config tree's leaves and ``specs`` on ``node``.  Raises ConfigError naming the
+    parameter when a given value is outside its range."""
+    meta = field_meta(Config)
     for name, default in flatten(Config()).items():
-        node.declare_parameter(name, default, _doc(docs[name]))
+        _declare(node, name, default, *meta[name])
     for p in specs:
         default = list(p.default) if isinstance(p.default, tuple) else p.default
-        node.declare_parameter(p.name, default, _doc(p.doc, p.choices))
+        _declare(node, p.name, default, p.type, p.meta)
 
 
 def unknown_parameters(node) -> list[str]:
@@ -109,7 +116,7 @@ def read_all(node, specs: list[NodeParam]) -> tuple[Config, dict]:
                           + (f" (and {len(unknown) - 1} more: {unknown[1:]})" if len(unknown) > 1 else ''))
     values = {name: node.get_parameter(name).value for name in flatten(Config())}
     cfg = build_config(unflatten(values))
-    own = {p.name: coerce(p, node.get_parameter(p.name).value) for p in specs}
+    own = {p.name: coerce(node.get_parameter(p.name).value, p.type, p.name, p.meta) for p in specs}
     return cfg, own
 
 
@@ -132,12 +139,6 @@ MAP_PARAMS = [
               "NaN = unknown (NavSatFix altitude is then NaN).  Also applies to the map's own anchor.",
               allow_nan=True, lo=-120.0, hi=120.0),
 ]
-
-
-def resolve_path(p: str):
-    from pathlib import Path  # noqa: PLC0415
-    path = Path(p).expanduser()
-    return path if path.is_absolute() else Path.cwd() / path
 
 
 def open_reference_map(values: dict):

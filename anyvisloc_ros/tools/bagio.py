@@ -8,7 +8,7 @@ Two independent readers, so that a bag's validity never rests on the library tha
 
 Both yield :class:`BagMessage` in log-time order.  The decoded message objects differ (rosbags:
 dataclasses with numpy arrays; mcap_ros2: objects with lists and bytes); the converters below take
-either.  :func:`iter_frames` groups the replayer's per-sample messages (one shared header stamp)
+either (they are the :mod:`anyvisloc_ros.codec` decoders the nodes use).  :func:`iter_frames` groups the replayer's per-sample messages (one shared header stamp)
 into :class:`BagFrame`.
 """
 from __future__ import annotations
@@ -19,11 +19,12 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-import cv2
 import numpy as np
 
+from anyvisloc_ros import codec
 from anyvisloc_ros import interfaces as itf
-from anyvisloc_ros.core.camera import Camera, Pose, quat_xyzw_to_R
+from anyvisloc_ros.core.camera import Camera, Pose
+from anyvisloc_ros.interfaces import AltitudeRef
 
 TOPIC_REPLAY_INFO = '/anyvisloc/replay_info'
 
@@ -151,93 +152,10 @@ def read_replay_info(path) -> dict:
 
 
 # ---------------------------------------------------------------------------------------------
-# converters (decoded message -> numpy / core types); they accept either reader's objects
+# converters: the codec's decoders, with a codec InputError named as a bag error
 # ---------------------------------------------------------------------------------------------
 
-def _vec(v, n: int | None = None, what: str = 'field') -> np.ndarray:
-    a = np.asarray(list(v) if not isinstance(v, np.ndarray) else v, dtype=np.float64).ravel()
-    if n is not None and a.size != n:
-        raise BagReadError(f"{what}: expected {n} values, got {a.size}")
-    return a
-
-
-def _bytes(v) -> np.ndarray:
-    if isinstance(v, (bytes, bytearray, memoryview)):
-        return np.frombuffer(v, dtype=np.uint8)
-    return np.asarray(v, dtype=np.uint8).ravel()
-
-
-def header_stamp_ns(msg) -> int:
-    s = msg.header.stamp
-    return int(s.sec) * 10**9 + int(s.nanosec)
-
-
-def compressed_to_rgb(msg) -> np.ndarray:
-    """sensor_msgs/CompressedImage (jpeg, png, ...) -> RGB uint8 (H, W, 3)."""
-    bgr = cv2.imdecode(_bytes(msg.data), cv2.IMREAD_COLOR)
-    if bgr is None:
-        raise BagReadError(f"CompressedImage (format {msg.format!r}): OpenCV cannot decode the data")
-    return cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
-
-
-def raw_to_rgb(msg) -> np.ndarray:
-    """sensor_msgs/Image (rgb8, bgr8, mono8) -> RGB uint8 (H, W, 3)."""
-    enc = str(msg.encoding).lower()
-    channels = {'rgb8': 3, 'bgr8': 3, 'mono8': 1}.get(enc)
-    if channels is None:
-        raise BagReadError(f"Image encoding {msg.encoding!r} is not supported (rgb8, bgr8, mono8)")
-    h, w, step = int(msg.height), int(msg.width), int(msg.step)
-    data = _bytes(msg.data)
-    if step < w * channels or data.size < step * h:
-        raise BagReadError(f"Image {w}x{h} {enc}: step {step} / {data.size} bytes are too small")
-    img = data[:step * h].reshape(h, step)[:, :w * channels].reshape(h, w, channels)
-    if enc == 'bgr8':
-        return cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
-    if enc == 'mono8':
-        return cv2.cvtColor(img[..., 0], cv2.COLOR_GRAY2RGB)
-    return np.ascontiguousarray(img)
-
-
-def image_to_rgb(msg) -> np.ndarray:
-    """Either image message -> RGB uint8."""
-    return compressed_to_rgb(msg) if hasattr(msg, 'format') else raw_to_rgb(msg)
-
-
-def camera_info_to_camera(msg) -> Camera:
-    """sensor_msgs/CameraInfo (plumb_bob or rational_polynomial) -> :class:`Camera`."""
-    model = str(msg.distortion_model)
-    d = _vec(msg.d, what='CameraInfo.d')
-    if model not in ('plumb_bob', 'rational_polynomial', ''):
-        raise BagReadError(f"CameraInfo distortion_model {model!r} is not supported "
-                           "(plumb_bob, rational_polynomial)")
-    if d.size == 0:
-        d = np.zeros(5)
-    try:
-        return Camera(K=_vec(msg.k, 9, 'CameraInfo.k').reshape(3, 3), width=int(msg.width),
-                      height=int(msg.height), dist=d)
-    except ValueError as e:
-        raise BagReadError(f"CameraInfo: {e}") from None
-
-
-def quaternion_to_R(q) -> np.ndarray:
-    try:
-        return quat_xyzw_to_R([q.x, q.y, q.z, q.w])
-    except ValueError as e:
-        raise BagReadError(f"orientation: {e}") from None
-
-
-def imu_to_R(msg) -> np.ndarray:
-    """sensor_msgs/Imu -> the orientation (base_link in true-north ENU) as a rotation matrix."""
-    return quaternion_to_R(msg.orientation)
-
-
-def imu_camera_R(msg, mount: np.ndarray | None = None, convergence_deg: float = 0.0) -> np.ndarray:
-    """sensor_msgs/Imu -> camera-to-map rotation (see :func:`interfaces.imu_to_camera_R`)."""
-    return itf.imu_to_camera_R(imu_to_R(msg), itf.default_mount() if mount is None else mount, convergence_deg)
-
-
-def imu_orientation_cov(msg) -> np.ndarray:
-    return _vec(msg.orientation_covariance, 9, 'Imu.orientation_covariance').reshape(3, 3)
+header_stamp_ns = codec.header_stamp_ns
 
 
 @dataclass(frozen=True)
@@ -256,16 +174,10 @@ def pose_stamped_to_pose(msg) -> Pose:
     """geometry_msgs/PoseStamped (or Pose) -> :class:`Pose` (``X_parent = R X + C``)."""
     p = msg.pose if hasattr(msg, 'pose') else msg
     C = [float(p.position.x), float(p.position.y), float(p.position.z)]
-    return Pose(R=quaternion_to_R(p.orientation), C=C)
-
-
-def altitude_value(msg) -> tuple[float, str]:
-    """``/altitude`` -> (value, form): PointStamped gives (z, 'datum'), Range gives (range, 'agl')."""
-    if hasattr(msg, 'range'):
-        return float(msg.range), 'agl'
-    if hasattr(msg, 'point'):
-        return float(msg.point.z), 'datum'
-    raise BagReadError(f"/altitude message {type(msg).__name__} is neither PointStamped nor Range")
+    try:
+        return Pose(R=codec.quaternion_to_R(p.orientation), C=C)
+    except codec.InputError as e:
+        raise BagReadError(str(e)) from None
 
 
 # ---------------------------------------------------------------------------------------------
@@ -282,7 +194,7 @@ class BagFrame:
     imu_R: np.ndarray | None        # base_link in true-north ENU
     imu_cov: np.ndarray | None      # 3x3 rad^2
     altitude: float | None
-    altitude_form: str | None       # 'datum' or 'agl'
+    altitude_form: AltitudeRef | None
     gt_pose: Pose | None            # camera optical frame in map
     gt_fix: LatLonAlt | None
 
@@ -291,22 +203,25 @@ _FRAME_TOPICS = (itf.TOPIC_IMAGE_COMPRESSED, itf.TOPIC_IMAGE_RAW, itf.TOPIC_CAME
                  itf.TOPIC_ALTITUDE, itf.TOPIC_GT_POSE, itf.TOPIC_GT_FIX)
 
 
-def _frame(stamp: int, msgs: dict[str, Any]) -> BagFrame:
-    img = msgs.get(itf.TOPIC_IMAGE_COMPRESSED)
-    img = msgs.get(itf.TOPIC_IMAGE_RAW) if img is None else img
-    alt = msgs.get(itf.TOPIC_ALTITUDE)
-    alt_v, alt_f = altitude_value(alt) if alt is not None else (None, None)
-    imu = msgs.get(itf.TOPIC_IMU)
-    cam = msgs.get(itf.TOPIC_CAMERA_INFO)
-    pose = msgs.get(itf.TOPIC_GT_POSE)
-    fix = msgs.get(itf.TOPIC_GT_FIX)
-    return BagFrame(stamp_ns=stamp, image=None if img is None else image_to_rgb(img),
-                    camera=None if cam is None else camera_info_to_camera(cam),
-                    imu_R=None if imu is None else imu_to_R(imu),
-                    imu_cov=None if imu is None else imu_orientation_cov(imu),
-                    altitude=alt_v, altitude_form=alt_f,
-                    gt_pose=None if pose is None else pose_stamped_to_pose(pose),
-                    gt_fix=None if fix is None else navsatfix_to_lla(fix))
+def _frame(path, stamp: int, msgs: dict[str, Any]) -> BagFrame:
+    def decode(topic: str, fn):
+        msg = msgs.get(topic)
+        if msg is None:
+            return None
+        try:
+            return fn(msg)
+        except (codec.InputError, BagReadError) as e:
+            raise BagReadError(f"{path}: {topic} at stamp {stamp}: {e}") from None
+
+    img_topic = itf.TOPIC_IMAGE_COMPRESSED if itf.TOPIC_IMAGE_COMPRESSED in msgs else itf.TOPIC_IMAGE_RAW
+    alt = decode(itf.TOPIC_ALTITUDE, codec.altitude_value)
+    return BagFrame(stamp_ns=stamp, image=decode(img_topic, codec.decode_image),
+                    camera=decode(itf.TOPIC_CAMERA_INFO, codec.camera_from_info),
+                    imu_R=decode(itf.TOPIC_IMU, codec.imu_rotation),
+                    imu_cov=decode(itf.TOPIC_IMU, codec.imu_orientation_cov),
+                    altitude=None if alt is None else alt[0], altitude_form=None if alt is None else alt[1],
+                    gt_pose=decode(itf.TOPIC_GT_POSE, pose_stamped_to_pose),
+                    gt_fix=decode(itf.TOPIC_GT_FIX, navsatfix_to_lla))
 
 
 def iter_frames(path, reader: str = 'rosbags') -> Iterator[BagFrame]:
@@ -324,11 +239,11 @@ def iter_frames(path, reader: str = 'rosbags') -> Iterator[BagFrame]:
             if stamp < current:
                 raise BagReadError(f"{path}: {m.topic} stamp {stamp} goes back in time (after {current}); "
                                    "frames cannot be grouped")
-            yield _frame(current, msgs)
+            yield _frame(path, current, msgs)
             msgs = {}
         current = stamp
         if m.topic in msgs:
             raise BagReadError(f"{path}: two {m.topic} messages with stamp {stamp}")
         msgs[m.topic] = m.msg
     if current is not None:
-        yield _frame(current, msgs)
+        yield _frame(path, current, msgs)
