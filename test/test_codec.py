@@ -1,27 +1,31 @@
-"""Message <-> core conversions (anyvisloc_ros.nodes.conversions), without DDS."""
+"""The message codec (ROS-free) and the nodes' rclpy message builders over it."""
 import json
 import math
-import py_compile
+import subprocess
+import sys
 from pathlib import Path
 
 import numpy as np
 import pytest
+from builtin_interfaces.msg import Time
+from geometry_msgs.msg import PointStamped
+from rosbags.typesys import Stores, get_typestore
+from sensor_msgs.msg import CompressedImage, Image, Imu, NavSatFix, NavSatStatus, Range
 
-pytest.importorskip('rclpy', reason='the ROS message packages (ros-jazzy-common-interfaces) are not installed')
-
-from geometry_msgs.msg import PointStamped  # noqa: E402
-from sensor_msgs.msg import CompressedImage, Image, Imu, NavSatFix, NavSatStatus, Range  # noqa: E402
-
-from anyvisloc_ros import interfaces as itf  # noqa: E402
-from anyvisloc_ros.config import ConfigError  # noqa: E402
-from anyvisloc_ros.core.camera import Camera, Pose, attitude_to_R  # noqa: E402
-from anyvisloc_ros.core.gallery import Gallery, GalleryKey, TileLevel  # noqa: E402
-from anyvisloc_ros.core.geo import GeoAnchor  # noqa: E402
-from anyvisloc_ros.core.localizer import Reason, Result, Status  # noqa: E402
-from anyvisloc_ros.nodes import conversions as conv  # noqa: E402
-from anyvisloc_ros.nodes.params import NodeParam, coerce  # noqa: E402
+from anyvisloc_ros import codec
+from anyvisloc_ros import interfaces as itf
+from anyvisloc_ros.core.camera import Camera, Pose, attitude_to_R
+from anyvisloc_ros.core.gallery import Gallery, GalleryKey, TileLevel
+from anyvisloc_ros.core.geo import GeoAnchor
+from anyvisloc_ros.core.localizer import Reason, Result, Status
+from anyvisloc_ros.interfaces import AltitudeRef
+from anyvisloc_ros.nodes import messages
 
 REPO = Path(__file__).resolve().parents[1]
+
+
+def _raw(rgb, encoding='rgb8') -> Image:
+    return codec.fill(Image(), codec.raw_image_fields(rgb, encoding))
 
 
 def _rgb(h=48, w=64):
@@ -33,16 +37,16 @@ def _rgb(h=48, w=64):
 
 def test_raw_encodings_roundtrip_to_rgb():
     rgb = _rgb()
-    assert np.array_equal(conv.decode_image(conv.rgb_to_image_msg(rgb)), rgb)
-    bgr = conv.rgb_to_image_msg(np.ascontiguousarray(rgb[:, :, ::-1]), encoding='bgr8')
-    assert np.array_equal(conv.decode_image(bgr), rgb)
-    rgba = conv.rgb_to_image_msg(np.dstack([rgb, np.full(rgb.shape[:2], 7, np.uint8)]), encoding='rgba8')
-    assert np.array_equal(conv.decode_image(rgba), rgb)
-    bgra = conv.rgb_to_image_msg(np.dstack([rgb[:, :, ::-1], np.zeros(rgb.shape[:2], np.uint8)]), encoding='bgra8')
-    assert np.array_equal(conv.decode_image(bgra), rgb)
+    assert np.array_equal(codec.decode_image(_raw(rgb)), rgb)
+    bgr = _raw(np.ascontiguousarray(rgb[:, :, ::-1]), encoding='bgr8')
+    assert np.array_equal(codec.decode_image(bgr), rgb)
+    rgba = _raw(np.dstack([rgb, np.full(rgb.shape[:2], 7, np.uint8)]), encoding='rgba8')
+    assert np.array_equal(codec.decode_image(rgba), rgb)
+    bgra = _raw(np.dstack([rgb[:, :, ::-1], np.zeros(rgb.shape[:2], np.uint8)]), encoding='bgra8')
+    assert np.array_equal(codec.decode_image(bgra), rgb)
     gray = rgb[:, :, 0].copy()
-    m = conv.rgb_to_image_msg(gray, encoding='mono8')
-    out = conv.decode_image(m)
+    m = _raw(gray, encoding='mono8')
+    out = codec.decode_image(m)
     assert out.shape == rgb.shape and np.array_equal(out[:, :, 1], gray)
 
 
@@ -52,7 +56,7 @@ def test_raw_image_with_row_padding():
     buf = np.zeros((10, 32), np.uint8)
     buf[:, :27] = rgb.reshape(10, 27)
     m.data = buf.tobytes()
-    assert np.array_equal(conv.decode_image(m), rgb)
+    assert np.array_equal(codec.decode_image(m), rgb)
 
 
 @pytest.mark.parametrize('mutate, reason', [
@@ -63,23 +67,23 @@ def test_raw_image_with_row_padding():
     (lambda m: setattr(m, 'data', bytes(100)), 'bad_image'),
 ])
 def test_raw_image_errors(mutate, reason):
-    m = conv.rgb_to_image_msg(_rgb())
+    m = _raw(_rgb())
     mutate(m)
-    with pytest.raises(conv.InputError) as e:
-        conv.decode_image(m)
+    with pytest.raises(codec.InputError) as e:
+        codec.decode_image(m)
     assert e.value.reason == reason
 
 
 def test_compressed_decode_and_errors():
     rgb = np.zeros((40, 60, 3), np.uint8)
     rgb[:, :30] = (200, 30, 10)
-    out = conv.decode_compressed(conv.rgb_to_compressed_msg(rgb, quality=95))
+    out = codec.decode_compressed(messages.compressed_image(rgb, quality=95))
     assert out.shape == rgb.shape and np.abs(out.astype(int) - rgb).mean() < 4   # RGB order kept
-    with pytest.raises(conv.InputError) as e:
-        conv.decode_compressed(CompressedImage(format='jpeg', data=b'\xff\xd8garbage' * 10))
+    with pytest.raises(codec.InputError) as e:
+        codec.decode_compressed(CompressedImage(format='jpeg', data=b'\xff\xd8garbage' * 10))
     assert e.value.reason == 'corrupt_image' and 'could not decode' in str(e.value)
-    with pytest.raises(conv.InputError) as e:
-        conv.decode_compressed(CompressedImage(format='jpeg', data=b''))
+    with pytest.raises(codec.InputError) as e:
+        codec.decode_compressed(CompressedImage(format='jpeg', data=b''))
     assert e.value.reason == 'empty_image'
 
 
@@ -88,12 +92,12 @@ def test_compressed_decode_and_errors():
 def test_camera_info_roundtrip_and_models():
     cam = Camera(K=np.array([[300.0, 0, 160], [0, 310, 120], [0, 0, 1]]), width=320, height=240,
                  dist=np.array([0.1, -0.02, 0.001, 0.0, 0.003]))
-    back = conv.camera_from_info(conv.camera_to_info(cam))
+    back = codec.camera_from_info(messages.camera_info(cam, Time(), 'cam'))
     assert np.allclose(back.K, cam.K) and np.allclose(back.dist, cam.dist) and (back.width, back.height) == (320, 240)
-    m = conv.camera_to_info(cam)
+    m = messages.camera_info(cam, Time(), 'cam')
     m.distortion_model = 'rational_polynomial'
     m.d = [0.1, 0.0, 0.0, 0.0, 0.0, 0.01, 0.0, 0.0]
-    assert conv.camera_from_info(m).dist.size == 8
+    assert codec.camera_from_info(m).dist.size == 8
 
 
 @pytest.mark.parametrize('mutate, reason, text', [
@@ -104,41 +108,58 @@ def test_camera_info_roundtrip_and_models():
     (lambda m: setattr(m, 'width', 0), 'bad_camera_info', 'size'),
 ])
 def test_camera_info_errors(mutate, reason, text):
-    m = conv.camera_to_info(Camera.from_fov(320, 240, 60.0))
+    m = messages.camera_info(Camera.from_fov(320, 240, 60.0), Time(), 'cam')
     mutate(m)
-    with pytest.raises(conv.InputError) as e:
-        conv.camera_from_info(m)
+    with pytest.raises(codec.InputError) as e:
+        codec.camera_from_info(m)
     assert e.value.reason == reason and text in str(e.value)
 
 
 def test_imu_rotation_and_errors():
     R = attitude_to_R(3.0, 20.0, 75.0)
-    assert np.allclose(conv.imu_rotation(conv.rotation_to_imu(R)), R, atol=1e-9)
+    assert np.allclose(codec.imu_rotation(messages.imu(R, Time(), 'base_link')), R, atol=1e-9)
     for q in ((float('nan'), 0, 0, 1), (0, 0, 0, 2.0), (0, 0, 0, 0)):
         m = Imu()
         m.orientation.x, m.orientation.y, m.orientation.z, m.orientation.w = (float(v) for v in q)
-        with pytest.raises(conv.InputError) as e:
-            conv.imu_rotation(m)
+        with pytest.raises(codec.InputError) as e:
+            codec.imu_rotation(m)
         assert e.value.reason == 'bad_attitude'
-    m = conv.rotation_to_imu(R)
+    m = messages.imu(R, Time(), 'base_link')
     m.orientation_covariance[0] = -1.0
-    with pytest.raises(conv.InputError, match='no orientation'):
-        conv.imu_rotation(m)
+    with pytest.raises(codec.InputError, match='no orientation'):
+        codec.imu_rotation(m)
 
 
 def test_altitude_messages():
     p = PointStamped()
     p.point.z = 123.5
-    assert conv.altitude_from_point(p) == 123.5
+    assert codec.altitude_value(p) == (123.5, AltitudeRef.DATUM)
     p.point.z = float('nan')
-    with pytest.raises(conv.InputError):
-        conv.altitude_from_point(p)
+    with pytest.raises(codec.InputError, match='not finite') as e:
+        codec.altitude_value(p)
+    assert e.value.reason == 'bad_altitude'
     r = Range(range=80.0, min_range=0.5, max_range=150.0)
-    assert conv.altitude_from_range(r) == 80.0
+    assert codec.altitude_value(r) == (80.0, AltitudeRef.AGL)
     for bad in (float('inf'), 200.0, 0.1):
         r.range = bad
-        with pytest.raises(conv.InputError):
-            conv.altitude_from_range(r)
+        with pytest.raises(codec.InputError):
+            codec.altitude_value(r)
+    with pytest.raises(codec.InputError, match='neither PointStamped nor Range'):
+        codec.altitude_value(Imu())
+
+
+def test_altitude_builders_round_trip():
+    p = codec.fill(PointStamped(), codec.altitude_fields(42.0, AltitudeRef.DATUM))
+    assert codec.altitude_value(p) == (42.0, AltitudeRef.DATUM) and math.isnan(p.point.x)
+    r = codec.fill(Range(), codec.altitude_fields(80.0, 'agl', variance=4.0))
+    assert codec.altitude_value(r) == (80.0, AltitudeRef.AGL) and r.variance == 4.0
+    assert (r.min_range, r.max_range) == pytest.approx((codec.RANGE_MIN_M, codec.RANGE_MAX_M))
+
+
+def test_altitude_vocabulary_rejects_range_naming_agl():
+    assert AltitudeRef.parse('agl') is AltitudeRef.AGL and AltitudeRef('datum') == 'datum'
+    with pytest.raises(ValueError, match="altitude_type: 'range' is not one of .*'agl'"):
+        AltitudeRef.parse('range')
 
 
 # -- outputs ---------------------------------------------------------------------------------
@@ -155,10 +176,10 @@ def _fix_result(C=(100.0, -50.0, 120.0)):
 
 def test_navsatfix_fix():
     res = _fix_result()
-    stamp = conv.sec_to_stamp(12.25)
-    m = conv.result_to_navsatfix(res, stamp, 'camera_optical_frame', ANCHOR)
+    stamp = messages.stamp(12.25)
+    m = messages.navsatfix(res, ANCHOR, stamp, 'camera_optical_frame')
     assert isinstance(m, NavSatFix) and m.header.frame_id == 'camera_optical_frame'
-    assert conv.stamp_to_sec(m.header.stamp) == pytest.approx(12.25)
+    assert codec.stamp_to_sec(m.header.stamp) == pytest.approx(12.25)
     assert m.status.status == NavSatStatus.STATUS_FIX and m.status.service == 0
     lat, lon, alt = ANCHOR.map_to_wgs84(res.pose.C)
     assert (m.latitude, m.longitude) == pytest.approx((lat, lon), abs=1e-12)
@@ -174,20 +195,20 @@ def test_navsatfix_fix():
 
 def test_navsatfix_no_fix_and_unknown_altitude():
     res = Result(Status.NO_FIX, Reason.FEW_INLIERS)
-    m = conv.result_to_navsatfix(res, conv.sec_to_stamp(1.0), 'gps', ANCHOR)
+    m = messages.navsatfix(res, ANCHOR, messages.stamp(1.0), 'gps')
     assert m.status.status == NavSatStatus.STATUS_NO_FIX
     assert all(math.isnan(v) for v in (m.latitude, m.longitude, m.altitude))
     assert m.position_covariance_type == NavSatFix.COVARIANCE_TYPE_UNKNOWN
     no_n = GeoAnchor(crs='EPSG:32633', origin_easting=426000.0, origin_northing=5323000.0)
-    m = conv.result_to_navsatfix(_fix_result(), conv.sec_to_stamp(1.0), 'gps', no_n)
+    m = messages.navsatfix(_fix_result(), no_n, messages.stamp(1.0), 'gps')
     assert m.status.status == NavSatStatus.STATUS_FIX and math.isnan(m.altitude) and math.isfinite(m.latitude)
 
 
 def test_pose_camera_and_base_link():
     res = _fix_result()
     mount = itf.default_mount()
-    cam = conv.result_to_pose(res, conv.sec_to_stamp(3.0), 'map', mount, 'camera')
-    base = conv.result_to_pose(res, conv.sec_to_stamp(3.0), 'map', mount, 'base_link')
+    cam = messages.pose(res, mount, 'camera', messages.stamp(3.0), 'map')
+    base = messages.pose(res, mount, 'base_link', messages.stamp(3.0), 'map')
     from anyvisloc_ros.core.camera import quat_xyzw_to_R
     q = lambda m: quat_xyzw_to_R([m.pose.pose.orientation.x, m.pose.pose.orientation.y,  # noqa: E731
                                   m.pose.pose.orientation.z, m.pose.pose.orientation.w])
@@ -201,13 +222,52 @@ def test_pose_camera_and_base_link():
         cov = np.array(m.pose.covariance).reshape(6, 6)
         assert np.allclose(cov, res.covariance) and cov[0, 1] == 0.5
     with pytest.raises(ValueError):
-        conv.output_rotation(res.pose.R, mount, 'odom')
+        codec.output_rotation(res.pose.R, mount, 'odom')
+
+
+def test_stamps():
+    assert codec.stamp_fields(12.25) == {'sec': 12, 'nanosec': 250_000_000}
+    assert codec.stamp_fields(1.9999999999) == {'sec': 2, 'nanosec': 0}       # rounding carries into sec
+    assert codec.stamp_to_sec(messages.stamp(12.25)) == 12.25
+    assert codec.stamp_fields_ns(1_700_000_000_123_456_789) == {'sec': 1_700_000_000, 'nanosec': 123_456_789}
+
+
+def test_rosbags_messages_decode_as_rclpy_ones():
+    """Duck typing: a rosbags message class gives the same values as the rclpy message."""
+    T = get_typestore(Stores.ROS2_JAZZY).types
+    rgb = _rgb(12, 10)
+    f = codec.raw_image_fields(rgb, 'bgr8')
+    header = T['std_msgs/msg/Header'](stamp=T['builtin_interfaces/msg/Time'](sec=1, nanosec=2), frame_id='c')
+    bag_img = T['sensor_msgs/msg/Image'](header=header, **{**f, 'data': np.frombuffer(f['data'], np.uint8)})
+    assert np.array_equal(codec.decode_image(bag_img), codec.decode_image(_raw(rgb, 'bgr8')))
+    assert codec.header_stamp_ns(bag_img) == 1_000_000_002
+    cam = Camera.from_fov(320, 240, 60.0, dist=[0.1, -0.01, 0.0, 0.0])
+    cf = codec.camera_info_fields(cam)
+    roi = T['sensor_msgs/msg/RegionOfInterest'](**cf.pop('roi'))
+    bag_info = T['sensor_msgs/msg/CameraInfo'](header=header, roi=roi, **{
+        k: (np.asarray(v, np.float64) if k in ('d', 'k', 'r', 'p') else v) for k, v in cf.items()})
+    back = codec.camera_from_info(bag_info)
+    assert np.allclose(back.K, cam.K) and np.allclose(back.dist, [0.1, -0.01, 0.0, 0.0, 0.0])
+
+
+def test_distortion_fields_refuse_models_ros_lacks():
+    assert codec.distortion_fields(Camera.from_fov(64, 48, 60.0, dist=np.zeros(8)))[0] == 'rational_polynomial'
+    with pytest.raises(ValueError, match='12 OpenCV distortion coefficients'):
+        codec.distortion_fields(Camera.from_fov(64, 48, 60.0, dist=np.zeros(12)))
+
+
+def test_codec_and_session_import_no_ros():
+    code = ("import sys, anyvisloc_ros.codec, anyvisloc_ros.session; "
+            "print(sorted({m.split('.')[0] for m in sys.modules} & {'rclpy', 'sensor_msgs', 'std_msgs', "
+            "'geometry_msgs', 'diagnostic_msgs', 'rosbags', 'builtin_interfaces'}))")
+    out = subprocess.run([sys.executable, '-c', code], capture_output=True, text=True, timeout=120, check=True)
+    assert out.stdout.strip() == '[]'
 
 
 def test_debug_image_draws_inliers():
     res = _fix_result()
     res.inliers_uv = np.array([[10.0, 10.0], [30.0, 20.0]])
-    img = conv.draw_debug(np.zeros((48, 64, 3), np.uint8), res)
+    img = codec.draw_debug(np.zeros((48, 64, 3), np.uint8), res)
     row = img[20, 25:36]                     # through the circle around (30, 20)
     assert row[:, 1].max() > 150 and row[:, 0].max() == 0     # green: a FIX
     assert img[40:, 40:].max() == 0                           # nothing drawn far from the inliers
@@ -234,15 +294,15 @@ class _FakeMap:
 
 def test_gallery_cloud_roundtrip():
     g = _gallery()
-    cloud = conv.gallery_to_cloud(g, conv.sec_to_stamp(0.0))
+    cloud = messages.gallery_cloud(g, messages.stamp(0.0), 'map')
     assert cloud.width == 5 and cloud.height == 1 and cloud.header.frame_id == 'map'
     names = {f.name: f for f in cloud.fields}
     assert {'x', 'y', 'z', 'size_m', 'level', 'descriptor'} <= set(names) and names['descriptor'].count == 7
-    m = conv.parse_manifest(json.dumps(conv.gallery_manifest(g, _FakeMap(), '/tmp/c.npz')))
+    m = codec.parse_manifest(json.dumps(codec.gallery_manifest(g, _FakeMap(), '/tmp/c.npz')))
     assert m['map_hash'] == g.key.map_hash and m['descriptor_id'] == 'effnet:1234'
     assert m['anchor']['crs'] == 'EPSG:32633' and m['cache_path'] == '/tmp/c.npz'
     assert [lv['tile_px'] for lv in m['levels']] == [128, 160]
-    back = conv.cloud_to_gallery(cloud, m)
+    back = codec.cloud_to_gallery(cloud, m)
     assert back.key == g.key and not back.has_features
     assert np.allclose(back.centres, g.centres, atol=1e-3)       # float32 on the wire
     assert np.array_equal(back.descriptors, g.descriptors)
@@ -253,72 +313,25 @@ def test_gallery_cloud_roundtrip():
 
 def test_gallery_cloud_checks():
     g = _gallery()
-    cloud = conv.gallery_to_cloud(g, conv.sec_to_stamp(0.0))
-    m = conv.gallery_manifest(g, _FakeMap())
+    cloud = messages.gallery_cloud(g, messages.stamp(0.0), 'map')
+    m = codec.gallery_manifest(g, _FakeMap())
     with pytest.raises(ValueError, match='5 points'):
-        conv.cloud_to_gallery(cloud, {**m, 'tiles': 6})
+        codec.cloud_to_gallery(cloud, {**m, 'tiles': 6})
     with pytest.raises(ValueError, match='dims'):
-        conv.cloud_to_gallery(cloud, {**m, 'descriptor_dim': 8})
+        codec.cloud_to_gallery(cloud, {**m, 'descriptor_dim': 8})
     with pytest.raises(ValueError, match='levels'):
-        conv.cloud_to_gallery(cloud, {**m, 'levels': m['levels'][:1]})
+        codec.cloud_to_gallery(cloud, {**m, 'levels': m['levels'][:1]})
     cloud.data = bytes(cloud.data)[:-10]
     with pytest.raises(ValueError, match='bytes'):
-        conv.cloud_to_gallery(cloud, m)
+        codec.cloud_to_gallery(cloud, m)
     with pytest.raises(ValueError, match='format'):
-        conv.parse_manifest(json.dumps({'tiles': 1}))
+        codec.parse_manifest(json.dumps({'tiles': 1}))
     with pytest.raises(ValueError, match='not JSON'):
-        conv.parse_manifest('{')
+        codec.parse_manifest('{')
 
 
 def test_manifest_mismatch_detection():
-    m = conv.gallery_manifest(_gallery(), _FakeMap())
-    assert conv.manifest_mismatches(m, 'ab' * 32, 'effnet:1234') == []
-    bad = conv.manifest_mismatches(m, 'cd' * 32, 'other:1')
+    m = codec.gallery_manifest(_gallery(), _FakeMap())
+    assert codec.manifest_mismatches(m, 'ab' * 32, 'effnet:1234') == []
+    bad = codec.manifest_mismatches(m, 'cd' * 32, 'other:1')
     assert len(bad) == 2 and 'map content hash' in bad[0] and 'descriptor' in bad[1]
-
-
-# -- node parameters, launch file --------------------------------------------------------------
-
-def test_node_param_coercion():
-    assert coerce(NodeParam('a', 0.05, ''), 1) == 1.0
-    assert math.isnan(coerce(NodeParam('n', float('nan'), '', allow_nan=True), float('nan')))
-    with pytest.raises(ConfigError, match="'a'"):
-        coerce(NodeParam('a', 0.05, ''), 'x')
-    with pytest.raises(ConfigError, match="'t'.*one of"):
-        coerce(NodeParam('t', 'raw', '', choices=('raw', 'compressed')), 'jpeg')
-    with pytest.raises(ConfigError, match='3 numbers'):
-        coerce(NodeParam('m', [0.0, 0.0, 0.0], '', length=3), [1.0, 2.0])
-    with pytest.raises(ConfigError, match='minimum'):
-        coerce(NodeParam('s', 0.05, '', lo=0.0), -1.0)
-    with pytest.raises(ConfigError, match='true or false'):
-        coerce(NodeParam('b', True, ''), 1)
-
-
-def test_config_files_are_complete_and_valid():
-    from anyvisloc_ros.config import build_config, load_yaml
-    from anyvisloc_ros.nodes.gallery_node import GALLERY_PARAMS
-    from anyvisloc_ros.nodes.localizer_node import LOCALIZER_PARAMS
-    import yaml
-    def flat(d, prefix=''):
-        out = {}
-        for k, v in d.items():
-            out.update(flat(v, f"{prefix}{k}.") if isinstance(v, dict) else {prefix + k: v})
-        return out
-
-    for name, specs in (('gallery', GALLERY_PARAMS), ('localizer', LOCALIZER_PARAMS)):
-        path = REPO / 'config' / f'{name}.yaml'
-        tree = load_yaml(path)
-        build_config({k: v for k, v in tree.items() if k in ('models', 'gallery', 'localizer')})
-        params = flat(yaml.safe_load(path.read_text())[name]['ros__parameters'])
-        own = {p.name for p in specs}
-        tree_keys = {k for k in params if k.split('.')[0] in ('models', 'gallery', 'localizer')}
-        assert set(params) == own | tree_keys, f"{path}: unknown keys {set(params) - own - tree_keys}"
-        for p in specs:                   # every node parameter is in the file, with a valid value
-            assert p.name in params, f"{path}: {p.name} missing"
-            coerce(p, params[p.name])
-        assert '#' in path.read_text()
-
-
-def test_launch_file_compiles(tmp_path):
-    # cfile: keep the byte code out of the source tree.
-    py_compile.compile(str(REPO / 'launch' / 'anyvisloc.launch.py'), cfile=str(tmp_path / 'launch.pyc'), doraise=True)
