@@ -27,21 +27,23 @@ import pytest
 
 pytestmark = pytest.mark.ros
 
-rclpy = pytest.importorskip('rclpy', reason='rclpy (ros-jazzy-rclpy) is not installed')
+import rclpy
+from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
+from geometry_msgs.msg import PointStamped, PoseWithCovarianceStamped
+from rcl_interfaces.srv import SetParameters
+from rclpy.executors import SingleThreadedExecutor
+from rclpy.parameter import Parameter
+from rclpy.qos import qos_profile_sensor_data
+from sensor_msgs.msg import CameraInfo, CompressedImage, Imu, NavSatFix, NavSatStatus
+from std_msgs.msg import Header, String
 
-from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus  # noqa: E402
-from geometry_msgs.msg import PointStamped, PoseWithCovarianceStamped  # noqa: E402
-from rclpy.executors import SingleThreadedExecutor  # noqa: E402
-from rclpy.qos import qos_profile_sensor_data  # noqa: E402
-from sensor_msgs.msg import CameraInfo, CompressedImage, Imu, NavSatFix, NavSatStatus  # noqa: E402
-from std_msgs.msg import String  # noqa: E402
-
-from anyvisloc_ros import interfaces as itf  # noqa: E402
-from anyvisloc_ros.config import build_config  # noqa: E402
-from anyvisloc_ros.core.camera import Camera, Pose  # noqa: E402
-from anyvisloc_ros.core.geo import GeoAnchor  # noqa: E402
-from anyvisloc_ros.nodes import conversions as conv  # noqa: E402
-from anyvisloc_ros.nodes.gallery_node import LATCHED_QOS  # noqa: E402
+from anyvisloc_ros import codec
+from anyvisloc_ros import interfaces as itf
+from anyvisloc_ros.config import build_config
+from anyvisloc_ros.core.camera import Camera, Pose
+from anyvisloc_ros.core.geo import GeoAnchor
+from anyvisloc_ros.nodes import messages
+from anyvisloc_ros.nodes.gallery_node import LATCHED_QOS
 
 BIN = Path(sys.executable).parent
 ALTITUDE_AGL = 100.0
@@ -140,23 +142,23 @@ class _Tester:
         self.node.destroy_node()
 
     def send(self, t: float, image_msg=None, R_imu=None, alt=None, camera_info=True, imu_msgs=None):
-        stamp = conv.sec_to_stamp(t)
+        stamp = messages.stamp(t)
         if camera_info:
-            self.pub_info.publish(conv.camera_to_info(CAMERA, conv.make_header(stamp, itf.FRAME_CAMERA)))
+            self.pub_info.publish(messages.camera_info(CAMERA, stamp, itf.FRAME_CAMERA))
         for dt in (-0.01, 0.01):
-            st = conv.sec_to_stamp(t + dt)
+            st = messages.stamp(t + dt)
             if imu_msgs is None and R_imu is not None:
-                self.pub_imu.publish(conv.rotation_to_imu(R_imu, conv.make_header(st, itf.FRAME_BASE)))
+                self.pub_imu.publish(messages.imu(R_imu, st, itf.FRAME_BASE))
             if alt is not None:
-                p = PointStamped(header=conv.make_header(st, itf.FRAME_MAP))
+                p = PointStamped(header=Header(stamp=st, frame_id=itf.FRAME_MAP))
                 p.point.z = float(alt)
                 self.pub_alt.publish(p)
         for m in imu_msgs or ():
-            m.header = conv.make_header(stamp, itf.FRAME_BASE)
+            m.header = Header(stamp=stamp, frame_id=itf.FRAME_BASE)
             self.pub_imu.publish(m)
         time.sleep(0.1)
         if image_msg is not None:
-            image_msg.header = conv.make_header(stamp, itf.FRAME_CAMERA)
+            image_msg.header = Header(stamp=stamp, frame_id=itf.FRAME_CAMERA)
             self.pub_img.publish(image_msg)
 
     def wait(self, pred, timeout: float, what: str, procs=()):
@@ -172,18 +174,20 @@ class _Tester:
 
     def fix_at(self, t: float):
         for m in self.fixes:
-            if abs(conv.stamp_to_sec(m.header.stamp) - t) < 1e-6:
+            if abs(codec.stamp_to_sec(m.header.stamp) - t) < 1e-6:
                 return m
         return None
 
     def pose_at(self, t: float):
         for m in self.poses:
-            if abs(conv.stamp_to_sec(m.header.stamp) - t) < 1e-6:
+            if abs(codec.stamp_to_sec(m.header.stamp) - t) < 1e-6:
                 return m
         return None
 
-    def diag(self, name: str, pred=lambda s: True):
-        for s in reversed(self.diags):
+    def diag(self, name: str, pred=lambda s: True, since: int = 0):
+        """The newest status whose name starts with ``name`` and that passes ``pred``, among those
+        received after the first ``since``."""
+        for s in reversed(self.diags[since:]):
             if s.name.startswith(name) and pred(s):
                 return s
         return None
@@ -271,7 +275,7 @@ def test_localization_over_dds(system):
     xmin, ymin, xmax, ymax = refmap.bounds
     convergence = float(anchor.grid_convergence_deg([(xmin + xmax) / 2, (ymin + ymax) / 2]))
     poses = _trajectory(refmap, 12)
-    frames = [conv.rgb_to_compressed_msg(render_view(refmap, CAMERA, p).image) for p in poses]
+    frames = [messages.compressed_image(render_view(refmap, CAMERA, p).image) for p in poses]
     imu_R = [itf.camera_R_to_imu(p.R, mount, convergence) for p in poses]
 
     # 1. The gallery node builds and latches the gallery.
@@ -287,9 +291,23 @@ def test_localization_over_dds(system):
     loc = _Proc('localizer', 'localizer', _params_yaml(tmp / 'localizer.yaml', 'localizer', system['scene'],
                                                        system['cache'], system['descriptor']), env, tmp)
     procs.append(loc)
-    t.wait(lambda: t.diag('localizer', lambda s: _values(s).get('gallery') == 'ok'), 60,
+    t.wait(lambda: t.diag('localizer: gallery', lambda s: _values(s).get('gallery') == 'ok'), 60,
            'localizer diagnostics with gallery ok', procs)
-    assert 'cache file' in _values(t.diag('localizer'))['gallery_detail']
+    g = t.diag('localizer: gallery')
+    assert 'cache file' in _values(g)['gallery_detail'] and g.level == DiagnosticStatus.OK
+    assert int(_values(g)['publishers']) >= 1
+    # The gallery node's own status: built (or loaded), its tiles, published.
+    gs = t.wait(lambda: t.diag('gallery: gallery', lambda s: _values(s)['state'] == 'ready'), 10,
+                'the gallery node diagnostics', procs)
+    assert int(_values(gs)['tiles']) == m['tiles'] and int(_values(gs)['publications']) >= 1
+    assert _values(gs)['cache_file'] == m['cache_path'] and _values(gs)['cache_state'] in ('loaded', 'written')
+
+    # Start-time parameters are read-only: a set is refused with the reason, nothing changes.
+    cli = t.node.create_client(SetParameters, '/localizer/set_parameters')
+    assert cli.wait_for_service(timeout_sec=10.0)
+    fut = cli.call_async(SetParameters.Request(parameters=[Parameter('localizer.top_n', value=9).to_parameter_msg()]))
+    resp = t.wait(lambda: fut.result() if fut.done() else None, 10, 'the set_parameters response', procs)
+    assert not resp.results[0].successful and 'read-only' in resp.results[0].reason
 
     # 3. Missing CameraInfo: a NO_FIX, not a fix and not a crash.
     ts = 1000.0
@@ -327,30 +345,30 @@ def test_localization_over_dds(system):
         'empty_image': dict(image_msg=CompressedImage(format='jpeg', data=b'')),
         'nan_quaternion': dict(imu_msgs=[_imu_quat(float('nan'), 0.0, 0.0, 1.0)]),
         'non_unit_quaternion': dict(imu_msgs=[_imu_quat(0.0, 0.0, 0.6, 1.3)]),
-        'sky': dict(image_msg=conv.rgb_to_compressed_msg(np.full((240, 320, 3), (120, 160, 220), np.uint8))),
+        'sky': dict(image_msg=messages.compressed_image(np.full((240, 320, 3), (120, 160, 220), np.uint8))),
         'wrong_encoding': dict(image_msg=CompressedImage(format='h264', data=bytes(
-            conv.rgb_to_compressed_msg(render_view(refmap, CAMERA, poses[good]).image).data))),
-        'zero_size_image': dict(image_msg=conv.rgb_to_compressed_msg(np.zeros((1, 1, 3), np.uint8))),
-        'water': dict(image_msg=conv.rgb_to_compressed_msg(_water(240, 320))),
-        'off_map': dict(image_msg=conv.rgb_to_compressed_msg(render_view(system['other_map'], CAMERA,
+            messages.compressed_image(render_view(refmap, CAMERA, poses[good]).image).data))),
+        'zero_size_image': dict(image_msg=messages.compressed_image(np.zeros((1, 1, 3), np.uint8))),
+        'water': dict(image_msg=messages.compressed_image(_water(240, 320))),
+        'off_map': dict(image_msg=messages.compressed_image(render_view(system['other_map'], CAMERA,
                                                                           poses[good]).image)),
     }
     for name, case in bad_cases.items():
         ts += 1.0
-        img = case.get('image_msg', conv.rgb_to_compressed_msg(render_view(refmap, CAMERA, poses[good]).image))
+        img = case.get('image_msg', messages.compressed_image(render_view(refmap, CAMERA, poses[good]).image))
         t.send(ts, img, imu_R[good], poses[good].C[2], imu_msgs=case.get('imu_msgs'))
         fix = t.wait(lambda: t.fix_at(ts), 30, f'the NO_FIX of the {name} frame', procs)
         assert fix.status.status == NavSatStatus.STATUS_NO_FIX, name
         assert all(math.isnan(v) for v in (fix.latitude, fix.longitude, fix.altitude)), name
         assert t.pose_at(ts) is None, name
-    warn = t.wait(lambda: t.diag('localizer', lambda s: s.level == DiagnosticStatus.WARN
+    warn = t.wait(lambda: t.diag('localizer: inputs', lambda s: s.level == DiagnosticStatus.WARN
                                  and int(_values(s)['bad_inputs']) >= 4), 10, 'a WARN with bad inputs', procs)
     v = _values(warn)
     assert 'corrupt_image' in v['bad_inputs_by_reason'] and 'bad_attitude' in v['bad_inputs_by_reason']
 
     # An older stamp after a newer one: dropped, counted, nothing published.
     t.send(ts - 0.5, frames[good], imu_R[good], poses[good].C[2])
-    t.wait(lambda: t.diag('localizer', lambda s: int(_values(s)['out_of_order_frames']) >= 1), 10,
+    t.wait(lambda: t.diag('localizer: inputs', lambda s: int(_values(s)['out_of_order_frames']) >= 1), 10,
            'the out-of-order frame counted', procs)
     assert t.fix_at(ts - 0.5) is None
 
@@ -383,7 +401,7 @@ def test_gallery_mismatch_is_refused(system):
     p = _Proc('localizer_mismatch', 'localizer', params, system['env'], tmp,
               ros_args=('-r', '__node:=localizer_mismatch'))
     procs.append(p)
-    s = t.wait(lambda: t.diag('localizer_mismatch', lambda s: s.level == DiagnosticStatus.ERROR), 60,
+    s = t.wait(lambda: t.diag('localizer_mismatch: gallery', lambda s: s.level == DiagnosticStatus.ERROR), 60,
                'ERROR gallery mismatch from the mismatched localizer', [p])
     assert 'gallery mismatch' in s.message and 'map content hash' in s.message
     assert 'gallery mismatch' in p.log()
@@ -415,6 +433,24 @@ def test_bad_parameter_exits_nonzero(system):
     r = subprocess.run(exe + ['--ros-args', '--params-file', str(params)], env=system['env'],
                        capture_output=True, text=True, timeout=60)
     assert r.returncode != 0 and "localizer.top_n" in (r.stdout + r.stderr)
+
+
+def test_gallery_node_gone_and_frames_stopped(system):
+    """Last: the gallery node stops.  The localizer's gallery status goes WARN (it keeps the last
+    gallery), and with no frames for frame_timeout_s its inputs status is STALE."""
+    t, procs = system['tester'], system['procs']
+    gal = next((p for p in procs if p.name == 'gallery'), None)
+    if gal is None or t.diag('localizer: gallery') is None:
+        pytest.skip('needs the nodes of test_localization_over_dds')
+    with t.lock:
+        n0 = len(t.diags)
+    gal.stop()
+    s = t.wait(lambda: t.diag('localizer: gallery', lambda s: s.level == DiagnosticStatus.WARN, n0), 30,
+               'the gallery WARN after the gallery node stopped', procs)
+    assert 'gallery node gone' in s.message and _values(s)['publishers'] == '0' and _values(s)['gallery'] == 'ok'
+    s = t.wait(lambda: t.diag('localizer: inputs', lambda s: s.level == DiagnosticStatus.STALE, n0), 30,
+               'the inputs STALE with no frames', procs)
+    assert s.message.startswith('no image for')
 
 
 def _imu_quat(x, y, z, w) -> Imu:
