@@ -23,10 +23,26 @@ def test_preset_then_layers_override():
     ({'gallery': {'altitude_min_m': 500.0}}, 'gallery.altitude_min_m'),
     ({'localizer': {'extractor': 'orb', 'matcher': 'lighterglue'}}, 'localizer.matcher'),
     ({'localizer': {'ransac_confidence': float('nan')}}, 'localizer.ransac_confidence'),
+    ({'localizer': {'max_sigma_m': float('inf')}}, 'localizer.max_sigma_m'),
+    ({'localizer': {'top_k': 100.5}}, 'localizer.top_k'),
+    ({'gallery': {'cache_local_features': 'maybe'}}, 'gallery.cache_local_features'),
 ])
 def test_invalid_values_name_the_parameter(layer, name):
     with pytest.raises(ConfigError, match=f"'{name}'"):
         build_config(layer)
+
+
+def test_one_validator_for_config_leaves_and_node_parameters():
+    from anyvisloc_ros.config import Config, coerce, field_meta
+    typ, meta = field_meta(Config)['localizer.top_n']
+    assert typ is int and meta['min'] == 1 and meta['max'] == 100
+    assert coerce(7.0, typ, 'localizer.top_n', meta) == 7                       # an integral float
+    assert build_config({'gallery': {'overlap': 0, 'cache_local_features': 'no'}}).gallery.overlap == 0.0
+    assert coerce([1, 2, 3], list, 'm', {'length': 3}) == [1.0, 2.0, 3.0]
+    with pytest.raises(ConfigError, match="parameter 'localizer.top_n': 101 is above the maximum 100"):
+        coerce(101, typ, 'localizer.top_n', meta)
+    with pytest.raises(ConfigError, match="parameter 'm': expected 3 numbers, got 2"):
+        coerce([1.0, 2.0], list, 'm', {'length': 3})
 
 
 def test_ros_form_yaml_and_flat_round_trip(tmp_path):
