@@ -73,12 +73,9 @@ def test_readme_documents_every_parameter():
     from anyvisloc_ros.config import Config
     readme = (Path(__file__).resolve().parents[1] / 'README.md').read_text()
     names = set(flatten(Config()))
-    try:
-        from anyvisloc_ros.nodes.gallery_node import GALLERY_PARAMS
-        from anyvisloc_ros.nodes.localizer_node import LOCALIZER_PARAMS
-        names |= {p.name for p in GALLERY_PARAMS + LOCALIZER_PARAMS}
-    except ImportError:  # rclpy absent: the config tree is still checked
-        pass
+    from anyvisloc_ros.nodes.gallery_node import GALLERY_PARAMS
+    from anyvisloc_ros.nodes.localizer_node import LOCALIZER_PARAMS
+    names |= {p.name for p in GALLERY_PARAMS + LOCALIZER_PARAMS}
     missing = sorted(n for n in names if f"`{n}`" not in readme)
     assert not missing, f"README.md does not document: {missing}"
 

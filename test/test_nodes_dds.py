@@ -6,8 +6,8 @@ the latched gallery reaching a localizer started after it was published, NO_FIX 
 /diagnostics) for each bad input followed by a FIX on the next good frame, and ERROR "gallery
 mismatch" for a localizer whose map differs from the gallery's.
 
-Needs rclpy and a global descriptor model (ONNX, from ``anyvisloc export-models``); skipped with
-the reason otherwise.  Local features are SIFT + ratio test, so no other model is needed.
+Needs a global descriptor model (ONNX, from ``anyvisloc export-models``); skipped with the reason
+otherwise.  Local features are SIFT + ratio test, so no other model is needed.
 """
 from __future__ import annotations
 
@@ -42,6 +42,7 @@ from anyvisloc_ros import interfaces as itf
 from anyvisloc_ros.config import build_config
 from anyvisloc_ros.core.camera import Camera, Pose
 from anyvisloc_ros.core.geo import GeoAnchor
+from anyvisloc_ros.data.synthetic.town import TownSpec, generate_town
 from anyvisloc_ros.nodes import messages
 from anyvisloc_ros.nodes.gallery_node import LATCHED_QOS
 
@@ -203,10 +204,6 @@ def system(tmp_path_factory):
     if descriptor is None:
         pytest.skip("no global descriptor model is available (run `anyvisloc export-models` to create "
                     "models/effnet_lite0_gem or xfeat_dense for VLAD)")
-    try:
-        from anyvisloc_ros.data.synthetic.town import TownSpec, generate_town
-    except ImportError as e:
-        pytest.skip(f"the synthetic town generator is not available: {e}")
     from anyvisloc_ros.core.pipeline import open_map
     from anyvisloc_ros.data.anyvisloc import read_reference
 

@@ -16,30 +16,30 @@ from anyvisloc_ros.nodes.params import NodeParam, declare_all, read_all
 REPO = Path(__file__).resolve().parents[1]
 
 
-def _coerce(p: NodeParam, value):
+def _check(p: NodeParam, value):
     return coerce(value, p.type, p.name, p.meta)
 
 
 def test_node_param_coercion():
-    assert _coerce(NodeParam('a', 0.05, ''), 1) == 1.0
-    assert math.isnan(_coerce(NodeParam('n', float('nan'), '', allow_nan=True), float('nan')))
-    assert _coerce(NodeParam('m', [0.0, 0.0, 0.0], '', length=3), [1, 2, 3]) == [1.0, 2.0, 3.0]
+    assert _check(NodeParam('a', 0.05, ''), 1) == 1.0
+    assert math.isnan(_check(NodeParam('n', float('nan'), '', allow_nan=True), float('nan')))
+    assert _check(NodeParam('m', [0.0, 0.0, 0.0], '', length=3), [1, 2, 3]) == [1.0, 2.0, 3.0]
     with pytest.raises(ConfigError, match="'a'"):
-        _coerce(NodeParam('a', 0.05, ''), 'x')
+        _check(NodeParam('a', 0.05, ''), 'x')
     with pytest.raises(ConfigError, match="'a'.*expected float"):
-        _coerce(NodeParam('a', 0.05, ''), float('inf'))
+        _check(NodeParam('a', 0.05, ''), float('inf'))
     with pytest.raises(ConfigError, match="'n'.*expected float"):
-        _coerce(NodeParam('n', 0.0, ''), float('nan'))
+        _check(NodeParam('n', 0.0, ''), float('nan'))
     with pytest.raises(ConfigError, match="'t'.*one of"):
-        _coerce(NodeParam('t', 'raw', '', choices=('raw', 'compressed')), 'jpeg')
+        _check(NodeParam('t', 'raw', '', choices=('raw', 'compressed')), 'jpeg')
     with pytest.raises(ConfigError, match='3 numbers'):
-        _coerce(NodeParam('m', [0.0, 0.0, 0.0], '', length=3), [1.0, 2.0])
+        _check(NodeParam('m', [0.0, 0.0, 0.0], '', length=3), [1.0, 2.0])
     with pytest.raises(ConfigError, match='list of finite numbers'):
-        _coerce(NodeParam('m', [0.0, 0.0, 0.0], '', length=3), [1.0, float('nan'), 2.0])
+        _check(NodeParam('m', [0.0, 0.0, 0.0], '', length=3), [1.0, float('nan'), 2.0])
     with pytest.raises(ConfigError, match='minimum'):
-        _coerce(NodeParam('s', 0.05, '', lo=0.0), -1.0)
+        _check(NodeParam('s', 0.05, '', lo=0.0), -1.0)
     with pytest.raises(ConfigError, match="altitude_type.*'range' is not one of \\['datum', 'agl'\\]"):
-        _coerce(next(p for p in LOCALIZER_PARAMS if p.name == 'altitude_type'), 'range')
+        _check(next(p for p in LOCALIZER_PARAMS if p.name == 'altitude_type'), 'range')
 
 
 def test_config_files_are_complete_and_valid():
@@ -60,7 +60,7 @@ def test_config_files_are_complete_and_valid():
         for p in specs:                   # every node parameter is in the file, with its default
             assert p.name in params, f"{path}: {p.name} missing"
             default = list(p.default) if isinstance(p.default, tuple) else p.default
-            assert _coerce(p, params[p.name]) == default or (p.allow_nan and math.isnan(params[p.name])), p.name
+            assert _check(p, params[p.name]) == default or (p.allow_nan and math.isnan(params[p.name])), p.name
         assert '#' in path.read_text()
 
 

@@ -1,4 +1,4 @@
-"""Stamp synchronization (anyvisloc_ros.nodes.sync): nearest, SLERP, tolerance, order, bounds."""
+"""Stamp synchronization (anyvisloc_ros.session.sync): nearest, SLERP, tolerance, order, bounds."""
 import threading
 
 import numpy as np
