@@ -1,6 +1,7 @@
 """The gallery node's state for its diagnostics: cache state, build progress, tiles, publications."""
 from __future__ import annotations
 
+import math
 import threading
 import time
 from pathlib import Path
@@ -61,12 +62,11 @@ class GalleryBuild:
     def status(self, name: str, hardware_id: str = '') -> Status:
         with self._lock:
             running = self._clock() - self._started if self.state == BUILDING else None
+            build_s = running if running is not None else self.build_s
             values = {'state': self.state, 'tiles': str(self.tiles), 'levels': str(self.levels),
                       'cache_state': self.cache_state, 'cache_file': str(self.cache_file or ''),
                       'builds': str(self.builds), 'publications': str(self.publications),
-                      'build_s': 'n/a' if running is None and self.build_s != self.build_s
-                      else f"{running if running is not None else self.build_s:.1f}",
-                      'error': self.error}
+                      'build_s': 'n/a' if math.isnan(build_s) else f"{build_s:.1f}", 'error': self.error}
             state, error, tiles, pubs = self.state, self.error, self.tiles, self.publications
         if state == FAILED:
             return Status(name, Level.ERROR, f"gallery build failed: {error}", hardware_id, values)
