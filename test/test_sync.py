@@ -1,11 +1,11 @@
-"""Stamp synchronization (anyvisloc_ros.nodes.sync): nearest, SLERP, tolerance, order, bounds."""
+"""Stamp synchronization (anyvisloc_ros.session.sync): nearest, SLERP, tolerance, order, bounds."""
 import threading
 
 import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from anyvisloc_ros.nodes.sync import AttitudeBuffer, LatestSlot, ScalarBuffer, StampBuffer
+from anyvisloc_ros.session.sync import AttitudeBuffer, LatestSlot, ScalarBuffer, StampBuffer
 
 
 def _rz(deg):
