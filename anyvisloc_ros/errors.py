@@ -11,7 +11,7 @@ from __future__ import annotations
 from pathlib import Path
 
 __all__ = [
-    'AnyVisLocError', 'AnyVisLocFormatError', 'BagReadError', 'CheckError', 'ConfigError', 'ExportError',
+    'AnyVisLocError', 'AnyVisLocFormatError', 'BagReadError', 'ConfigError', 'ExportError',
     'GalleryCacheError', 'GeoAnchorError', 'InputError', 'ModelError', 'QueryGeometryError', 'RefMapError',
     'ReplayError',
 ]
@@ -73,7 +73,3 @@ class ReplayError(AnyVisLocError, RuntimeError):
 
 class ExportError(AnyVisLocError, RuntimeError):
     """A model cannot be exported (missing weights package, failed conversion)."""
-
-
-class CheckError(AnyVisLocError, RuntimeError):
-    """An exported ONNX model's outputs disagree with the PyTorch model it came from."""

@@ -339,7 +339,8 @@ def test_scene_with_anchor_records_no_placeholder(bag):
     info = bagio.read_replay_info(bag)
     assert info['placeholder_anchor'] is None and not info['scenes'][0]['anchor_is_placeholder']
     assert info['scenes'][0]['anchor']['origin_easting'] == GEO['origin_easting']
-    assert info['noise'] == {'yaw_deg': 0.0, 'pitch_deg': 0.0, 'altitude_m': 0.0, 'seed': 0}
+    assert info['noise'] == {'yaw_deg': 0.0, 'pitch_deg': 0.0, 'altitude_m': 0.0, 'position_m': -1.0,
+                             'seed': 0}
 
 
 def test_mcap_is_ros2_profile_with_ros2msg_schemas_and_cdr(bag):

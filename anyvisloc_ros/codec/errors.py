@@ -1,11 +1,5 @@
-"""The codec's one error type."""
-from __future__ import annotations
+"""The codec's one error type, :class:`anyvisloc_ros.errors.InputError` (re-exported here so the
+codec's public surface names it)."""
+from anyvisloc_ros.errors import InputError
 
-
-class InputError(ValueError):
-    """A message that cannot be used.  ``reason`` is a short stable code (counted in diagnostics,
-    the NO_FIX reason of a node); the message says what was wrong with which field."""
-
-    def __init__(self, reason: str, message: str):
-        super().__init__(message)
-        self.reason = reason
+__all__ = ['InputError']

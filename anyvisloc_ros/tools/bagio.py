@@ -24,13 +24,10 @@ import numpy as np
 from anyvisloc_ros import codec
 from anyvisloc_ros import interfaces as itf
 from anyvisloc_ros.core.camera import Camera, Pose
+from anyvisloc_ros.errors import BagReadError
 from anyvisloc_ros.interfaces import AltitudeRef
 
 TOPIC_REPLAY_INFO = '/anyvisloc/replay_info'
-
-
-class BagReadError(ValueError):
-    """A bag or one of its messages is unusable.  The message names the bag, topic or field."""
 
 
 @dataclass(frozen=True)

@@ -359,7 +359,8 @@ def run(args) -> int:
         options = ReplayOptions(
             raw=args.raw, jpeg_quality=args.jpeg_quality, altitude=args.altitude, rate_hz=args.rate,
             start_time_ns=args.start_time,
-            noise=PriorNoise(args.noise_yaw, args.noise_pitch, args.noise_alt, args.seed),
+            noise=PriorNoise(yaw_deg=args.noise_yaw, pitch_deg=args.noise_pitch, altitude_m=args.noise_alt,
+                             seed=args.seed),
             placeholder_anchor=args.placeholder_anchor, mount_rpy_deg=tuple(args.mount_rpy),
             map_mode=args.map_mode, limit=args.limit, samples_glob=args.samples,
             bag_version=args.bag_version, progress=not args.no_progress)

@@ -7,6 +7,8 @@ from pathlib import Path
 
 from anyvisloc_ros import interfaces as itf
 from anyvisloc_ros.core.geo import GeoAnchor, GeoAnchorError
+from anyvisloc_ros.data.priors import PriorNoise
+from anyvisloc_ros.errors import ReplayError
 from anyvisloc_ros.interfaces import AltitudeRef
 
 #: 2023-11-14T22:13:20Z: a fixed epoch, so that the same inputs give the same stamps and messages.
@@ -14,30 +16,9 @@ DEFAULT_START_TIME_NS = 1_700_000_000 * 10**9
 DEFAULT_PLACEHOLDER_ANCHOR = 'EPSG:32633,500000,5000000'
 
 
-class ReplayError(RuntimeError):
-    """The replay cannot start or finish (bad option, unwritable output, no scene)."""
-
-
 # ---------------------------------------------------------------------------------------------
 # options and results
 # ---------------------------------------------------------------------------------------------
-
-@dataclass(frozen=True)
-class PriorNoise:
-    """Gaussian standard deviations of the prior noise (0 = exact)."""
-
-    yaw_deg: float = 0.0
-    pitch_deg: float = 0.0
-    altitude_m: float = 0.0
-    seed: int = 0
-
-    def __post_init__(self):
-        for name in ('yaw_deg', 'pitch_deg', 'altitude_m'):
-            v = float(getattr(self, name))
-            if not math.isfinite(v) or v < 0:
-                raise ReplayError(f"noise {name} must be a finite number >= 0, got {v!r}")
-            object.__setattr__(self, name, v)
-
 
 @dataclass(frozen=True)
 class ReplayOptions:
