@@ -47,6 +47,7 @@ from pyproj.exceptions import ProjError
 from anyvisloc_ros import interfaces as itf
 from anyvisloc_ros.core.geo import GeoAnchor
 from anyvisloc_ros.data.anyvisloc import AnyVisLocFormatError, Sample, Scene, find_scenes, iter_samples, open_scene
+from anyvisloc_ros.errors import ConfigError
 from anyvisloc_ros.interfaces import AltitudeRef
 from anyvisloc_ros.tools.bagio import TOPIC_REPLAY_INFO
 from anyvisloc_ros.tools.replay_messages import (MSG_CAMERA_INFO, MSG_COMPRESSED, MSG_FIX, MSG_IMAGE, MSG_IMU,
@@ -365,7 +366,7 @@ def run(args) -> int:
             map_mode=args.map_mode, limit=args.limit, samples_glob=args.samples,
             bag_version=args.bag_version, progress=not args.no_progress)
         report = replay(args.scenes, args.output, options, overwrite=args.overwrite)
-    except ReplayError as e:
+    except (ReplayError, ConfigError) as e:
         print(f"anyvisloc replay: {e}", file=sys.stderr)
         return 2
     skipped = f", skipped {len(report.skipped)}" if report.skipped else ''
