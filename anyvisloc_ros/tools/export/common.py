@@ -134,8 +134,6 @@ def max_abs(a, b) -> float:
 
 
 class CheckError(RuntimeError):
-    # Not in anyvisloc_ros.errors: this module runs inside the export venv, which has torch but
-    # not the package.
     pass
 
 
