@@ -48,6 +48,7 @@ setup(
         'console_scripts': [
             'gallery = anyvisloc_ros.nodes.gallery_node:main',
             'localizer = anyvisloc_ros.nodes.localizer_node:main',
+            'gps_input = anyvisloc_ros.nodes.gps_input_node:main',
             'anyvisloc = anyvisloc_ros.cli:main',
         ],
     },

@@ -9,7 +9,7 @@
 # models.*, gallery.* and localizer.extractor / localizer.top_k (tile features are cached for the
 # localizer's extractor); the other localizer.* keys are listed so both files stay comparable.
 
-gallery:
+/**/gallery:
   ros__parameters:
     # ---- node parameters ----
     # Reference map: an AnyVisLoc scene folder or *_reference.json, an ortho GeoTIFF (with
@@ -29,9 +29,16 @@ gallery:
     anchor.origin_northing: 0.0
     # Geo anchor override: map z + this = height in the CRS's vertical datum, metres.
     anchor.height_offset: 0.0
-    # Geoid height N (ellipsoid - geoid) of the area, metres; NaN = unknown (NavSatFix altitude is
-    # then NaN).  Also applies to the map's own anchor.
+    # Geoid height N (ellipsoid - geoid) of the area, metres; NaN = unknown.  Used where no geoid
+    # grid gives N (see anchor.vertical_datum).  Also applies to the map's own anchor.
     anchor.geoid_undulation: .nan
+    # Vertical datum of the map heights: ellipsoidal, egm96 or egm2008 (N from the geoid grid),
+    # unknown (N = anchor.geoid_undulation, or 0 with the vertical variance widened to cover the
+    # geoid); '' = the map's own declaration (unknown if none).
+    anchor.vertical_datum: ''
+    # Geoid grid file (PROJ .gtx/.tif) for anchor.vertical_datum ('' = the datum's standard grid,
+    # e.g. egm96_15.gtx from proj-data, searched in the PROJ data dirs).
+    anchor.geoid_grid: ''
     # Gallery cache file ('' = a file named by the gallery key in gallery.cache_dir, or the user
     # cache dir).  A relative path is resolved against the working directory.
     cache_path: ''

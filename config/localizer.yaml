@@ -6,7 +6,7 @@
 # error.  Keep models.* and gallery.* equal to config/gallery.yaml: the gallery published by the
 # gallery node is checked against this node's own map (content hash) and global descriptor (model id).
 
-localizer:
+/**/localizer:
   ros__parameters:
     # ---- node parameters ----
     # Reference map: an AnyVisLoc scene folder or *_reference.json, an ortho GeoTIFF (with
@@ -26,9 +26,16 @@ localizer:
     anchor.origin_northing: 0.0
     # Geo anchor override: map z + this = height in the CRS's vertical datum, metres.
     anchor.height_offset: 0.0
-    # Geoid height N (ellipsoid - geoid) of the area, metres; NaN = unknown (NavSatFix altitude is
-    # then NaN).  Also applies to the map's own anchor.
+    # Geoid height N (ellipsoid - geoid) of the area, metres; NaN = unknown.  Used where no geoid
+    # grid gives N (see anchor.vertical_datum).  Also applies to the map's own anchor.
     anchor.geoid_undulation: .nan
+    # Vertical datum of the map heights: ellipsoidal, egm96 or egm2008 (N from the geoid grid),
+    # unknown (N = anchor.geoid_undulation, or 0 with the vertical variance widened to cover the
+    # geoid); '' = the map's own declaration (unknown if none).
+    anchor.vertical_datum: ''
+    # Geoid grid file (PROJ .gtx/.tif) for anchor.vertical_datum ('' = the datum's standard grid,
+    # e.g. egm96_15.gtx from proj-data, searched in the PROJ data dirs).
+    anchor.geoid_grid: ''
     # Camera input: CompressedImage (jpeg/png) or raw Image. One of: compressed, raw.
     image_transport: compressed
     # Camera topic ('' = /camera/image_raw/compressed for compressed, /camera/image_raw for raw).

@@ -12,10 +12,10 @@ projection maths is written here.  Two things a NavSatFix needs that the grid do
 * **true north** -- grid north differs from true north by the meridian convergence
   (:meth:`GeoAnchor.grid_convergence_deg`), so covariances must be rotated
   (:meth:`GeoAnchor.covariance_to_true_enu`);
-* **ellipsoidal height** -- map heights are in the CRS's vertical datum (orthometric for
-  AnyVisLoc and most DSMs).  Without a geoid model on board (PROJ geoid grids are not
-  shipped) the caller supplies the undulation ``N`` for the area; unknown -> NaN altitude,
-  which is what NavSatFix specifies for "unknown".
+* **ellipsoidal height** -- map heights are in the map's vertical datum (orthometric for
+  AnyVisLoc and most DSMs), declared by :attr:`GeoAnchor.vertical_datum`.  :meth:`map_to_wgs84`
+  adds only a caller-supplied undulation ``N`` (NaN when unknown); the NavSatFix altitude comes
+  from :mod:`anyvisloc_ros.core.vertical`, which reads ``N`` from a geoid grid and is finite always.
 
 Latitude/longitude are converted to WGS84 (EPSG:4326) with the operation PROJ chooses; for
 NAD83 and ETRS89 frames that is usually a null (ballpark, ~1 m) datum shift, far below
@@ -31,6 +31,7 @@ import numpy as np
 import pyproj
 from pyproj.enums import TransformDirection
 
+from anyvisloc_ros.core.vertical import VERTICAL_DATUMS
 from anyvisloc_ros.data.anyvisloc import AnyVisLocFormatError
 
 WGS84 = 'EPSG:4326'
@@ -125,6 +126,8 @@ class GeoAnchor:
     height_offset: float = 0.0
     geoid_undulation: float | None = None
     source: str = 'parameter'
+    vertical_datum: str = 'unknown'   # one of core.vertical.VERTICAL_DATUMS
+    geoid_grid: str = ''              # a geoid grid file for it ('' = the datum's standard grid)
 
     def __post_init__(self):
         crs = str(self.crs).strip()
@@ -139,6 +142,11 @@ class GeoAnchor:
             object.__setattr__(self, 'geoid_undulation', n)
         if self.source not in GEO_SOURCES:
             raise GeoAnchorError(f"geo anchor source must be one of {GEO_SOURCES}, got {self.source!r}")
+        if self.vertical_datum not in VERTICAL_DATUMS:
+            raise GeoAnchorError(f"geo anchor vertical_datum must be one of {list(VERTICAL_DATUMS)}, "
+                                 f"got {self.vertical_datum!r}")
+        if not isinstance(self.geoid_grid, str):
+            raise GeoAnchorError(f"geo anchor geoid_grid must be a file path, got {self.geoid_grid!r}")
 
     # -- construction ---------------------------------------------------------------------
     @classmethod
@@ -146,7 +154,7 @@ class GeoAnchor:
         """From the reference JSON's ``geo`` block (or :meth:`to_dict` output).
 
         Required: ``crs``, ``origin_easting``, ``origin_northing``.  Optional: ``height_offset``,
-        ``geoid_undulation``.  Other keys (descriptions such as ``height_datum``) are ignored.
+        ``geoid_undulation``, ``vertical_datum`` (default ``unknown``), ``geoid_grid``.  Other keys (descriptions such as ``height_datum``) are ignored.
         Errors are :class:`AnyVisLocFormatError` naming ``path`` and ``geo.<field>``.
         """
         if not isinstance(block, dict):
@@ -175,26 +183,37 @@ class GeoAnchor:
         # A manifest written by to_dict() keeps its source; a hand-written block gets ``source``.
         if block.get('source') in GEO_SOURCES:
             source = block['source']
+        datum = block.get('vertical_datum', 'unknown')
+        if datum not in VERTICAL_DATUMS:
+            raise AnyVisLocFormatError(path, 'geo.vertical_datum', f"must be one of {list(VERTICAL_DATUMS)}, "
+                                                                   f"got {datum!r}")
+        grid = block.get('geoid_grid') or ''
+        if not isinstance(grid, str):
+            raise AnyVisLocFormatError(path, 'geo.geoid_grid', f"must be a file path, got {grid!r}")
         try:
             return cls(crs=block['crs'], origin_easting=values['origin_easting'],
                        origin_northing=values['origin_northing'], height_offset=values['height_offset'],
-                       geoid_undulation=values['geoid_undulation'], source=source)
+                       geoid_undulation=values['geoid_undulation'], source=source, vertical_datum=datum,
+                       geoid_grid=grid)
         except GeoAnchorError as e:
             raise AnyVisLocFormatError(path, 'geo', str(e)) from None
 
     @classmethod
     def from_parameters(cls, crs: str, origin_easting: float, origin_northing: float,
-                        height_offset: float = 0.0, geoid_undulation: float | None = None) -> GeoAnchor:
+                        height_offset: float = 0.0, geoid_undulation: float | None = None,
+                        vertical_datum: str = 'unknown', geoid_grid: str = '') -> GeoAnchor:
         """From node parameters; NaN ``geoid_undulation`` means unknown (ROS params have no None)."""
         if isinstance(geoid_undulation, float) and math.isnan(geoid_undulation):
             geoid_undulation = None
         return cls(crs=crs, origin_easting=origin_easting, origin_northing=origin_northing,
-                   height_offset=height_offset, geoid_undulation=geoid_undulation, source='parameter')
+                   height_offset=height_offset, geoid_undulation=geoid_undulation, source='parameter',
+                   vertical_datum=vertical_datum, geoid_grid=geoid_grid)
 
     def to_dict(self) -> dict:
         return {'crs': self.crs, 'origin_easting': self.origin_easting,
                 'origin_northing': self.origin_northing, 'height_offset': self.height_offset,
-                'geoid_undulation': self.geoid_undulation, 'source': self.source}
+                'geoid_undulation': self.geoid_undulation, 'source': self.source,
+                'vertical_datum': self.vertical_datum, 'geoid_grid': self.geoid_grid}
 
     # -- map <-> projected ----------------------------------------------------------------
     def map_to_projected(self, xy) -> np.ndarray:

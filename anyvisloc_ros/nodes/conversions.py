@@ -7,7 +7,8 @@ Conventions (README "ROS interface"):
 * A bad input raises :class:`InputError`, whose ``reason`` is a short stable code (counted in
   diagnostics) and whose message says what was wrong with which field.
 * ``NavSatFix``: lat/lon through the map's :class:`GeoAnchor`; altitude above the WGS84
-  ellipsoid (NaN when the geoid undulation is unknown); ``position_covariance`` in true ENU
+  ellipsoid, always finite (:mod:`anyvisloc_ros.core.vertical`: a geoid grid, else the vertical
+  variance covers the geoid); ``position_covariance`` in true ENU
   (m^2, the map-frame covariance turned by the grid convergence), type APPROXIMATED;
   ``status.service`` = 0: no GNSS constellation was used, so a GPS_INPUT/MAVLink bridge cannot
   mistake the source for a satellite receiver.  NO_FIX: status -1, NaN lat/lon/alt, covariance
@@ -37,6 +38,7 @@ from anyvisloc_ros.core.camera import Camera, R_to_quat_xyzw, quat_xyzw_to_R
 from anyvisloc_ros.core.gallery import Gallery, GalleryKey, TileLevel
 from anyvisloc_ros.core.geo import GeoAnchor
 from anyvisloc_ros.core.localizer import Result
+from anyvisloc_ros.core.vertical import vertical_reference
 
 MANIFEST_FORMAT = 'anyvisloc_ros.gallery/1'
 
@@ -260,9 +262,12 @@ def result_to_navsatfix(result: Result, stamp, frame_id: str, anchor: GeoAnchor)
     if not result.ok or result.pose is None:
         return no_fix_navsatfix(stamp, frame_id)
     C = result.pose.C
-    lat, lon, alt = (float(v) for v in anchor.map_to_wgs84(C))
+    lat, lon, _ = (float(v) for v in anchor.map_to_wgs84(C))
+    vref = vertical_reference(anchor)
+    alt = vref.ellipsoidal_height(lat, lon, float(C[2]) + anchor.height_offset)
     cov = np.asarray(result.covariance, dtype=np.float64)[:3, :3]
     cov_enu = anchor.covariance_to_true_enu(C[:2], 0.5 * (cov + cov.T))
+    cov_enu[2, 2] += vref.extra_variance
     msg = NavSatFix()
     msg.header = make_header(stamp, frame_id)
     msg.status.status = NavSatStatus.STATUS_FIX

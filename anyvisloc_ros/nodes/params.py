@@ -129,8 +129,14 @@ MAP_PARAMS = [
     NodeParam('anchor.height_offset', 0.0, "Geo anchor override: map z + this = height in the CRS's vertical "
               "datum, metres."),
     NodeParam('anchor.geoid_undulation', float('nan'), "Geoid height N (ellipsoid - geoid) of the area, metres; "
-              "NaN = unknown (NavSatFix altitude is then NaN).  Also applies to the map's own anchor.",
-              allow_nan=True, lo=-120.0, hi=120.0),
+              "NaN = unknown.  Used where no geoid grid gives N (see anchor.vertical_datum).  Also applies to "
+              "the map's own anchor.", allow_nan=True, lo=-120.0, hi=120.0),
+    NodeParam('anchor.vertical_datum', '', "Vertical datum of the map heights: ellipsoidal, egm96 or egm2008 "
+              "(N from the geoid grid), unknown (N = anchor.geoid_undulation, or 0 with the vertical variance "
+              "widened to cover the geoid); '' = the map's own declaration (unknown if none).",
+              choices=('', 'ellipsoidal', 'egm96', 'egm2008', 'unknown')),
+    NodeParam('anchor.geoid_grid', '', "Geoid grid file (PROJ .gtx/.tif) for anchor.vertical_datum ('' = the "
+              "datum's standard grid, e.g. egm96_15.gtx from proj-data, searched in the PROJ data dirs)."),
 ]
 
 
@@ -168,13 +174,22 @@ def open_reference_map(values: dict):
         raise ConfigError(f"parameter 'map_path': cannot open {path}: {e}") from None
     und = values['anchor.geoid_undulation']
     und = None if math.isnan(und) else und
+    vertical = {k: values[f'anchor.{k}'] for k in ('vertical_datum', 'geoid_grid') if values[f'anchor.{k}']}
     try:
         if values['anchor.crs']:
             refmap.anchor = GeoAnchor.from_parameters(values['anchor.crs'], values['anchor.origin_easting'],
                                                       values['anchor.origin_northing'],
-                                                      values['anchor.height_offset'], und)
-        elif und is not None and refmap.anchor is not None:
-            refmap.anchor = dataclasses.replace(refmap.anchor, geoid_undulation=und)
+                                                      values['anchor.height_offset'], und, **vertical)
+        elif refmap.anchor is not None:
+            if und is not None:
+                vertical['geoid_undulation'] = und
+            refmap.anchor = dataclasses.replace(refmap.anchor, **vertical)
     except ValueError as e:
         raise ConfigError(f"parameter 'anchor.crs': {e}") from None
+    if refmap.anchor is not None:
+        from anyvisloc_ros.core.vertical import GeoidError, vertical_reference  # noqa: PLC0415
+        try:
+            vertical_reference(refmap.anchor)   # logs the one warning when the altitude is uncertain
+        except GeoidError as e:
+            raise ConfigError(f"parameter 'anchor.geoid_grid': {e}") from None
     return refmap

@@ -1,0 +1,11 @@
+"""The flight-controller link, ROS-free: fixes to MAVLink GPS_INPUT, autopilot telemetry to
+the localizer's inputs, and the pymavlink connection that carries both."""
+from anyvisloc_ros.fc.gps_input import (Fix, GpsInputError, GpsInputFields, GpsInputOptions, Velocity,
+                                        fix_to_gps_input, gps_week_ms, leap_seconds)
+from anyvisloc_ros.fc.link import LinkOptions, LinkStatus, MavLink
+from anyvisloc_ros.fc.telemetry import (AltitudeReference, TelemetryError, attitude_quaternion_xyzw,
+                                        attitude_to_enu_flu)
+
+__all__ = ['AltitudeReference', 'Fix', 'GpsInputError', 'GpsInputFields', 'GpsInputOptions', 'LinkOptions',
+           'LinkStatus', 'MavLink', 'TelemetryError', 'Velocity', 'attitude_quaternion_xyzw', 'attitude_to_enu_flu',
+           'fix_to_gps_input', 'gps_week_ms', 'leap_seconds']
