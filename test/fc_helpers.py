@@ -1,0 +1,138 @@
+"""Shared by the bridge's end-to-end tests (not a test module): node processes, a pymavlink
+receiver thread, the nadir camera mount, and a scene declaring its vertical datum."""
+from __future__ import annotations
+
+import json
+import math
+import os
+import signal
+import socket
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+
+from anyvisloc_ros import interfaces as itf
+from anyvisloc_ros.core.vertical import find_grid
+
+#: A camera looking straight down from a level body, image top towards the nose.
+NADIR_MOUNT_RPY_DEG = (180.0, 0.0, -90.0)
+#: Geoid height given to the scene when no EGM96 grid is installed.
+FALLBACK_N = 45.0
+_NED_FRD = np.array([[0.0, 1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, -1.0]])
+
+
+def declare_vertical_datum(scene: Path) -> dict:
+    """Make the scene's reference JSON declare EGM96 heights (or a fixed N without the grid)."""
+    ref = next(scene.glob('*_reference.json'))
+    data = json.loads(ref.read_text())
+    if find_grid('egm96') is not None:
+        data['geo']['vertical_datum'] = 'egm96'
+    else:
+        data['geo']['geoid_undulation'] = FALLBACK_N
+    ref.write_text(json.dumps(data))
+    return data['geo']
+
+
+def ros_env(base: int) -> dict:
+    env = dict(os.environ)
+    env.pop('ROS_LOCALHOST_ONLY', None)
+    env.update({'ROS_DOMAIN_ID': str(base + os.getpid() % 20), 'ROS_AUTOMATIC_DISCOVERY_RANGE': 'LOCALHOST',
+                'PYTHONUNBUFFERED': '1', 'RCUTILS_LOGGING_BUFFERED_STREAM': '0'})
+    return env
+
+
+def free_udp_port() -> int:
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        s.bind(('127.0.0.1', 0))
+        return s.getsockname()[1]
+
+
+class NodeProc:
+    """A node as a real process (``python -m anyvisloc_ros.nodes.<module>``) with its log."""
+
+    def __init__(self, module: str, params: dict, node: str, env: dict, workdir: Path, prefix=()):
+        self.name = node
+        pfile = workdir / f'{node}_params.yaml'
+        pfile.write_text(json.dumps({f'/**/{node}': {'ros__parameters': params}}))   # JSON is YAML
+        self.log_path = workdir / f'{node}.log'
+        self._log = open(self.log_path, 'w')
+        cmd = [*prefix, sys.executable, '-m', f'anyvisloc_ros.nodes.{module}', '--ros-args', '--params-file',
+               str(pfile)]
+        self.p = subprocess.Popen(cmd, env=env, cwd=str(workdir), stdout=self._log, stderr=subprocess.STDOUT)
+
+    def log(self) -> str:
+        self._log.flush()
+        return self.log_path.read_text(errors='replace')
+
+    def stop(self):
+        if self.p.poll() is None:
+            self.p.send_signal(signal.SIGINT)
+            try:
+                self.p.wait(10)
+            except subprocess.TimeoutExpired:
+                self.p.kill()
+                self.p.wait(5)
+        self._log.close()
+
+
+class MavReceiver:
+    """A pymavlink connection read on a thread; every decoded message is kept with its arrival time."""
+
+    def __init__(self, url: str, **kw):
+        from pymavlink import mavutil
+        self.conn = mavutil.mavlink_connection(url, **kw)
+        self.lock = threading.Lock()
+        self.msgs: list[tuple[float, object]] = []
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, daemon=True)
+        self._thread.start()
+
+    def _run(self):
+        while not self._stop.is_set():
+            m = self.conn.recv_match(blocking=True, timeout=0.1)
+            if m is not None:
+                with self.lock:
+                    self.msgs.append((time.monotonic(), m))
+
+    def of(self, kind: str) -> list:
+        with self.lock:
+            return [m for _, m in self.msgs if m.get_type() == kind]
+
+    def close(self):
+        self._stop.set()
+        self._thread.join(2)
+        self.conn.close()
+
+
+def wait_for(pred, timeout: float, what: str, procs=()):
+    end = time.monotonic() + timeout
+    while time.monotonic() < end:
+        v = pred()
+        if v:
+            return v
+        time.sleep(0.05)
+    logs = '\n'.join(f"----- {p.name} -----\n{p.log()[-3000:]}" for p in procs)
+    raise AssertionError(f"timed out after {timeout} s waiting for {what}\n{logs}")
+
+
+def camera_to_attitude(R_wc: np.ndarray, convergence_deg: float) -> tuple[float, float, float]:
+    """The MAVLink ATTITUDE (roll, pitch, yaw; rad) of a body carrying the nadir mount whose camera
+    has map rotation ``R_wc``: the inverse of the bridge's NED/FRD -> ENU/FLU conversion."""
+    from scipy.spatial.transform import Rotation
+    R_enu_flu = itf.camera_R_to_imu(R_wc, itf.rpy_to_R(NADIR_MOUNT_RPY_DEG), convergence_deg)
+    R_ned_frd = _NED_FRD @ R_enu_flu @ np.diag([1.0, -1.0, -1.0])
+    yaw, pitch, roll = Rotation.from_matrix(R_ned_frd).as_euler('ZYX')
+    return float(roll), float(pitch), float(yaw)
+
+
+def horizontal_error_m(anchor, lat: float, lon: float, true_xy) -> np.ndarray:
+    xy = anchor.wgs84_to_map(np.array([lat, lon, 0.0]))[:2]
+    return xy - np.asarray(true_xy)[:2]
+
+
+def chi2_2dof(p: float) -> float:
+    return -2.0 * math.log(1.0 - p)

@@ -1,0 +1,81 @@
+"""The shipped params files apply under a namespace (their roots are ``/**/<node>``).
+
+Real node processes with ``--ros-args -r __ns:=/uav1 --params-file ...``: the bridge's non-default
+value is read back over the parameter service; the gallery and localizer are given their shipped
+file with only ``map_path`` changed, and must fail on exactly that path (so the file was applied).
+"""
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+import rclpy
+from rcl_interfaces.srv import GetParameters
+
+pytestmark = pytest.mark.ros
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def _env():
+    env = dict(os.environ)
+    env.pop('ROS_LOCALHOST_ONLY', None)
+    env.update({'ROS_DOMAIN_ID': str(150 + os.getpid() % 50), 'ROS_AUTOMATIC_DISCOVERY_RANGE': 'LOCALHOST',
+                'PYTHONUNBUFFERED': '1'})
+    return env
+
+
+def _cmd(module: str, params: Path):
+    return [sys.executable, '-m', f'anyvisloc_ros.nodes.{module}', '--ros-args', '-r', '__ns:=/uav1',
+            '--params-file', str(params)]
+
+
+@pytest.mark.parametrize('name', ['gallery', 'localizer'])
+def test_shipped_yaml_applies_under_a_namespace(tmp_path, name):
+    text = (ROOT / 'config' / f'{name}.yaml').read_text()
+    assert f"\n/**/{name}:\n" in text
+    marker = f'/nonexistent/{name}_uav1_map'
+    params = tmp_path / f'{name}.yaml'
+    params.write_text(text.replace("map_path: 'demo/scene'", f"map_path: '{marker}'"))
+    r = subprocess.run(_cmd(f'{name}_node', params), env=_env(), cwd=tmp_path, capture_output=True, text=True,
+                       timeout=120)
+    assert r.returncode == 2, r.stdout + r.stderr
+    assert marker in r.stdout + r.stderr and "parameter 'map_path'" in r.stdout + r.stderr
+
+
+def test_bridge_parameter_read_back_under_a_namespace(tmp_path):
+    text = (ROOT / 'config' / 'gps_input.yaml').read_text()
+    assert "\n/**/gps_input:\n" in text
+    params = tmp_path / 'gps_input.yaml'
+    params.write_text(text.replace('satellites_visible: 10', 'satellites_visible: 17'))
+    env = _env()
+    proc = subprocess.Popen(_cmd('gps_input_node', params), env=env, cwd=tmp_path, stdout=subprocess.PIPE,
+                            stderr=subprocess.STDOUT, text=True)
+    saved = {k: os.environ.get(k) for k in ('ROS_DOMAIN_ID', 'ROS_AUTOMATIC_DISCOVERY_RANGE')}
+    os.environ.update({k: env[k] for k in saved})
+    ctx = rclpy.Context()
+    rclpy.init(context=ctx)
+    try:
+        node = rclpy.create_node('ns_param_reader', context=ctx)
+        cli = node.create_client(GetParameters, '/uav1/gps_input/get_parameters')
+        executor = rclpy.executors.SingleThreadedExecutor(context=ctx)
+        executor.add_node(node)
+        deadline = time.monotonic() + 60
+        while not cli.wait_for_service(timeout_sec=0.5):
+            assert time.monotonic() < deadline and proc.poll() is None, "no /uav1/gps_input parameter service"
+        fut = cli.call_async(GetParameters.Request(names=['satellites_visible', 'no_fix']))
+        executor.spin_until_future_complete(fut, timeout_sec=20)
+        values = fut.result().values
+        assert values[0].integer_value == 17 and values[1].string_value == 'send'
+        node.destroy_node()
+    finally:
+        rclpy.shutdown(context=ctx)
+        for k, v in saved.items():
+            os.environ.pop(k, None) if v is None else os.environ.__setitem__(k, v)
+        proc.terminate()
+        out = proc.communicate(timeout=10)[0]
+    assert 'gps_input:' in out
