@@ -5,7 +5,7 @@ VENV ?= .venv
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed-stamp
 
-.PHONY: demo test test-all models bench clean
+.PHONY: demo test test-all models geoid bench clean
 
 $(STAMP): setup.py package.xml
 	$(PYTHON) -m venv $(VENV)
@@ -17,13 +17,25 @@ $(STAMP): setup.py package.xml
 models: $(STAMP)
 	$(VENV)/bin/anyvisloc export-models
 
+# The EGM96 geoid grid (Debian's proj-data) that makes NavSatFix and MAVLink altitudes exact.
+# Installed when missing and we are root (CI on a clean machine); otherwise a note, and the
+# geoid tests skip while the nodes fall back to N = 0 with a wide vertical sigma.
+GEOID_GRID := /usr/share/proj/egm96_15.gtx
+geoid:
+	@if [ -f $(GEOID_GRID) ]; then :; \
+	elif [ "$$(id -u)" = 0 ] && command -v apt-get >/dev/null; then \
+		apt-get install -y -qq proj-data >/dev/null || { apt-get update -qq && apt-get install -y -qq proj-data >/dev/null; }; \
+	else \
+		echo "note: $(GEOID_GRID) is missing; install it with: sudo apt-get install proj-data"; \
+	fi
+
 demo: models
 	$(VENV)/bin/anyvisloc demo
 
-test: models
+test: models geoid
 	$(PY) -m pytest -q -m "not slow" test
 
-test-all: models
+test-all: models geoid
 	$(PY) -m pytest -q test
 
 clean:

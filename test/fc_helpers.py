@@ -65,7 +65,8 @@ class NodeProc:
         self.p = subprocess.Popen(cmd, env=env, cwd=str(workdir), stdout=self._log, stderr=subprocess.STDOUT)
 
     def log(self) -> str:
-        self._log.flush()
+        if not self._log.closed:
+            self._log.flush()
         return self.log_path.read_text(errors='replace')
 
     def stop(self):

@@ -144,7 +144,10 @@ def main(result_path: str, workdir: str, sitl_dir: str):
         res['phases']['sitl_ready_s'] = time.monotonic() - t_start
         bridge = NodeProc('gps_input_node', {'connection': 'udpin:127.0.0.1:14550', 'publish_telemetry': True,
                                              'stream_rate_hz': 20.0, 'no_fix': 'send', 'satellites_visible': 10,
-                                             'height_offset': anchor.height_offset}, 'gps_input', env, work)
+                                             # ArduPilot's GLOBAL_POSITION_INT.alt stays 0 until the EKF has an
+                                             # origin, which needs these very fixes; relative_alt (baro) does not.
+                                             'altitude_source': 'relative', 'home_datum_height_m': float(centre[2])},
+                                'gps_input', env, work)
         procs.append(bridge)
         t0 = time.monotonic()
         while 'gallery ok' not in procs[1].log():
