@@ -14,7 +14,6 @@ the EKF says it stopped aiding.  Everything observed goes to RESULT.json; test_s
 from __future__ import annotations
 
 import json
-import math
 import os
 import subprocess
 import sys
@@ -181,7 +180,7 @@ def main(result_path: str, workdir: str, sitl_dir: str):
         res['phases']['fix_phase_start_s'] = t_fix - t_start
         res['phases']['using_gps_after_s'] = None if using_at is None else using_at - t_fix
         t_nofix = time.monotonic()
-        n_fix_phase = len(fixes)
+        nofix_stamp = conv.stamp_to_sec(node.get_clock().now().to_msg())   # fixes of older frames may follow
         stopped_at = None
         while time.monotonic() - t_nofix < TIMEOUT_STOPPED_AIDING_S:
             publish(blank)
@@ -201,12 +200,14 @@ def main(result_path: str, workdir: str, sitl_dir: str):
         res['global_position'] = [(rel(t), m.lat / 1e7, m.lon / 1e7, m.alt / 1000.0) for t, m in list(mon.msgs)
                                   if m.get_type() == 'GLOBAL_POSITION_INT']
         res['fixes'] = [{'ok': f.status.status >= 0, 'lat': f.latitude, 'lon': f.longitude,
-                         'cov': list(f.position_covariance), 'phase': 'fix' if i < n_fix_phase else 'no_fix'}
-                        for i, f in enumerate(fixes)]
+                         'cov': list(f.position_covariance),
+                         'phase': 'fix' if conv.stamp_to_sec(f.header.stamp) < nofix_stamp else 'no_fix'}
+                        for f in list(fixes)]
         res['anchor'] = anchor.to_dict()
         res['bridge_log'] = bridge.log()[-4000:]
         res['localizer_log'] = procs[1].log()[-4000:]
     finally:
+        ex.shutdown()
         for p in procs:
             p.stop()
         node.destroy_node()

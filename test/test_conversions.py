@@ -179,8 +179,11 @@ def test_navsatfix_no_fix_and_unknown_altitude():
     assert all(math.isnan(v) for v in (m.latitude, m.longitude, m.altitude))
     assert m.position_covariance_type == NavSatFix.COVARIANCE_TYPE_UNKNOWN
     no_n = GeoAnchor(crs='EPSG:32633', origin_easting=426000.0, origin_northing=5323000.0)
-    m = conv.result_to_navsatfix(_fix_result(), conv.sec_to_stamp(1.0), 'gps', no_n)
-    assert m.status.status == NavSatStatus.STATUS_FIX and math.isnan(m.altitude) and math.isfinite(m.latitude)
+    res = _fix_result()
+    m = conv.result_to_navsatfix(res, conv.sec_to_stamp(1.0), 'gps', no_n)
+    # Unknown vertical datum: still a finite altitude (N = 0), the vertical variance covering the geoid.
+    assert m.status.status == NavSatStatus.STATUS_FIX and math.isfinite(m.latitude)
+    assert m.altitude == pytest.approx(res.pose.C[2]) and m.position_covariance[8] >= 107.0 ** 2
 
 
 def test_pose_camera_and_base_link():
@@ -309,7 +312,7 @@ def test_config_files_are_complete_and_valid():
         path = REPO / 'config' / f'{name}.yaml'
         tree = load_yaml(path)
         build_config({k: v for k, v in tree.items() if k in ('models', 'gallery', 'localizer')})
-        params = flat(yaml.safe_load(path.read_text())[name]['ros__parameters'])
+        params = flat(yaml.safe_load(path.read_text())[f'/**/{name}']['ros__parameters'])
         own = {p.name for p in specs}
         tree_keys = {k for k in params if k.split('.')[0] in ('models', 'gallery', 'localizer')}
         assert set(params) == own | tree_keys, f"{path}: unknown keys {set(params) - own - tree_keys}"

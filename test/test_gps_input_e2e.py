@@ -53,8 +53,8 @@ def town(tmp_path_factory):
     sources = []
     for name, sc, sid, n in (('views', scene, 'L01', 5), ('views_other', other, 'L02', 2)):
         rm = ReferenceMap.open_anyvisloc(sc, 'aerial')
-        views = sample_views(rm, ViewSamplingConfig(n=n, seed=3, altitude_range=(100.0, 140.0), pitch_range=(65.0, 90.0),
-                                                    width=480, height=360, scene_id=sid))
+        views = sample_views(rm, ViewSamplingConfig(n=n, seed=3, altitude_range=(100.0, 140.0),
+                                                    pitch_range=(65.0, 90.0), width=480, height=360, scene_id=sid))
         render_views(rm, views, root / name, sid, progress=False)
         (root / name / 'source.json').write_text(json.dumps({'scene': str(sc), 'mode': 'aerial'}))
         sources.append(root / name)

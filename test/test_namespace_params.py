@@ -75,7 +75,10 @@ def test_bridge_parameter_read_back_under_a_namespace(tmp_path):
     finally:
         rclpy.shutdown(context=ctx)
         for k, v in saved.items():
-            os.environ.pop(k, None) if v is None else os.environ.__setitem__(k, v)
+            if v is None:
+                os.environ.pop(k, None)
+            else:
+                os.environ[k] = v
         proc.terminate()
         out = proc.communicate(timeout=10)[0]
     assert 'gps_input:' in out

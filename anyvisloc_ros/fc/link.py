@@ -149,8 +149,9 @@ class MavLink:
         self._status.autopilot_system = msg.get_srcSystem()
         if was != 'ok':
             self._status.state = 'ok'
-            self._log('info' if was == 'waiting' else 'warn',
-                      f"MAVLink autopilot {msg.get_srcSystem()} {'found' if was == 'waiting' else 'back'} on {self.url}")
+            found = was == 'waiting'
+            self._log('info' if found else 'warn',
+                      f"MAVLink autopilot {msg.get_srcSystem()} {'found' if found else 'back'} on {self.url}")
             self._request_streams(msg.get_srcSystem())
 
     def _read_one(self, now: float) -> None:

@@ -187,7 +187,8 @@ class GpsInputNode(Node):
             return
         if not self.link.send_gps_input(fields):
             self._count('not_sent')
-            self._warn_throttled('not_sent', f"GPS_INPUT not sent: no MAVLink connection ({self.link.status().last_error})")
+            self._warn_throttled('not_sent', "GPS_INPUT not sent: no MAVLink connection "
+                                             f"({self.link.status().last_error})")
             return
         self._count('fixes_sent' if fields.fix_type == 3 else 'no_fix_sent')
 
