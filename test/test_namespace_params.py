@@ -1,12 +1,14 @@
 """The shipped params files apply under a namespace (their roots are ``/**/<node>``).
 
 Real node processes with ``--ros-args -r __ns:=/uav1 --params-file ...``: the bridge's non-default
-value is read back over the parameter service; the gallery and localizer are given their shipped
+value is read back over the parameter service (and garbage on its MAVLink port shows in its
+diagnostics while it keeps running); the gallery and localizer are given their shipped
 file with only ``map_path`` changed, and must fail on exactly that path (so the file was applied).
 """
 from __future__ import annotations
 
 import os
+import socket
 import subprocess
 import sys
 import time
@@ -14,6 +16,7 @@ from pathlib import Path
 
 import pytest
 import rclpy
+from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
 from rcl_interfaces.srv import GetParameters
 
 pytestmark = pytest.mark.ros
@@ -27,6 +30,12 @@ def _env():
     env.update({'ROS_DOMAIN_ID': str(150 + os.getpid() % 50), 'ROS_AUTOMATIC_DISCOVERY_RANGE': 'LOCALHOST',
                 'PYTHONUNBUFFERED': '1'})
     return env
+
+
+def _free_port() -> int:
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        s.bind(('127.0.0.1', 0))
+        return s.getsockname()[1]
 
 
 def _cmd(module: str, params: Path):
@@ -51,7 +60,9 @@ def test_bridge_parameter_read_back_under_a_namespace(tmp_path):
     text = (ROOT / 'config' / 'gps_input.yaml').read_text()
     assert "\n/**/gps_input:\n" in text
     params = tmp_path / 'gps_input.yaml'
-    params.write_text(text.replace('satellites_visible: 10', 'satellites_visible: 17'))
+    port = _free_port()
+    params.write_text(text.replace('satellites_visible: 10', 'satellites_visible: 17')
+                      .replace("connection: 'udpout:127.0.0.1:14550'", f"connection: 'udpin:127.0.0.1:{port}'"))
     env = _env()
     proc = subprocess.Popen(_cmd('gps_input_node', params), env=env, cwd=tmp_path, stdout=subprocess.PIPE,
                             stderr=subprocess.STDOUT, text=True)
@@ -71,6 +82,25 @@ def test_bridge_parameter_read_back_under_a_namespace(tmp_path):
         executor.spin_until_future_complete(fut, timeout_sec=20)
         values = fut.result().values
         assert values[0].integer_value == 17 and values[1].string_value == 'send'
+        # Garbage on its MAVLink port: counted in /diagnostics, the node keeps running and waiting.
+        diags = []
+        node.create_subscription(DiagnosticArray, '/diagnostics', lambda m: diags.extend(m.status), 10)
+        with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+            for _ in range(5):
+                s.sendto(b'\xfd\x20not mavlink at all' * 8, ('127.0.0.1', port))
+                time.sleep(0.2)
+
+        def link_status():
+            for st in reversed(diags):
+                v = {kv.key: kv.value for kv in st.values}
+                if st.name == 'gps_input: MAVLink link' and int(v['bad_data']) >= 1:
+                    return st, v
+            return None
+        deadline = time.monotonic() + 20
+        while link_status() is None and time.monotonic() < deadline:
+            executor.spin_once(timeout_sec=0.2)
+        st, v = link_status()
+        assert st.level == DiagnosticStatus.WARN and v['state'] == 'waiting' and proc.poll() is None
         node.destroy_node()
     finally:
         rclpy.shutdown(context=ctx)
