@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import json
 import math
+import os
 import threading
 import time
 
@@ -190,19 +191,18 @@ def test_localizes_from_autopilot_telemetry(town):
                                          'sync_tolerance_s': 0.1, 'max_latency_s': 30.0,
                                          'localizer.gates.max_speed_mps': 1e6}, 'localizer', env, root),
              _bridge(env, root, port, anchor, publish_telemetry=True, stream_rate_hz=20.0)]
-    import os
     saved = {k: os.environ.get(k) for k in ('ROS_DOMAIN_ID', 'ROS_AUTOMATIC_DISCOVERY_RANGE')}
     os.environ.update({k: env[k] for k in saved})
     ctx = rclpy.Context()
     rclpy.init(context=ctx)
     poses: dict = {}
+    ex = SingleThreadedExecutor(context=ctx)
     try:
         node = rclpy.create_node('telemetry_test_camera', context=ctx)
         pub_img = node.create_publisher(CompressedImage, itf.TOPIC_IMAGE_COMPRESSED, qos_profile_sensor_data)
         pub_info = node.create_publisher(CameraInfo, itf.TOPIC_CAMERA_INFO, qos_profile_sensor_data)
         node.create_subscription(PoseWithCovarianceStamped, '/localizer/pose',
                                  lambda m: poses.__setitem__(conv.stamp_to_sec(m.header.stamp), m), 20)
-        ex = SingleThreadedExecutor(context=ctx)
         ex.add_node(node)
         threading.Thread(target=ex.spin, daemon=True).start()
         # The bridge asked for the streams (MAV_CMD_SET_MESSAGE_INTERVAL) once it saw the autopilot.
@@ -222,8 +222,8 @@ def test_localizes_from_autopilot_telemetry(town):
                 continue
             p = pose.pose.pose.position
             errors.append(math.hypot(p.x - f.gt_pose.C[0], p.y - f.gt_pose.C[1]))
-        node.destroy_node()
     finally:
+        ex.shutdown()
         rclpy.shutdown(context=ctx)
         for k, v in saved.items():
             if v is None:
