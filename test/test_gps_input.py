@@ -182,3 +182,20 @@ def test_link_reports_an_unopenable_device_and_keeps_trying():
         assert 'nonexistent-tty-for-test' in link.status().last_error and link.status().state == 'closed'
     finally:
         link.close()
+
+
+def test_odometry_velocity_is_rotated_to_ned():
+    from nav_msgs.msg import Odometry
+
+    from anyvisloc_ros.nodes.gps_input_node import odometry_velocity
+    m = Odometry()
+    s = math.sin(math.radians(45.0))
+    m.pose.pose.orientation.z, m.pose.pose.orientation.w = s, s     # body x (forward) points north
+    m.twist.twist.linear.x, m.twist.twist.linear.z = 2.0, 1.0       # 2 m/s forward, climbing 1 m/s
+    m.twist.covariance = [0.04 if i in (0, 7, 14) else 0.0 for i in range(36)]
+    v = odometry_velocity(m)
+    assert (v.vn, v.ve, v.vd) == pytest.approx((2.0, 0.0, -1.0), abs=1e-12)
+    assert v.speed_accuracy == pytest.approx(0.2)
+    m.twist.twist.linear.y = math.nan
+    with pytest.raises(GpsInputError, match='twist'):
+        odometry_velocity(m)
