@@ -200,8 +200,11 @@ def test_navsatfix_no_fix_and_unknown_altitude():
     assert all(math.isnan(v) for v in (m.latitude, m.longitude, m.altitude))
     assert m.position_covariance_type == NavSatFix.COVARIANCE_TYPE_UNKNOWN
     no_n = GeoAnchor(crs='EPSG:32633', origin_easting=426000.0, origin_northing=5323000.0)
-    m = messages.navsatfix(_fix_result(), no_n, messages.stamp(1.0), 'gps')
-    assert m.status.status == NavSatStatus.STATUS_FIX and math.isnan(m.altitude) and math.isfinite(m.latitude)
+    res = _fix_result()
+    m = messages.navsatfix(res, no_n, messages.stamp(1.0), 'gps')
+    # Unknown vertical datum: still a finite altitude (N = 0), the vertical variance covering the geoid.
+    assert m.status.status == NavSatStatus.STATUS_FIX and math.isfinite(m.latitude)
+    assert m.altitude == pytest.approx(res.pose.C[2]) and m.position_covariance[8] >= 107.0 ** 2
 
 
 def test_pose_camera_and_base_link():

@@ -1,7 +1,8 @@
 """The localizer's outputs: NavSatFix, PoseWithCovarianceStamped (field dicts, no header).
 
 * ``NavSatFix``: lat/lon through the map's :class:`GeoAnchor`; altitude above the WGS84
-  ellipsoid (NaN when the geoid undulation is unknown); ``position_covariance`` in true ENU
+  ellipsoid, always finite on a FIX (:mod:`anyvisloc_ros.core.vertical`: from a geoid grid, else
+  with the vertical variance grown to cover the geoid); ``position_covariance`` in true ENU
   (m^2, the map-frame covariance turned by the grid convergence), type APPROXIMATED;
   ``status.service`` = 0: no GNSS constellation was used, so a GPS_INPUT/MAVLink bridge cannot
   mistake the source for a satellite receiver.  NO_FIX: status -1, NaN lat/lon/alt, covariance
@@ -20,6 +21,7 @@ import numpy as np
 from anyvisloc_ros.codec.imu import quaternion_fields
 from anyvisloc_ros.core.geo import GeoAnchor
 from anyvisloc_ros.core.localizer import Result
+from anyvisloc_ros.core.vertical import vertical_reference
 
 # sensor_msgs/NavSatStatus and NavSatFix constants (the message definitions' values).
 STATUS_NO_FIX, STATUS_FIX = -1, 0
@@ -38,9 +40,12 @@ def navsatfix_fields(result: Result, anchor: GeoAnchor) -> dict:
     if not result.ok or result.pose is None:
         return no_fix_navsatfix_fields()
     C = result.pose.C
-    lat, lon, alt = (float(v) for v in anchor.map_to_wgs84(C))
+    lat, lon, _ = (float(v) for v in anchor.map_to_wgs84(C))
+    vref = vertical_reference(anchor)
+    alt = vref.ellipsoidal_height(lat, lon, float(C[2]) + anchor.height_offset)
     cov = np.asarray(result.covariance, dtype=np.float64)[:3, :3]
     cov_enu = anchor.covariance_to_true_enu(C[:2], 0.5 * (cov + cov.T))
+    cov_enu[2, 2] += vref.extra_variance
     return {'status': {'status': STATUS_FIX, 'service': 0}, 'latitude': lat, 'longitude': lon, 'altitude': alt,
             'position_covariance': [float(v) for v in cov_enu.ravel()],
             'position_covariance_type': COVARIANCE_TYPE_APPROXIMATED}
