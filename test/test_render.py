@@ -14,9 +14,11 @@ import pytest
 
 from anyvisloc_ros.core.camera import Camera, Pose
 from anyvisloc_ros.core.refmap import ReferenceMap
-from anyvisloc_ros.data.synthetic import render as R
-from anyvisloc_ros.data.synthetic.render import (HIT_GROUND, HIT_OFFMAP, HIT_SKY, HIT_WALL, GridArray,
-                                                 cast_rays, render_view)
+from anyvisloc_ros.data.synthetic.facades import auto_facade
+from anyvisloc_ros.data.synthetic.raycast import (HIT_GROUND, HIT_OFFMAP, HIT_SKY, HIT_WALL, GridArray,
+                                                  cast_rays)
+from anyvisloc_ros.data.synthetic.render import render_view
+from anyvisloc_ros.data.synthetic.shading import OFFMAP_RGB
 
 SHARED = Path(__file__).resolve().parents[2] / 'shared'
 AUTZEN = SHARED / 'data' / 'autzen' / 'anyvisloc' / 'Scene_01'
@@ -251,7 +253,7 @@ def test_sky_and_offmap():
     img = res.image.astype(int)
     assert (img[sky][:, 2] > img[sky][:, 0]).all(), "sky is blue"
     assert off.any()
-    assert (res.image[off] == np.array(R.OFFMAP_RGB, dtype=np.uint8)).all()
+    assert (res.image[off] == np.array(OFFMAP_RGB, dtype=np.uint8)).all()
     # max_range turns far ground into sky
     near = render_view(refmap, cam, pose, max_range=60.0)
     assert (near.hit == HIT_SKY).sum() > sky.sum()
@@ -354,7 +356,7 @@ def test_generated_town_facades_come_from_its_facade_raster(tmp_path):
     from anyvisloc_ros.data.synthetic.town import TownSpec, generate_town
     scene = generate_town(TownSpec(seed=4, size_px=384, gsd=0.5, dsm_gsd=0.5), tmp_path / 'town')
     with ReferenceMap.open_anyvisloc(scene, 'aerial') as refmap:
-        facade = R._auto_facade(refmap)
+        facade = auto_facade(refmap)
         assert facade is not None and facade.shape[:2] == refmap.ortho.shape
         cam = camera(w=240, h=180)
         xmin, ymin, xmax, ymax = refmap.bounds

@@ -13,8 +13,10 @@ import numpy as np
 import pytest
 
 from anyvisloc_ros.data.anyvisloc import read_reference
-from anyvisloc_ros.data.synthetic.town import (MODES, TownSpec, Window, _shadow_mask, generate_town,
-                                               make_layout, rasterize, rasterize_window, sun_step)
+from anyvisloc_ros.data.synthetic.layout import seg_dist
+from anyvisloc_ros.data.synthetic.lighting import shadow_mask
+from anyvisloc_ros.data.synthetic.town import (MODES, TownSpec, Window, generate_town, make_layout, rasterize,
+                                               rasterize_window, sun_step)
 
 SPEC = TownSpec(seed=3, size_px=384)
 
@@ -128,8 +130,7 @@ def test_water_is_flat_and_below_the_land(scene, layout):
     found = 0
     for wb in layout.water:
         if wb.kind == 'river':
-            from anyvisloc_ros.data.synthetic.town import _seg_dist
-            inside = _seg_dist(px, wb.points) < wb.width / 2 - 1.5
+            inside = seg_dist(px, wb.points) < wb.width / 2 - 1.5
         else:
             from matplotlib.path import Path as MPath
             c = wb.points.mean(0)
@@ -242,7 +243,7 @@ def test_shadow_falls_away_from_the_sun():
     step, az = sun_step(225.0)                       # sun in the south-west
     assert step == (-1, 1) and az == pytest.approx(225.0)
     drop = math.hypot(*step) * g * math.tan(math.radians(45.0))
-    sh = _shadow_mask(dsm, step, int(math.ceil(20.0 / drop)), drop)
+    sh = shadow_mask(dsm, step, int(math.ceil(20.0 / drop)), drop)
     d = int(10.0 / (g * math.sqrt(2)))               # 10 m along the diagonal, in pixels per axis
     assert sh[190 - d, 209 + d] == 1.0               # north-east of the tower: shadow
     assert sh[209 + d, 190 - d] == 0.0               # south-west: lit

@@ -19,7 +19,9 @@ import numpy as np
 
 from ...core.camera import Camera, Pose, pitch_to_tilt
 from ..anyvisloc import format_scene_id, sample_from_pose, write_sample
-from .render import HIT_GROUND, HIT_WALL, _read_dsm_window, cast_rays, render_view
+from .dsm_window import read_dsm_window
+from .raycast import HIT_GROUND, HIT_WALL, cast_rays
+from .render import render_view
 
 
 @dataclass(frozen=True)
@@ -83,7 +85,7 @@ class ViewSamplingConfig:
 
 def _optical_axis_hit(refmap, pose: Pose) -> np.ndarray | None:
     axis = pose.R[:, 2][None]
-    dsm = _read_dsm_window(refmap, pose.C, axis, None)
+    dsm = read_dsm_window(refmap, pose.C, axis, None)
     if dsm is None:
         return None
     cast = cast_rays(dsm, pose.C, axis)
