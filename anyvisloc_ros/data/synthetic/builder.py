@@ -21,10 +21,22 @@ _URBAN = ('residential', 'commercial', 'parking', 'park')
 
 
 class LayoutBuilder:
-    """Builds a :class:`TownLayout`; all randomness comes from one seeded generator, in a fixed order."""
+    """Builds a :class:`TownLayout`; all randomness comes from one seeded generator, in a fixed order.
 
-    def __init__(self, spec: TownSpec):
+    ``repetitive``: blocks on a regular grid, urban ones all residential and rural ones all fields,
+    every block of a kind filled from the same seed, so the town repeats itself.  ``open_fraction``:
+    a lake and an empty meadow, each covering half that share of the map, that no road or block
+    enters.  Both are hard cases for a localizer (``hard_cases.py``); the defaults build the
+    ordinary town.
+    """
+
+    def __init__(self, spec: TownSpec, *, repetitive: bool = False, open_fraction: float = 0.0):
+        if not 0.0 <= open_fraction <= 0.5:
+            raise ValueError(f"open_fraction must be in [0, 0.5], got {open_fraction!r}")
         self.spec = spec
+        self.repetitive = bool(repetitive)
+        self.open_fraction = float(open_fraction)
+        self.open_areas: list[tuple[float, float, float, str]] = []   # (x, y, radius, 'water' | 'bare')
         self.W = spec.extent_m
         self.rng = np.random.default_rng([int(spec.seed), 0x70776E])
         rng = self.rng
@@ -196,18 +208,60 @@ class LayoutBuilder:
         first = -rng.uniform(0.35, 0.65) * s0
         pos = [first]
         while pos[-1] < D:
-            pos.append(pos[-1] + (rng.uniform(55, 95) if abs(pos[-1]) < self.R * 1.1 else rng.uniform(110, 230)))
+            pos.append(pos[-1] + self._spacing(pos[-1]))
         while pos[0] > -D:
-            pos.insert(0, pos[0] - (rng.uniform(55, 95) if abs(pos[0]) < self.R * 1.1 else rng.uniform(110, 230)))
+            pos.insert(0, pos[0] - self._spacing(pos[0]))
         pos = np.array(pos)
         k0 = int(np.argmin(np.abs(pos - first)))
         phase = int(rng.integers(n_main_every))
         main = np.array([(k - k0 + phase) % n_main_every == 0 for k in range(len(pos))])
         return pos, main
 
+    def _spacing(self, pos: float) -> float:
+        if self.repetitive:
+            return 80.0
+        return self.rng.uniform(55, 95) if abs(pos) < self.R * 1.1 else self.rng.uniform(110, 230)
+
+    def make_open_areas(self):
+        """A lake and an empty meadow of ``open_fraction / 2`` of the map each, clear of the river and
+        of each other where a few draws find room (else overlapping: still open, not a town)."""
+        W = self.W
+        r = math.sqrt(self.open_fraction / 2 * W * W / math.pi)
+        lake = self._open_spot(r)
+        self.add_pond(lake, r)
+        bare = self._open_spot(r)
+        self.circles.append((bare, r))
+        self.open_areas += [(float(lake[0]), float(lake[1]), r, 'water'),
+                            (float(bare[0]), float(bare[1]), r, 'bare')]
+
+    def _open_spot(self, r: float) -> np.ndarray:
+        lo, hi = r + 4.0, self.W - r - 4.0
+        best, room = None, -math.inf
+        for _ in range(60):
+            c = self.rng.uniform(lo, hi, 2)
+            gap = min([seg_dist(c[None], poly)[0] - half for poly, half in self.obstacles]
+                      + [float(np.hypot(*(c - cc))) - rr for cc, rr in self.circles] + [math.inf])
+            if gap > room:
+                best, room = c, gap
+            if room > r + 2.0:
+                break
+        return best
+
+    def _in_open_area(self, R: Rect) -> bool:
+        ca, sa = math.cos(R.ang), math.sin(R.ang)
+        for x, y, r, _ in self.open_areas:
+            dx, dy = x - R.c[0], y - R.c[1]
+            out_a = max(abs(dx * ca + dy * sa) - R.a, 0.0)        # the circle centre outside the block
+            out_b = max(abs(dy * ca - dx * sa) - R.b, 0.0)
+            if math.hypot(out_a, out_b) < r + 2.0:
+                return True
+        return False
+
     def build(self) -> TownLayout:
         rng = self.rng
         self.make_water()
+        if self.open_fraction > 0:
+            self.make_open_areas()
         up, umain = self.positions()
         vp, vmain = self.positions()
         nu, nv = len(up), len(vp)
@@ -233,6 +287,8 @@ class LayoutBuilder:
                     t = 'residential' if x < 0.55 else 'field' if x < 0.85 else 'park'
                 else:
                     t = 'field' if x < 0.72 else 'forest' if x < 0.88 else 'meadow'
+                if self.repetitive:
+                    t = 'residential' if r > 0.33 else 'field'
                 types[i, j] = t
 
         def urban(i, j):
@@ -280,12 +336,12 @@ class LayoutBuilder:
         grid_segs = []      # (p0, p1, half extent) for the organic road's marking trims
         for i in range(nu):
             line_roads(self, [seg_u[i][j] for j in range(nv - 1)],
-                             lambda j, i=i: self.gw(up[i], vp[j]),
-                             lambda j, i=i: trim_u(i, j), grid_segs)
+                       lambda j, i=i: self.gw(up[i], vp[j]),
+                       lambda j, i=i: trim_u(i, j), grid_segs)
         for j in range(nv):
             line_roads(self, [seg_v[j][i] for i in range(nu - 1)],
-                             lambda i, j=j: self.gw(up[i], vp[j]),
-                             lambda i, j=j: trim_v(j, i), grid_segs)
+                       lambda i, j=j: self.gw(up[i], vp[j]),
+                       lambda i, j=j: trim_v(j, i), grid_segs)
         organic_road(self, grid_segs)
 
         for i in range(nu - 1):
@@ -304,6 +360,11 @@ class LayoutBuilder:
                     R = Rect(c, self.theta, (u1 - u0) / 2, (v1 - v0) / 2)
                 else:
                     R = Rect(c, self.theta + math.pi / 2, (v1 - v0) / 2, (u1 - u0) / 2)
+                if self._in_open_area(R):
+                    continue
+                if self.repetitive:     # every block of a kind draws the same contents
+                    kind = _URBAN.index(t) if t in _URBAN else len(_URBAN)
+                    self.rng = np.random.default_rng([int(self.spec.seed), 0x8E9E47, kind])
                 fill_block(self, t, R, rho[i, j])
         return self._finish()
 
@@ -358,12 +419,14 @@ class LayoutBuilder:
                           grid_angle=self.theta, roads=tuple(self.roads), markings=marks,
                           buildings=tuple(self.buildings), trees=trees, cars=cars, fields=tuple(self.fields),
                           areas=tuple(self.areas), lines=tuple(self.lines), water=tuple(self.water),
-                          top_z=float(top), bottom_z=float(bottom), index=index)
+                          top_z=float(top), bottom_z=float(bottom), index=index,
+                          open_areas=tuple(self.open_areas))
 
 
-def make_layout(spec: TownSpec) -> TownLayout:
-    """The vector description of the town for ``spec`` (deterministic in ``spec.seed``)."""
-    return LayoutBuilder(spec).build()
+def make_layout(spec: TownSpec, *, repetitive: bool = False, open_fraction: float = 0.0) -> TownLayout:
+    """The vector description of the town for ``spec`` (deterministic in ``spec.seed``); see
+    :class:`LayoutBuilder` for ``repetitive`` and ``open_fraction``."""
+    return LayoutBuilder(spec, repetitive=repetitive, open_fraction=open_fraction).build()
 
 
 __all__ = ['LayoutBuilder', 'make_layout']

@@ -44,11 +44,12 @@ class Canvas:
     C0: int
     H: int
     W: int
+    season: str | None = None   # 'summer' | 'autumn'; None: the mode's own (aerial summer, satellite autumn)
 
     def __post_init__(self):
         self.g = self.spec.mode_gsd(self.mode)
         self.off = self.spec.mode_offset(self.mode)
-        self.season = 'summer' if self.mode == 'aerial' else 'autumn'
+        self.season = self.season or ('summer' if self.mode == 'aerial' else 'autumn')
         self.xs = (self.C0 + np.arange(self.W)) * self.g + self.off[0]
         self.ys = (self.R0 + np.arange(self.H)) * self.g + self.off[1]
         self.rect = (self.xs[0] - self.g, self.ys[0] - self.g, self.xs[-1] + self.g, self.ys[-1] + self.g)

@@ -3,13 +3,27 @@
 With ``--from-scene`` it renders views of an existing AnyVisLoc scene instead (for example the
 Autzen scene in ../shared/data): only the sample NPZs and a ``source.json`` naming the scene are
 written to ``--out``; the scene's maps are never copied.
+
+With ``--hard-case`` the town written to ``--out`` is the reference *map*, and the views are
+rendered from a *world* that differs from it in the named ways (``hard_cases.py``); the cases
+that apply to each view are written to ``hard_cases.json`` beside the samples.
 """
 from __future__ import annotations
 
 import argparse
 import json
 import math
+import sys
+import tempfile
 from pathlib import Path
+
+
+def _hard_cases(text: str):
+    from .hard_cases import parse_hard_cases
+    try:
+        return parse_hard_cases(text)
+    except ValueError as e:
+        raise argparse.ArgumentTypeError(str(e)) from None
 
 
 def configure(parser: argparse.ArgumentParser) -> None:
@@ -20,6 +34,10 @@ def configure(parser: argparse.ArgumentParser) -> None:
     town.add_argument('--size-px', type=int, default=2048, help='aerial map size in pixels (default 2048)')
     town.add_argument('--gsd', type=float, default=0.25, help='aerial map metres per pixel (default 0.25)')
     town.add_argument('--scene-id', default='L01', help='scene id, the prefix of the file names (default L01)')
+    town.add_argument('--hard-case', type=_hard_cases, action='append', default=None, metavar='CASE[:AMOUNT],...',
+                      help='the map differs from the world the views see: season, shadows[:deg], '
+                           'buildings[:fraction], cars[:fraction], repetitive, water[:fraction], shift[:m], '
+                           'rotate[:deg] (comma-separated or repeated)')
     parser.add_argument('--from-scene', type=Path, default=None,
                         help='render views of this existing AnyVisLoc scene instead of generating a town')
     views = parser.add_argument_group('views')
@@ -51,11 +69,26 @@ def _town_spec(args):
 
 
 def run(args) -> int:
+    out = Path(args.out)
+    cases = tuple(c for group in (args.hard_case or ()) for c in group)
+    if len({c.name for c in cases}) != len(cases):
+        print("anyvisloc synth: --hard-case: give each case once", file=sys.stderr)
+        return 2
+    if cases and args.from_scene is not None:
+        print("anyvisloc synth: --hard-case draws a town; it does not apply to --from-scene", file=sys.stderr)
+        return 2
+    if cases:
+        with tempfile.TemporaryDirectory(prefix='anyvisloc_world_') as tmp:
+            return _run(args, out, cases, Path(tmp) / 'world')
+    return _run(args, out, (), None)
+
+
+def _run(args, out: Path, cases, world_dir) -> int:
     from ...core.refmap import ReferenceMap
     from ..anyvisloc import read_reference
     from .views import Photometric, ViewSamplingConfig, render_views, sample_views
 
-    out = Path(args.out)
+    recorder = None
     if args.from_scene is not None:
         ref = read_reference(args.from_scene)
         scene_dir, scene_id = ref.folder, ref.scene_id
@@ -66,14 +99,21 @@ def run(args) -> int:
         spec = _town_spec(args)
         print(f"generating town: seed {spec.seed}, {spec.size_px} px at {spec.gsd} m/px "
               f"({spec.extent_m:.0f} m square)")
-        scene_dir = generate_town(spec, out)
+        if cases:
+            from .hard_cases import HardCaseRecorder, write_hard_case_town
+            print("hard cases: " + ", ".join(c.name if c.amount is None else f"{c.name}:{c.amount:g}" for c in cases))
+            recorder = HardCaseRecorder(write_hard_case_town(spec, cases, out, world_dir), args.mode)
+            scene_dir = out
+        else:
+            scene_dir = generate_town(spec, out)
         scene_id = read_reference(scene_dir).scene_id
-        print(f"scene: {scene_dir}")
+        print(f"scene: {scene_dir}" + (" (the map; the views see a world that differs from it)" if cases else ""))
+    render_dir = world_dir if cases else scene_dir
 
     cfg = ViewSamplingConfig(n=args.views, seed=args.view_seed, altitude_range=(args.altitude_min, args.altitude_max),
                              pitch_range=(args.pitch_min, args.pitch_max), width=args.width, height=args.height,
                              hfov_deg=args.hfov, scene_id=scene_id)
-    with ReferenceMap.open_anyvisloc(scene_dir, args.mode) as refmap:
+    with ReferenceMap.open_anyvisloc(render_dir, args.mode) as refmap:
         for name, grid in (('ortho', refmap.ortho), ('dsm', refmap.dsm)):
             h, w = grid.shape
             print(f"  {args.mode} {name}: {w} x {h} px at {grid.res[0]:g} m/px "
@@ -81,7 +121,9 @@ def run(args) -> int:
         views = sample_views(refmap, cfg)
         photometric = None if args.no_photometric else Photometric(seed=args.view_seed)
         paths = render_views(refmap, views, out, scene_id, photometric=photometric, progress=not args.quiet,
-                             supersample=args.supersample)
+                             supersample=args.supersample, on_render=recorder)
+    if recorder is not None:
+        print(f"  per-view hard cases: {recorder.write(out)}")
     if args.from_scene is not None:
         (out / 'source.json').write_text(json.dumps({
             'scene': str(scene_dir.resolve()), 'scene_id': scene_id, 'mode': args.mode,

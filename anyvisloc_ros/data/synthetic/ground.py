@@ -83,7 +83,7 @@ def draw_fields(ctx: Canvas, rgb: np.ndarray) -> None:
     rs, cs = np.nonzero(mask)
     if len(rs) == 0:
         return
-    si = ctx.mode == 'satellite'
+    autumn = ctx.season == 'autumn'
     n = len(sel) + 1
     cosr, sinr = np.ones(n, np.float32), np.zeros(n, np.float32)
     sp, tram, tint, amp = (np.ones(n, np.float32) for _ in range(4))
@@ -94,7 +94,7 @@ def draw_fields(ctx: Canvas, rgb: np.ndarray) -> None:
         cosr[k], sinr[k] = math.cos(f.row_angle), math.sin(f.row_angle)
         sp[k], tram[k], tint[k] = f.row_spacing, f.tramline_spacing, f.tint
         amp[k] = float(np.clip((f.row_spacing / ctx.g - 2.0) / 2.0, 0.0, 1.0))
-        crop[k], inter[k] = CROPS[f.kind_satellite if si else f.kind]
+        crop[k], inter[k] = CROPS[f.kind_satellite if autumn else f.kind]
     ids = fid[rs, cs]
     X, Y = coords(ctx, rs, cs)
     t = Y * cosr[ids] - X * sinr[ids]                 # across the rows

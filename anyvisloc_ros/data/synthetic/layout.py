@@ -135,8 +135,8 @@ class Field:
     row_angle: float            # direction of the crop rows (rad)
     row_spacing: float          # m
     tramline_spacing: float     # m between tractor tramline pairs
-    kind: str                   # key of CROPS, aerial season
-    kind_satellite: str         # the satellite image shows another season
+    kind: str                   # key of CROPS, in summer
+    kind_satellite: str         # in autumn (the satellite image's season)
     tint: float
 
 
@@ -182,6 +182,8 @@ class TownLayout:
     top_z: float                # highest DSM value anywhere
     bottom_z: float             # lowest ground or water level anywhere
     index: LayoutIndex = field(repr=False)
+    # (x, y, radius, 'water' | 'bare'): the open areas of a hard-case town (LayoutBuilder.open_fraction)
+    open_areas: tuple[tuple[float, float, float, str], ...] = ()
 
 
 def rect_corners(c, ang, a, b) -> np.ndarray:

@@ -24,9 +24,13 @@ def _check_layout(layout: TownLayout, spec: TownSpec):
 
 
 def rasterize_window(layout: TownLayout, spec: TownSpec, window: Window | tuple | None = None,
-                     mode: str = 'aerial') -> RasterWindow:
-    """Render one window of a mode's map (all four rasters).  See :func:`rasterize`."""
+                     mode: str = 'aerial', *, season: str | None = None) -> RasterWindow:
+    """Render one window of a mode's map (all four rasters).  See :func:`rasterize`.
+
+    ``season`` ('summer' or 'autumn') overrides the mode's own (aerial summer, satellite autumn)."""
     check_mode(mode)
+    if season not in (None, 'summer', 'autumn'):
+        raise ValueError(f"rasterize: season must be 'summer' or 'autumn', got {season!r}")
     _check_layout(layout, spec)
     n = spec.mode_size_px(mode)
     if window is None:
@@ -38,7 +42,7 @@ def rasterize_window(layout: TownLayout, spec: TownSpec, window: Window | tuple 
         raise ValueError(f"rasterize: window {window} is outside the {mode} map of {n} x {n} px")
     pt, pb, pl, pr = pads(layout, spec, mode)
     ctx = Canvas(layout, spec, mode, window.row0 - pt, window.col0 - pl,
-               window.rows + pt + pb, window.cols + pl + pr)
+                 window.rows + pt + pb, window.cols + pl + pr, season)
     L = layout
     ground = L.terrain.grid(ctx.xs, ctx.ys)
     full = (slice(None), slice(None))

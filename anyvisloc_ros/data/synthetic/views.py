@@ -215,12 +215,14 @@ def apply_photometric(image: np.ndarray, rng: np.random.Generator, cfg: Photomet
 
 
 def render_views(refmap, views: list[ViewSpec], out_dir, scene_id, photometric: Photometric | None = Photometric(),
-                 progress: bool = True, *, supersample: int = 1, facade='auto') -> list[Path]:
+                 progress: bool = True, *, supersample: int = 1, facade='auto', on_render=None) -> list[Path]:
     """Render each view, change it photometrically, and write ``<sample_id>.npz`` in ``out_dir``.
 
     One view at a time (nothing is collected in memory).  The photometric draw of view i uses
     the generator seeded with ``(photometric.seed, i)``, so a view renders the same whatever
-    else is rendered with it.  Returns the written paths.
+    else is rendered with it.  ``on_render(view, render_result)``, if given, sees each render before
+    its photometric change (the hard-case recorder reads what the view sees from it).  Returns the
+    written paths.
     """
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
@@ -232,6 +234,8 @@ def render_views(refmap, views: list[ViewSpec], out_dir, scene_id, photometric: 
     paths = []
     for i, v in enumerate(it):
         res = render_view(refmap, v.camera, v.pose, facade=facade, supersample=supersample)
+        if on_render is not None:
+            on_render(v, res)
         image = res.image
         if photometric is not None:
             image = apply_photometric(image, np.random.default_rng([int(photometric.seed), i]), photometric)

@@ -18,6 +18,8 @@ from .lighting import sun_step
 from .ortho import rasterize_window
 from .spec import FACADE_STYLES, GENERATOR_VERSION, MODES, TownSpec
 
+_SEASONS = {'aerial': 'summer', 'satellite': 'autumn'}
+
 class PngStream:
     """Writes a PNG one band of rows at a time (the format's IDAT stream is just zlib).
 
@@ -84,7 +86,7 @@ def write_rgb_png(path: Path, rgb: np.ndarray):
 
 
 def write_mode(layout: TownLayout, spec: TownSpec, mode: str, out: Path, block_px, map_format: str,
-                geo: dict) -> MapMode:
+               geo: dict, season: str) -> MapMode:
     n = spec.mode_size_px(mode)
     k = spec.dsm_factor(mode)
     g = spec.mode_gsd(mode)
@@ -118,7 +120,7 @@ def write_mode(layout: TownLayout, spec: TownSpec, mode: str, out: Path, block_p
                      'style': np.zeros((rows, n), np.uint8)}
             for c0 in range(0, n, block):
                 cols = min(block, n - c0)
-                rw = rasterize_window(layout, spec, Window(r0, c0, rows, cols), mode)
+                rw = rasterize_window(layout, spec, Window(r0, c0, rows, cols), mode, season=season)
                 dm = block_mean(rw.dsm, k)
                 dsm[r0 // k:r0 // k + dm.shape[0], c0 // k:c0 // k + dm.shape[1]] = dm
                 strip['map'][:, c0:c0 + cols] = rw.rgb
@@ -153,7 +155,9 @@ def spec_json(spec: TownSpec) -> dict:
     return {k: (list(v) if isinstance(v, tuple) else v) for k, v in d.items()}
 
 
-def generate_town(spec: TownSpec, out_dir, *, block_px: int | None = None, map_format: str = 'png') -> Path:
+def generate_town(spec: TownSpec, out_dir, *, block_px: int | None = None, map_format: str = 'png',
+                  layout: TownLayout | None = None, seasons: dict[str, str] | None = None,
+                  extra: dict | None = None) -> Path:
     """Write an AnyVisLoc scene folder for ``spec`` (both modes) and return it.
 
     Files: ``<mode>_map.png`` (or ``.tif``), ``<mode>_dsm.npy`` (float32), ``<mode>_facade.png`` (RGB wall
@@ -165,14 +169,18 @@ def generate_town(spec: TownSpec, out_dir, *, block_px: int | None = None, map_f
     DSM through a memory map, so memory stays bounded by one strip of blocks.
     ``map_format='geotiff'`` writes each map as a tiled, deflate-compressed GeoTIFF in the synthetic
     CRS instead of a PNG (readable window by window with rasterio, and by cv2.imread).
+    ``layout`` (default ``make_layout(spec)``) and ``seasons`` (mode -> 'summer' | 'autumn', default
+    aerial summer and satellite autumn) let a hard case draw a changed town (``hard_cases.py``);
+    ``extra`` entries are added to the ``synthetic`` block of the reference JSON.
     """
     if map_format not in ('png', 'geotiff'):
         raise ValueError(f"generate_town: map_format must be 'png' or 'geotiff', got {map_format!r}")
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
-    layout = make_layout(spec)
+    layout = make_layout(spec) if layout is None else layout
+    seasons = {**_SEASONS, **(seasons or {})}
     geo = geo_anchor(spec)
-    modes = {m: write_mode(layout, spec, m, out, block_px, map_format, geo) for m in MODES}
+    modes = {m: write_mode(layout, spec, m, out, block_px, map_format, geo, seasons[m]) for m in MODES}
     sun = {}
     for m in MODES:
         az, el = spec.mode_sun(m)
@@ -183,12 +191,13 @@ def generate_town(spec: TownSpec, out_dir, *, block_px: int | None = None, map_f
         'satellite_shift_m': list(spec.resolved_shift()),
         'satellite_shift_meaning': 'satellite pixel (r, c) shows local (c*res, r*res) + shift; '
                                    'the stated map_origin_local omits it (misregistration)',
-        'sun': sun, 'season': {'aerial': 'summer', 'satellite': 'autumn'},
+        'sun': sun, 'season': {m: seasons[m] for m in MODES},
         'dsm_content': 'terrain + buildings + tree canopy + cars, block mean of a map-resolution height field',
         'facade_styles': {str(k): v for k, v in FACADE_STYLES.items()},
         'counts': {'buildings': len(layout.buildings), 'trees': int(len(layout.trees.radius)),
                    'cars': int(len(layout.cars.length)), 'roads': len(layout.roads),
                    'fields': len(layout.fields), 'water_bodies': len(layout.water)},
+        **(extra or {}),
     }}
     write_reference(out, spec.scene_id, modes, geo=geo, extra=extra)
     return out
