@@ -221,6 +221,7 @@ def test_facades_are_not_roof_coloured():
     cx = DSM_ORIGIN[0] + 0.5 * (BOX['c0'] + BOX['c1']) * DSM_RES
     cy = DSM_ORIGIN[1] - 0.5 * (BOX['r0'] + BOX['r1']) * DSM_RES
     cam = camera(w=200, h=150)
+    medians = []
     for facade_arg in (facade, None):
         pose = Pose.from_attitude([cx - 40.0, cy - 30.0, 30.0], 0.0, 60.0, 53.0)
         res = render_view(refmap, cam, pose, facade=facade_arg)
@@ -233,11 +234,11 @@ def test_facades_are_not_roof_coloured():
                                 np.clip(cr[:, 0].round().astype(int), 0, N - 1)].astype(np.float64)
         dist = np.linalg.norm(drawn - smeared, axis=1)
         assert np.median(dist) > 60.0
-        if facade_arg is not None:
-            med = np.median(drawn, axis=0)
-            assert med[0] > med[2] + 40, f"walls should carry the facade raster's red, got {med}"
+        medians.append(np.median(drawn, axis=0))
         # windows: a facade is not one flat colour
         assert drawn.std(axis=0).max() > 12.0
+    med = medians[0]
+    assert med[0] > med[2] + 40, f"walls should carry the facade raster's red, got {med}"
 
 
 def test_sky_and_offmap():

@@ -91,7 +91,7 @@ def test_dsm_has_building_heights_and_facades(scene, layout):
     facade = cv2.cvtColor(cv2.imread(str(scene / 'aerial_facade.png')), cv2.COLOR_BGR2RGB)
     style = cv2.imread(str(scene / 'aerial_facade_style.png'), cv2.IMREAD_UNCHANGED)
     extent = SPEC.size_px * SPEC.gsd
-    checked = 0
+    checked, isolated = 0, []
     for b in layout.buildings:
         x, y = b.centre
         if not (3 < x < extent - 3 and 3 < y < extent - 3) or b.height < 4.0:
@@ -103,10 +103,11 @@ def test_dsm_has_building_heights_and_facades(scene, layout):
         r, c = round(y / SPEC.gsd), round(x / SPEC.gsd)
         others = [o for o in layout.buildings if o is not b and np.hypot(o.centre[0] - x, o.centre[1] - y)
                   < (o.length + b.length) / 2]
-        if not others:
-            assert tuple(facade[r, c]) == b.facade_colour and style[r, c] == b.style_id
+        if not others:   # where footprints are near each other the raster holds the nearer one's
+            isolated.append(tuple(facade[r, c]) == b.facade_colour and style[r, c] == b.style_id)
         checked += 1
     assert checked >= 3, "the test town should hold several buildings"
+    assert len(isolated) >= 2 and all(isolated), f"facade / style rasters at isolated buildings: {isolated}"
     # the DSM is 2.5D: gentle terrain relief, and roofs well above it
     assert np.percentile(dsm, 99) - np.percentile(dsm, 1) > 5.0
 

@@ -52,7 +52,7 @@ def test_ranges_and_view_centres(refmap):
     assert len(views) == 40
     xmin, ymin, xmax, ymax = refmap.bounds
     m = 0.1 * (xmax - xmin)
-    pitches = []
+    pitches, yaw_errors = [], []
     for v in views:
         # altitude above the DSM under the camera
         agl = v.pose.C[2] - refmap.dsm_height(v.pose.C[None, :2])[0]
@@ -62,7 +62,7 @@ def test_ranges_and_view_centres(refmap):
         assert 90.0 - tilt == pytest.approx(v.pitch_deg, abs=1e-6)
         assert 20.0 - 1e-6 <= v.pitch_deg <= 90.0 + 1e-6
         if tilt > 2.0:   # heading is ill-defined at nadir
-            assert (yaw - v.yaw_deg + 180.0) % 360.0 - 180.0 == pytest.approx(0.0, abs=1e-6)
+            yaw_errors.append((yaw - v.yaw_deg + 180.0) % 360.0 - 180.0)
         assert abs(roll) <= 3 * c.roll_sigma_deg + 1e-6
         pitches.append(v.pitch_deg)
         # the optical axis meets the DSM at the stored centre, inside the margin box
@@ -72,6 +72,7 @@ def test_ranges_and_view_centres(refmap):
         axis = v.pose.R[:, 2]
         w = np.array(v.centre) - v.pose.C
         assert np.linalg.norm(np.cross(w, axis)) < 1e-6 * np.linalg.norm(w)
+    assert len(yaw_errors) >= 30 and np.abs(yaw_errors).max() < 1e-6
     # both ends of the pitch range are used, not one mode only
     assert min(pitches) < 40.0 and max(pitches) > 70.0
     yaws = [v.yaw_deg for v in views]

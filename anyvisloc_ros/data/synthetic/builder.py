@@ -1,7 +1,8 @@
 """Builds a :class:`TownLayout` from a :class:`TownSpec`: the water, the road grid and its blocks.
 
 All randomness comes from one seeded generator drawn in a fixed order, so a spec always gives the same
-town; the roads (``streets.py``) and the block contents (``blocks.py``) draw from the same generator.
+town; the water (``water.py``), the roads (``streets.py``) and the block contents (``blocks.py``) draw
+from the same generator.
 """
 from __future__ import annotations
 
@@ -16,6 +17,7 @@ from .palette import CAR_COLOURS, CAR_P
 from .spec import TownSpec
 from .streets import line_roads, organic_road
 from .textures import value_noise_at
+from .water import in_open_area, make_open_areas, make_water
 
 _URBAN = ('residential', 'commercial', 'parking', 'park')
 
@@ -159,35 +161,6 @@ class LayoutBuilder:
             b = np.asarray(p0) + (np.asarray(p1) - p0) * ((k + 1) / n)
             self.marks.append((a[0], a[1], b[0], b[1], width, bright))
 
-    # -- water
-    def make_water(self):
-        rng, W = self.rng, self.W
-        if W >= 120 and rng.random() < 0.65:
-            ang = rng.uniform(0, np.pi)
-            d = np.array([math.cos(ang), math.sin(ang)])
-            n = np.array([-d[1], d[0]])
-            width = float(rng.uniform(12, 26) if W > 250 else rng.uniform(8, 14))
-            off = rng.choice([-1, 1]) * (rng.uniform(0.25, 0.4) * W + width / 2)
-            L = 0.9 * W + 150
-            t = np.arange(-L, L + 1e-9, 6.0)
-            lat = np.zeros_like(t)
-            for _ in range(3):
-                lam = rng.uniform(120, 420)
-                lat += rng.uniform(0.02, 0.08) * min(lam, 0.6 * W) * np.sin(2 * np.pi * t / lam + rng.uniform(0, 7))
-            pts = self.C + np.outer(t, d) + np.outer(off + lat, n)
-            inside = (pts[:, 0] > -50) & (pts[:, 0] < W + 50) & (pts[:, 1] > -50) & (pts[:, 1] < W + 50)
-            if inside.sum() >= 2:
-                level = float(self.terrain.at(pts[inside, 0], pts[inside, 1]).min()) - 1.2
-                self.water.append(WaterBody('river', pts, width, level, bank=4.0))
-                self.obstacles.append((pts, width / 2 + 4.0))
-                return
-        # no river: a pond away from the centre
-        r = float(min(0.07 * W + 5, 26))
-        ang = rng.uniform(0, 2 * np.pi)
-        c = self.C + rng.uniform(0.22, 0.32) * W * np.array([math.cos(ang), math.sin(ang)])
-        c = np.clip(c, r + 4, W - r - 4)
-        self.add_pond(c, r)
-
     def add_pond(self, c, r):
         rng = self.rng
         phi = np.linspace(0, 2 * np.pi, 40, endpoint=False)
@@ -222,46 +195,11 @@ class LayoutBuilder:
             return 80.0
         return self.rng.uniform(55, 95) if abs(pos) < self.R * 1.1 else self.rng.uniform(110, 230)
 
-    def make_open_areas(self):
-        """A lake and an empty meadow of ``open_fraction / 2`` of the map each, clear of the river and
-        of each other where a few draws find room (else overlapping: still open, not a town)."""
-        W = self.W
-        r = math.sqrt(self.open_fraction / 2 * W * W / math.pi)
-        lake = self._open_spot(r)
-        self.add_pond(lake, r)
-        bare = self._open_spot(r)
-        self.circles.append((bare, r))
-        self.open_areas += [(float(lake[0]), float(lake[1]), r, 'water'),
-                            (float(bare[0]), float(bare[1]), r, 'bare')]
-
-    def _open_spot(self, r: float) -> np.ndarray:
-        lo, hi = r + 4.0, self.W - r - 4.0
-        best, room = None, -math.inf
-        for _ in range(60):
-            c = self.rng.uniform(lo, hi, 2)
-            gap = min([seg_dist(c[None], poly)[0] - half for poly, half in self.obstacles]
-                      + [float(np.hypot(*(c - cc))) - rr for cc, rr in self.circles] + [math.inf])
-            if gap > room:
-                best, room = c, gap
-            if room > r + 2.0:
-                break
-        return best
-
-    def _in_open_area(self, R: Rect) -> bool:
-        ca, sa = math.cos(R.ang), math.sin(R.ang)
-        for x, y, r, _ in self.open_areas:
-            dx, dy = x - R.c[0], y - R.c[1]
-            out_a = max(abs(dx * ca + dy * sa) - R.a, 0.0)        # the circle centre outside the block
-            out_b = max(abs(dy * ca - dx * sa) - R.b, 0.0)
-            if math.hypot(out_a, out_b) < r + 2.0:
-                return True
-        return False
-
     def build(self) -> TownLayout:
         rng = self.rng
-        self.make_water()
+        make_water(self)
         if self.open_fraction > 0:
-            self.make_open_areas()
+            make_open_areas(self)
         up, umain = self.positions()
         vp, vmain = self.positions()
         nu, nv = len(up), len(vp)
@@ -360,7 +298,7 @@ class LayoutBuilder:
                     R = Rect(c, self.theta, (u1 - u0) / 2, (v1 - v0) / 2)
                 else:
                     R = Rect(c, self.theta + math.pi / 2, (v1 - v0) / 2, (u1 - u0) / 2)
-                if self._in_open_area(R):
+                if in_open_area(self, R):
                     continue
                 if self.repetitive:     # every block of a kind draws the same contents
                     kind = _URBAN.index(t) if t in _URBAN else len(_URBAN)

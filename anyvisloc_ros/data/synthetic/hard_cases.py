@@ -18,8 +18,17 @@ scene, not kept).  Cases, with their default amounts (:data:`CASES`):
 Everything is deterministic from the town seed.  ``hard_cases.json`` beside the samples records
 per sample the cases that apply to it: the scene-wide ones always; ``buildings``, ``cars`` and
 ``water`` only where the view sees a changed building, a changed car or open area, with the
-share of the image that does (``view_fraction``).  The reference JSON's ``synthetic`` block
-records the scene's cases and the displacement.
+share of the image that does (``view_fraction``, from every 4th pixel of the render)::
+
+    {"version": 1, "scene_id": "L01", "mode": "aerial",
+     "cases": [{"name": "shift", "amount": 3.0, "unit": "m"}, {"name": "water", ...}],
+     "map_displacement": {"shift_m": [dx_east, dy_south], "rotate_deg": 1.5},
+     "samples": {"L01_0001": [{"name": "shift", "amount": 3.0},
+                              {"name": "water", "amount": 0.15, "view_fraction": 0.23}], ...}}
+
+The sample NPZs are the ordinary ones (their pose is the truth in the world, which is the map's
+stated frame).  The reference JSON's ``synthetic`` block records the scene's cases
+(``hard_cases``) and, for shift / rotate, ``map_displacement`` with the centre turned about.
 """
 from __future__ import annotations
 
@@ -117,9 +126,6 @@ class HardCaseTown:
     changed_cars: np.ndarray        # (N, 2) bool per car of the world's layout: differs in [aerial, satellite]
     shift_m: tuple[float, float]
     rotate_deg: float
-
-    def amount(self, name: str) -> float | None:
-        return next((c.amount for c in self.cases if c.name == name), None)
 
     def has(self, name: str) -> bool:
         return any(c.name == name for c in self.cases)
