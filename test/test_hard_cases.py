@@ -17,8 +17,8 @@ from anyvisloc_ros.cli import main as cli_main
 from anyvisloc_ros.core.camera import Camera, Pose
 from anyvisloc_ros.core.refmap import ReferenceMap
 from anyvisloc_ros.data.anyvisloc import read_reference
-from anyvisloc_ros.data.synthetic.hard_cases import (HARD_CASES_FILE, HardCase, HardCaseRecorder, parse_hard_cases,
-                                                     write_hard_case_town)
+from anyvisloc_ros.data.synthetic.hard_case_spec import HardCase, parse_hard_cases
+from anyvisloc_ros.data.synthetic.hard_cases import HARD_CASES_FILE, HardCaseRecorder, write_hard_case_town
 from anyvisloc_ros.data.synthetic.layout import rect_corners
 from anyvisloc_ros.data.synthetic.render import render_view
 from anyvisloc_ros.data.synthetic.town import TownSpec, make_layout

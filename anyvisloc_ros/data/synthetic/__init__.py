@@ -1,11 +1,23 @@
 """Synthetic scenes and views: a procedural town written as an AnyVisLoc scene, a DSM ray-casting view
 renderer, UAV view sampling that writes AnyVisLoc sample NPZs, and hard cases: views of a world that
-differs from the reference map (``anyvisloc synth``)."""
-from .hard_cases import HARD_CASES_FILE, HardCase, HardCaseRecorder, parse_hard_cases, write_hard_case_town
-from .render import RenderResult, render_view
-from .town import MODES, TownSpec, generate_town, make_layout, rasterize
-from .views import Photometric, ViewSamplingConfig, ViewSpec, apply_photometric, render_views, sample_views
+differs from the reference map (``anyvisloc synth``).
 
-__all__ = ['MODES', 'TownSpec', 'make_layout', 'rasterize', 'generate_town', 'RenderResult', 'render_view',
-           'ViewSpec', 'ViewSamplingConfig', 'sample_views', 'Photometric', 'apply_photometric', 'render_views',
-           'HARD_CASES_FILE', 'HardCase', 'parse_hard_cases', 'write_hard_case_town', 'HardCaseRecorder']
+The names load on first use, so building the ``anyvisloc`` parser (which imports ``cli``) stays cheap.
+"""
+import importlib
+
+_SOURCES = {
+    'MODES': 'town', 'TownSpec': 'town', 'make_layout': 'town', 'rasterize': 'town', 'generate_town': 'town',
+    'RenderResult': 'render', 'render_view': 'render',
+    'ViewSpec': 'views', 'ViewSamplingConfig': 'views', 'sample_views': 'views', 'Photometric': 'views',
+    'apply_photometric': 'views', 'render_views': 'views',
+    'HARD_CASES_FILE': 'hard_cases', 'HardCase': 'hard_case_spec', 'parse_hard_cases': 'hard_case_spec',
+    'write_hard_case_town': 'hard_cases', 'HardCaseRecorder': 'hard_cases',
+}
+__all__ = list(_SOURCES)
+
+
+def __getattr__(name):
+    if name not in _SOURCES:
+        raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+    return getattr(importlib.import_module(f'.{_SOURCES[name]}', __name__), name)

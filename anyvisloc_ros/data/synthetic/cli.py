@@ -18,8 +18,10 @@ import tempfile
 from pathlib import Path
 
 
+from .hard_case_spec import describe_cases, parse_hard_cases
+
+
 def _hard_cases(text: str):
-    from .hard_cases import parse_hard_cases
     try:
         return parse_hard_cases(text)
     except ValueError as e:
@@ -35,9 +37,8 @@ def configure(parser: argparse.ArgumentParser) -> None:
     town.add_argument('--gsd', type=float, default=0.25, help='aerial map metres per pixel (default 0.25)')
     town.add_argument('--scene-id', default='L01', help='scene id, the prefix of the file names (default L01)')
     town.add_argument('--hard-case', type=_hard_cases, action='append', default=None, metavar='CASE[:AMOUNT],...',
-                      help='the map differs from the world the views see: season, shadows[:deg], '
-                           'buildings[:fraction], cars[:fraction], repetitive, water[:fraction], shift[:m], '
-                           'rotate[:deg] (comma-separated or repeated)')
+                      help='the map differs from the world the views see (comma-separated or repeated): '
+                           + describe_cases())
     parser.add_argument('--from-scene', type=Path, default=None,
                         help='render views of this existing AnyVisLoc scene instead of generating a town')
     views = parser.add_argument_group('views')

@@ -2,7 +2,7 @@
 
 ``anyvisloc synth --hard-case CASE[:AMOUNT][,CASE...]`` writes the *map* (what the localizer gets) as
 the scene folder and renders the views from a *world* scene drawn from the same town (a temporary
-scene, not kept).  Cases, with their default amounts (:data:`CASES`):
+scene, not kept).  Cases, with their default amounts (``hard_case_spec.CASES``):
 
 * ``season`` -- the map shows the other season (summer <-> autumn: crops, trees, grass).
 * ``shadows:DEG`` -- the map's sun azimuth is turned by DEG (120): its shadows fall elsewhere.
@@ -42,6 +42,7 @@ import numpy as np
 
 from ...core.camera import map_to_local
 from .builder import make_layout
+from .hard_case_spec import CASES, HardCase
 from .layout import TownLayout
 from .map_changes import displace_scene, with_car_presence, without_buildings
 from .raycast import HIT_GROUND, HIT_WALL
@@ -49,67 +50,8 @@ from .spec import MODES, TownSpec
 from .writer import generate_town
 
 HARD_CASES_FILE = 'hard_cases.json'
-
-
-@dataclass(frozen=True)
-class CaseKind:
-    default: float | None    # None: the case takes no amount
-    unit: str | None
-    lo: float = 0.0          # valid amounts: lo < amount <= hi
-    hi: float = 0.0
-    per_view: bool = False   # applies only to views that see what it changed
-
-
-CASES = {
-    'season': CaseKind(None, None),
-    'shadows': CaseKind(120.0, 'deg', 0.0, 359.0),
-    'buildings': CaseKind(0.2, 'fraction', 0.0, 1.0, per_view=True),
-    'cars': CaseKind(0.5, 'fraction', 0.0, 1.0, per_view=True),
-    'repetitive': CaseKind(None, None),
-    'water': CaseKind(0.15, 'fraction', 0.0, 0.5, per_view=True),
-    'shift': CaseKind(3.0, 'm', 0.0, 100.0),
-    'rotate': CaseKind(1.5, 'deg', 0.0, 45.0),
-}
 # seeds each case's draws apart from the town's and from the other cases'
 _SALT = 0x4A2D
-
-
-@dataclass(frozen=True)
-class HardCase:
-    name: str
-    amount: float | None = None
-
-    def to_json(self) -> dict:
-        return {'name': self.name, 'amount': self.amount, 'unit': CASES[self.name].unit}
-
-
-def parse_hard_cases(text: str) -> tuple[HardCase, ...]:
-    """``'season,shift:3,rotate'`` -> cases with their amounts (defaults filled in).  ValueError names
-    the bad item."""
-    out = []
-    for item in (s.strip() for s in str(text).split(',')):
-        if not item:
-            continue
-        name, _, amount = item.partition(':')
-        kind = CASES.get(name)
-        if kind is None:
-            raise ValueError(f"hard case {item!r}: unknown case {name!r}; known: {', '.join(CASES)}")
-        if kind.default is None:
-            if amount:
-                raise ValueError(f"hard case {item!r}: {name} takes no amount")
-            out.append(HardCase(name))
-            continue
-        try:
-            value = float(amount) if amount else kind.default
-        except ValueError:
-            raise ValueError(f"hard case {item!r}: amount {amount!r} is not a number") from None
-        if not (math.isfinite(value) and kind.lo < value <= kind.hi):
-            raise ValueError(f"hard case {item!r}: amount must be in ({kind.lo:g}, {kind.hi:g}] {kind.unit}")
-        out.append(HardCase(name, value))
-    names = [c.name for c in out]
-    if not out or len(set(names)) != len(names):
-        raise ValueError(f"hard cases {text!r}: give each case once, at least one")
-    return tuple(out)
 
 
 @dataclass(frozen=True, eq=False)
@@ -257,5 +199,4 @@ class HardCaseRecorder:
         return path
 
 
-__all__ = ['HARD_CASES_FILE', 'CASES', 'CaseKind', 'HardCase', 'parse_hard_cases', 'HardCaseTown',
-           'plan_hard_cases', 'write_hard_case_town', 'HardCaseRecorder']
+__all__ = ['HARD_CASES_FILE', 'HardCaseTown', 'plan_hard_cases', 'write_hard_case_town', 'HardCaseRecorder']
