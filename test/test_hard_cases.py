@@ -219,11 +219,17 @@ def test_recorder_reports_what_the_view_sees(pair):
 
 
 def test_cli_writes_the_map_the_views_and_the_sidecar(tmp_path):
+    def synth(out, *more):
+        return cli_main(['synth', '-o', str(out), '--seed', '6', '--size-px', '400', '--gsd', '0.5', '--views', '3',
+                         '--width', '160', '--height', '120', '--altitude-min', '40', '--altitude-max', '80',
+                         '--quiet', '--hard-case', 'season,shift:2', '--hard-case', 'buildings', *more])
     out = tmp_path / 'hard'
-    rc = cli_main(['synth', '-o', str(out), '--seed', '6', '--size-px', '400', '--gsd', '0.5', '--views', '3',
-                   '--width', '160', '--height', '120', '--altitude-min', '40', '--altitude-max', '80',
-                   '--quiet', '--hard-case', 'season,shift:2', '--hard-case', 'buildings'])
-    assert rc == 0
+    assert synth(out) == 0
+    # two processes write the same bytes
+    assert synth(tmp_path / 'jobs2', '--jobs', '2') == 0
+    assert sorted(p.name for p in out.iterdir()) == sorted(p.name for p in (tmp_path / 'jobs2').iterdir())
+    for p in out.iterdir():
+        assert p.read_bytes() == (tmp_path / 'jobs2' / p.name).read_bytes(), p.name
     side = json.loads((out / HARD_CASES_FILE).read_text())
     npz = sorted(p.stem for p in out.glob('L01_*.npz'))
     assert sorted(side['samples']) == npz and len(npz) == 3
@@ -237,3 +243,4 @@ def test_cli_writes_the_map_the_views_and_the_sidecar(tmp_path):
     assert math.hypot(*syn['map_displacement']['shift_m']) == pytest.approx(2.0, abs=1e-5)
     assert not list(out.glob('*/*_reference.json')), "the world is not left in the output"
     assert cli_main(['synth', '-o', str(tmp_path / 'x'), '--from-scene', str(out), '--hard-case', 'season']) == 2
+    assert synth(tmp_path / 'y', '--jobs', '0') == 2

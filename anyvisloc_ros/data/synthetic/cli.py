@@ -55,6 +55,8 @@ def configure(parser: argparse.ArgumentParser) -> None:
                        help='optical axis to horizontal, degrees; 90 = nadir (default 20)')
     views.add_argument('--pitch-max', type=float, default=90.0, help='(default 90)')
     views.add_argument('--supersample', type=int, default=1, help='k x k rays per pixel (default 1)')
+    views.add_argument('--jobs', type=int, default=1,
+                       help='render in this many processes (default 1); the samples do not depend on it')
     views.add_argument('--no-photometric', action='store_true',
                        help='write the images as rendered (no exposure/colour/blur/noise/JPEG change)')
     parser.add_argument('--quiet', action='store_true', help='no progress bar')
@@ -71,6 +73,9 @@ def _town_spec(args):
 
 def run(args) -> int:
     out = Path(args.out)
+    if args.jobs < 1:
+        print(f"anyvisloc synth: --jobs must be >= 1, got {args.jobs}", file=sys.stderr)
+        return 2
     cases = tuple(c for group in (args.hard_case or ()) for c in group)
     if len({c.name for c in cases}) != len(cases):
         print("anyvisloc synth: --hard-case: give each case once", file=sys.stderr)
@@ -87,7 +92,7 @@ def run(args) -> int:
 def _run(args, out: Path, cases, world_dir) -> int:
     from ...core.refmap import ReferenceMap
     from ..anyvisloc import read_reference
-    from .views import Photometric, ViewSamplingConfig, render_views, sample_views
+    from .views import Photometric, ViewSamplingConfig, render_views, render_views_parallel, sample_views
 
     recorder = None
     if args.from_scene is not None:
@@ -121,8 +126,16 @@ def _run(args, out: Path, cases, world_dir) -> int:
                   f"({w * grid.res[0]:.0f} x {h * grid.res[1]:.0f} m)")
         views = sample_views(refmap, cfg)
         photometric = None if args.no_photometric else Photometric(seed=args.view_seed)
-        paths = render_views(refmap, views, out, scene_id, photometric=photometric, progress=not args.quiet,
-                             supersample=args.supersample, on_render=recorder)
+        if args.jobs > 1:
+            paths, rows = render_views_parallel(render_dir, args.mode, views, out, scene_id, args.jobs, photometric,
+                                                progress=not args.quiet, supersample=args.supersample,
+                                                on_render=None if recorder is None else recorder.rows)
+            if recorder is not None:
+                for v, r in zip(views, rows):
+                    recorder.record(v.sample_id, r)
+        else:
+            paths = render_views(refmap, views, out, scene_id, photometric=photometric, progress=not args.quiet,
+                                 supersample=args.supersample, on_render=recorder)
     if recorder is not None:
         print(f"  per-view hard cases: {recorder.write(out)}")
     if args.from_scene is not None:

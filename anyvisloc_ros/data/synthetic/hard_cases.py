@@ -178,7 +178,8 @@ class HardCaseRecorder:
             out['water'] = int(open_.sum()) / n
         return out
 
-    def __call__(self, view, res) -> None:
+    def rows(self, view, res) -> list[dict]:
+        """The cases that apply to ``view``, rendered as ``res`` (what ``hard_cases.json`` lists for it)."""
         frac = self.view_fractions(res)
         rows = []
         for c in self.town.cases:
@@ -186,7 +187,13 @@ class HardCaseRecorder:
                 rows.append({'name': c.name, 'amount': c.amount})
             elif frac[c.name] > 0:
                 rows.append({'name': c.name, 'amount': c.amount, 'view_fraction': round(frac[c.name], 4)})
-        self.samples[view.sample_id] = rows
+        return rows
+
+    def record(self, sample_id: str, rows: list[dict]) -> None:
+        self.samples[sample_id] = rows
+
+    def __call__(self, view, res) -> None:
+        self.record(view.sample_id, self.rows(view, res))
 
     def write(self, folder) -> Path:
         t = self.town

@@ -227,21 +227,64 @@ def render_views(refmap, views: list[ViewSpec], out_dir, scene_id, photometric: 
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     sid = format_scene_id(scene_id)
-    it = views
-    if progress:
-        from tqdm import tqdm
-        it = tqdm(views, desc=f"render {sid}", unit='view')
     paths = []
-    for i, v in enumerate(it):
-        res = render_view(refmap, v.camera, v.pose, facade=facade, supersample=supersample)
-        if on_render is not None:
-            on_render(v, res)
-        image = res.image
-        if photometric is not None:
-            image = apply_photometric(image, np.random.default_rng([int(photometric.seed), i]), photometric)
-        sample = sample_from_pose(v.sample_id, sid, image, v.camera, v.pose)
-        paths.append(write_sample(out_dir / f"{v.sample_id}.npz", sample))
+    for i, v in enumerate(_progress(views, sid, progress)):
+        path, _ = _render_one(refmap, i, views, out_dir, sid, photometric, supersample, facade, on_render)
+        paths.append(path)
     return paths
 
 
-__all__ = ['ViewSpec', 'ViewSamplingConfig', 'sample_views', 'Photometric', 'apply_photometric', 'render_views']
+def _progress(items, sid: str, on: bool):
+    if not on:
+        return items
+    from tqdm import tqdm
+    return tqdm(items, desc=f"render {sid}", unit='view')
+
+
+def _render_one(refmap, i, views, out_dir, sid, photometric, supersample, facade, on_render):
+    v = views[i]
+    res = render_view(refmap, v.camera, v.pose, facade=facade, supersample=supersample)
+    seen = None if on_render is None else on_render(v, res)
+    image = res.image
+    if photometric is not None:
+        image = apply_photometric(image, np.random.default_rng([int(photometric.seed), i]), photometric)
+    sample = sample_from_pose(v.sample_id, sid, image, v.camera, v.pose)
+    return write_sample(out_dir / f"{v.sample_id}.npz", sample), seen
+
+
+_WORKER: dict = {}     # one worker process's open map and the job's arguments
+
+
+def _worker_start(scene_dir, mode, args):
+    from ...core.refmap import ReferenceMap
+    _WORKER['refmap'] = ReferenceMap.open_anyvisloc(scene_dir, mode)
+    _WORKER['args'] = args
+
+
+def _worker_render(i):
+    return _render_one(_WORKER['refmap'], i, *_WORKER['args'])
+
+
+def render_views_parallel(scene_dir, mode: str, views: list[ViewSpec], out_dir, scene_id, jobs: int,
+                          photometric: Photometric | None = Photometric(), progress: bool = True, *,
+                          supersample: int = 1, on_render=None) -> tuple[list[Path], list]:
+    """:func:`render_views` of the scene folder's ``mode`` map in ``jobs`` processes (forked, each
+    opening the map once); the samples are byte for byte those :func:`render_views` writes.
+
+    ``on_render(view, render_result)`` runs in the workers: its return values come back, in view
+    order, as the second item of the result (with the written paths as the first).
+    """
+    import multiprocessing
+    if int(jobs) < 1:
+        raise ValueError(f"render_views_parallel: jobs must be >= 1, got {jobs!r}")
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    sid = format_scene_id(scene_id)
+    args = (views, out_dir, sid, photometric, supersample, 'auto', on_render)
+    with multiprocessing.get_context('fork').Pool(int(jobs), _worker_start, (scene_dir, mode, args)) as pool:
+        done = list(_progress(pool.imap(_worker_render, range(len(views))), sid, progress))
+    return [p for p, _ in done], [s for _, s in done]
+
+
+__all__ = ['ViewSpec', 'ViewSamplingConfig', 'sample_views', 'Photometric', 'apply_photometric', 'render_views',
+           'render_views_parallel']
