@@ -13,6 +13,7 @@ from .layout import Area, Field, Line, Rect, RoofItem
 from .palette import (BRICK, CONCRETE, CROPS, FLAT, GLASS, METAL, METALWALL, NEXT_SEASON, PLASTER, TILES,
                       TIMBER)
 
+
 def _street_trees(town, R: Rect, p=0.45):
     rng = town.rng
     if rng.random() > p:
@@ -22,6 +23,7 @@ def _street_trees(town, R: Rect, p=0.45):
         for s in np.arange(-R.a + 3, R.a - 2, rng.uniform(9, 14)):
             q = R.w(s, t)
             town.add_tree(q[0], q[1], r * rng.uniform(0.8, 1.2), h * rng.uniform(0.85, 1.15))
+
 
 def _residential(town, R: Rect, rho):
     rng = town.rng
@@ -52,6 +54,7 @@ def _residential(town, R: Rect, rho):
         if rows == 2 and row == 0 and rng.random() < 0.7:
             town.add_line(R.w([-R.a + 0.5, R.a - 0.5], [0.0, 0.0]), 0.9, 'hedge', 1.8)
     _street_trees(town, R, 0.35)
+
 
 def _house_lot(town, R: Rect, s0, s1, tf, d, depth):
     rng = town.rng
@@ -126,6 +129,7 @@ def _house_lot(town, R: Rect, s0, s1, tf, d, depth):
         q = R.w(rng.uniform(s0 + 2, s1 - 2), tf + d * setback / 2)
         town.add_tree(q[0], q[1], rng.uniform(1.2, 2.5), rng.uniform(3, 7))
 
+
 def _flat_items(town, L, Wd, big):
     rng = town.rng
     items = []
@@ -143,6 +147,7 @@ def _flat_items(town, L, Wd, big):
         for k in range(int(L // 6)):
             items.append(RoofItem('skylight', -L / 2 + 3 + 6 * k, 0.0, 2.0, min(4.0, Wd * 0.3), 0.3))
     return items
+
 
 def _commercial(town, R: Rect, rho):
     rng = town.rng
@@ -183,6 +188,7 @@ def _commercial(town, R: Rect, rho):
                               town.colour(FLAT), fac, style, eave, eave + 0.6, items)
     _street_trees(town, R, 0.4)
 
+
 def _parking(town, R: Rect, rho, area=True):
     rng = town.rng
     if area:
@@ -219,6 +225,7 @@ def _parking(town, R: Rect, rho, area=True):
             town.add_car(q[0], q[1], R.ang + math.pi / 2 + (0 if rng.random() < 0.5 else math.pi)
                          + rng.normal(0, 0.04), occ, occ_s, big=rng.random() < 0.03)
 
+
 def _park(town, R: Rect, rho):
     rng = town.rng
     town.areas.append(Area(R.corners(), 'lawn'))
@@ -244,6 +251,7 @@ def _park(town, R: Rect, rho):
         ca, sa = math.cos(R.ang), math.sin(R.ang)
         if abs(loc[0] * ca + loc[1] * sa) < R.a - 2 and abs(-loc[0] * sa + loc[1] * ca) < R.b - 2:
             town.add_tree(q[0], q[1], rng.uniform(2.0, 5.0), rng.uniform(6, 17), rng.random() < 0.15)
+
 
 def _field(town, R: Rect, rho):
     rng = town.rng
@@ -285,6 +293,7 @@ def _field(town, R: Rect, rho):
                     else R.w([-R.a + 1, R.a - 1], [-R.b + cuts[k + 1]] * 2))
             town.add_line(ends, 3.0, 'track')
 
+
 def _farm(town, R: Rect):
     rng = town.rng
     town.areas.append(Area(R.corners(), 'yard_dirt'))
@@ -297,6 +306,7 @@ def _farm(town, R: Rect):
         q = R.w(rng.uniform(-R.a + 3, R.a - 3), rng.uniform(-R.b + 3, R.b - 3))
         town.add_car(q[0], q[1], rng.uniform(0, 2 * np.pi), 0.7, 0.7, big=rng.random() < 0.5)
 
+
 def _forest(town, R: Rect, rho):
     rng = town.rng
     town.areas.append(Area(R.corners(), 'forest_floor'))
@@ -308,6 +318,7 @@ def _forest(town, R: Rect, rho):
                 continue
             q = R.w(s + rng.uniform(-1.6, 1.6), t + rng.uniform(-1.6, 1.6))
             town.add_tree(q[0], q[1], rng.uniform(2.4, 4.2), rng.uniform(12, 24), con and rng.random() < 0.8)
+
 
 def _meadow(town, R: Rect, rho):
     rng = town.rng

@@ -10,6 +10,7 @@ from .canvas import Canvas
 from .layout import Building
 from .textures import hash01, stripe
 
+
 def _roof(ctx: Canvas, b: Building, u, v, rs, cs):
     f32 = np.float32
     nb, nm, ns, nf, gr = (a[rs, cs] for a in ctx.noises)

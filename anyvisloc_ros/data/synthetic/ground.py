@@ -8,6 +8,7 @@ import numpy as np
 from .canvas import Canvas, coords
 from .palette import CROPS, MATERIALS
 
+
 def _joints(ctx: Canvas, rs, cs, spacing: float) -> np.ndarray:
     """Paving-slab joints on the town grid: 1 off a joint, <1 on it."""
     th = ctx.layout.grid_angle

@@ -26,6 +26,7 @@ CASES = {
     'rotate': CaseKind(1.5, 'deg', 0.0, 45.0),
 }
 
+
 @dataclass(frozen=True)
 class HardCase:
     name: str

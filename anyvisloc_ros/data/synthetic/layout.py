@@ -14,6 +14,7 @@ import numpy as np
 from .spec import TownSpec
 from .textures import value_noise, value_noise_at
 
+
 @dataclass(frozen=True)
 class Terrain:
     """Gentle relief: a tilt plus three octaves of value noise (metres)."""

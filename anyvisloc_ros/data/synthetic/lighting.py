@@ -11,6 +11,7 @@ from .layout import TownLayout
 from .palette import LIGHT
 from .spec import TownSpec
 
+
 def sun_step(azimuth_deg: float) -> tuple[tuple[int, int], float]:
     """The integer pixel step (dcol, drow) towards the sun nearest ``azimuth_deg``, and its azimuth.
 

@@ -15,6 +15,7 @@ from .spec import TownSpec, check_mode
 from .vegetation import draw_trees
 from .vehicles import draw_cars
 
+
 def _check_layout(layout: TownLayout, spec: TownSpec):
     ls = layout.spec
     if (ls.seed, ls.size_px, ls.gsd) != (spec.seed, spec.size_px, spec.gsd):

@@ -26,7 +26,6 @@ FACADE_STYLES = {
 }
 
 
-
 def _int_ratio(num: float, den: float, num_name: str, den_name: str) -> int:
     k = num / den
     if k < 1 - 1e-9 or abs(k - round(k)) > 1e-6:

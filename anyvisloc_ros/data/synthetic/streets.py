@@ -10,6 +10,7 @@ import numpy as np
 
 from .layout import Road, densify
 
+
 def line_roads(town, segs, node, trim, grid_segs):
     """Chains the existing segments of one grid line into roads; adds markings and parked cars."""
     n = len(segs)
@@ -28,6 +29,7 @@ def line_roads(town, segs, node, trim, grid_segs):
             _segment_details(town, node(m), node(m + 1), trim(m), trim(m + 1), kind, w, sw)
             grid_segs.append((node(m), node(m + 1), w / 2 + sw))
         j = k + 1
+
 
 def _segment_details(town, p0, p1, t0, t1, kind, w, sw):
     rng = town.rng
@@ -92,6 +94,7 @@ def _segment_details(town, p0, p1, t0, t1, kind, w, sw):
                     town.add_car(q[0], q[1], ang + (0 if side > 0 else math.pi), 0.5, 0.0, big)
                 else:
                     town.add_car(q[0], q[1], ang + (0 if side > 0 else math.pi), 0.0, 0.5, big)
+
 
 def organic_road(town, grid_segs):
     """A winding ring road around the town: the non-grid part of the network."""

@@ -5,6 +5,7 @@ import numpy as np
 
 from .canvas import Canvas
 
+
 def draw_trees(ctx: Canvas, rgb, dsm) -> None:
     T = ctx.layout.trees
     cols = T.colour if ctx.season == 'summer' else T.autumn_colour

@@ -8,6 +8,7 @@ import numpy as np
 from .canvas import Canvas
 from .layout import rect_corners
 
+
 def draw_cars(ctx: Canvas, rgb, dsm) -> None:
     C = ctx.layout.cars
     k = 0 if ctx.mode == 'aerial' else 1

@@ -13,6 +13,7 @@ from .layout import Rect, WaterBody, seg_dist
 
 
 def make_water(town) -> None:
+    """A meandering river across the map (most towns), else a pond away from the centre."""
     rng, W = town.rng, town.W
     if W >= 120 and rng.random() < 0.65:
         ang = rng.uniform(0, np.pi)
@@ -53,6 +54,7 @@ def make_open_areas(town) -> None:
     town.open_areas += [(float(lake[0]), float(lake[1]), r, 'water'),
                         (float(bare[0]), float(bare[1]), r, 'bare')]
 
+
 def _open_spot(town, r: float) -> np.ndarray:
     lo, hi = r + 4.0, town.W - r - 4.0
     best, room = None, -math.inf
@@ -66,7 +68,9 @@ def _open_spot(town, r: float) -> np.ndarray:
             break
     return best
 
+
 def in_open_area(town, R: Rect) -> bool:
+    """Whether block ``R`` reaches into an open area (it is then left empty)."""
     ca, sa = math.cos(R.ang), math.sin(R.ang)
     for x, y, r, _ in town.open_areas:
         dx, dy = x - R.c[0], y - R.c[1]

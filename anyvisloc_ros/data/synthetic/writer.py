@@ -20,6 +20,7 @@ from .spec import FACADE_STYLES, GENERATOR_VERSION, MODES, TownSpec
 
 _SEASONS = {'aerial': 'summer', 'satellite': 'autumn'}
 
+
 class PngStream:
     """Writes a PNG one band of rows at a time (the format's IDAT stream is just zlib).
 
