@@ -13,8 +13,10 @@ import numpy as np
 import pytest
 
 from anyvisloc_ros.data.anyvisloc import read_reference
-from anyvisloc_ros.data.synthetic.town import (MODES, TownSpec, Window, _shadow_mask, generate_town,
-                                               make_layout, rasterize, rasterize_window, sun_step)
+from anyvisloc_ros.data.synthetic.layout import seg_dist
+from anyvisloc_ros.data.synthetic.lighting import shadow_mask
+from anyvisloc_ros.data.synthetic.town import (MODES, TownSpec, Window, generate_town, make_layout, rasterize,
+                                               rasterize_window, sun_step)
 
 SPEC = TownSpec(seed=3, size_px=384)
 
@@ -89,7 +91,7 @@ def test_dsm_has_building_heights_and_facades(scene, layout):
     facade = cv2.cvtColor(cv2.imread(str(scene / 'aerial_facade.png')), cv2.COLOR_BGR2RGB)
     style = cv2.imread(str(scene / 'aerial_facade_style.png'), cv2.IMREAD_UNCHANGED)
     extent = SPEC.size_px * SPEC.gsd
-    checked = 0
+    checked, isolated = 0, []
     for b in layout.buildings:
         x, y = b.centre
         if not (3 < x < extent - 3 and 3 < y < extent - 3) or b.height < 4.0:
@@ -101,10 +103,11 @@ def test_dsm_has_building_heights_and_facades(scene, layout):
         r, c = round(y / SPEC.gsd), round(x / SPEC.gsd)
         others = [o for o in layout.buildings if o is not b and np.hypot(o.centre[0] - x, o.centre[1] - y)
                   < (o.length + b.length) / 2]
-        if not others:
-            assert tuple(facade[r, c]) == b.facade_colour and style[r, c] == b.style_id
+        if not others:   # where footprints are near each other the raster holds the nearer one's
+            isolated.append(tuple(facade[r, c]) == b.facade_colour and style[r, c] == b.style_id)
         checked += 1
     assert checked >= 3, "the test town should hold several buildings"
+    assert len(isolated) >= 2 and all(isolated), f"facade / style rasters at isolated buildings: {isolated}"
     # the DSM is 2.5D: gentle terrain relief, and roofs well above it
     assert np.percentile(dsm, 99) - np.percentile(dsm, 1) > 5.0
 
@@ -128,8 +131,7 @@ def test_water_is_flat_and_below_the_land(scene, layout):
     found = 0
     for wb in layout.water:
         if wb.kind == 'river':
-            from anyvisloc_ros.data.synthetic.town import _seg_dist
-            inside = _seg_dist(px, wb.points) < wb.width / 2 - 1.5
+            inside = seg_dist(px, wb.points) < wb.width / 2 - 1.5
         else:
             from matplotlib.path import Path as MPath
             c = wb.points.mean(0)
@@ -242,7 +244,7 @@ def test_shadow_falls_away_from_the_sun():
     step, az = sun_step(225.0)                       # sun in the south-west
     assert step == (-1, 1) and az == pytest.approx(225.0)
     drop = math.hypot(*step) * g * math.tan(math.radians(45.0))
-    sh = _shadow_mask(dsm, step, int(math.ceil(20.0 / drop)), drop)
+    sh = shadow_mask(dsm, step, int(math.ceil(20.0 / drop)), drop)
     d = int(10.0 / (g * math.sqrt(2)))               # 10 m along the diagonal, in pixels per axis
     assert sh[190 - d, 209 + d] == 1.0               # north-east of the tower: shadow
     assert sh[209 + d, 190 - d] == 0.0               # south-west: lit
