@@ -14,6 +14,8 @@ from pathlib import Path
 
 import yaml
 
+from anyvisloc_ros import catalog
+
 
 class ConfigError(ValueError):
     """An invalid config value.  The message names the parameter."""
@@ -82,12 +84,10 @@ class LocalizerConfig:
                             "strongest keypoints); the top_n best-agreeing are matched in full (0 = off: the "
                             "top_n retrieved are).", lo=0, hi=2000)
     shortlist_keypoints: int = _f(256, "Keypoints per image in the shortlist screen.", lo=32, hi=8192)
-    extractor: str = _f('xfeat', "Local features: xfeat, aliked_n16rot, aliked_t16, sift, orb.",
-                        choices=('xfeat', 'aliked_n16rot', 'aliked_t16', 'sift', 'orb'))
-    matcher: str = _f('mnn', "Matcher: mnn, lighterglue (xfeat), lightglue (aliked), ratio (sift), hamming (orb).",
-                      choices=('mnn', 'lighterglue', 'lightglue', 'ratio', 'hamming'))
+    extractor: str = _f('xfeat', f"Local features: {', '.join(catalog.EXTRACTORS)}.", choices=catalog.EXTRACTORS)
+    matcher: str = _f('mnn', f"Matcher: {catalog.matcher_doc()}.", choices=tuple(catalog.MATCHERS))
     refine_matcher: str = _f('', "Stronger matcher re-run on the best candidates only ('' = none).",
-                             choices=('', 'lighterglue', 'lightglue'))
+                             choices=('', *catalog.REFINE_MATCHERS))
     refine_top: int = _f(2, "Candidates re-matched with refine_matcher.", lo=1, hi=20)
     top_k: int = _f(2048, "Keypoints per image.", lo=64, hi=8192)
     query_max_px: int = _f(640, "Longest side of the rectified query.", lo=128, hi=4096)
@@ -195,8 +195,7 @@ def _check_cross(cfg: Config):
     g = cfg.gallery
     if g.altitude_min_m > g.altitude_max_m:
         raise ConfigError("parameter 'gallery.altitude_min_m': must not exceed gallery.altitude_max_m")
-    pairs = {'mnn': ('xfeat', 'aliked_n16rot', 'aliked_t16', 'sift'), 'lighterglue': ('xfeat',),
-             'lightglue': ('aliked_n16rot', 'aliked_t16'), 'ratio': ('sift',), 'hamming': ('orb',)}
+    pairs = {name: m.takes for name, m in catalog.MATCHERS.items()}
     loc = cfg.localizer
     if loc.refine_matcher and loc.extractor not in pairs[loc.refine_matcher]:
         raise ConfigError(f"parameter 'localizer.refine_matcher': {loc.refine_matcher!r} cannot match "

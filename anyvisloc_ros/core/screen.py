@@ -1,0 +1,104 @@
+"""Candidate screening and correspondences (docs/design.md, Screen).
+
+A 2D similarity between the rectified view and a tile is cheap (RANSAC, about 1 ms) and tells
+a hopeless tile from a promising one.  It re-orders the retrieval shortlist
+(:func:`shortlist_order`), keeps PnP off candidates whose matches agree on nothing, and, for
+the others, turns matches into 2D-3D correspondences against the DSM (:func:`correspondences`).
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+from anyvisloc_ros.config import LocalizerConfig
+from anyvisloc_ros.core.features import Features, Matcher, mutual_nearest_batch
+from anyvisloc_ros.core.gallery import Gallery
+from anyvisloc_ros.core.rectify import QueryView
+from anyvisloc_ros.core.refmap import RasterGrid, ReferenceMap
+
+
+@dataclass(frozen=True)
+class Correspondences:
+    """A query view matched to one map image: raw-pixel points ``uv`` (N, 2) and their map points
+    ``xyz`` (N, 3); ``n_matches`` before the 2D check and the DSM lookup; ``n_agree`` the matches
+    agreeing on one 2D similarity (-1: not checked)."""
+
+    uv: np.ndarray
+    xyz: np.ndarray
+    n_matches: int
+    n_agree: int = -1
+
+
+def checks_2d(cfg: LocalizerConfig) -> bool:
+    """The 2D check needs a rectified (north-up, GSD-matched) view."""
+    return cfg.geometry == 'rectify' and cfg.verify_2d
+
+
+def agreement_2d(q_xy: np.ndarray, t_xy: np.ndarray, tile_px: int) -> int:
+    """Matches agreeing on one 2D similarity between the rectified view and the tile.  PnP still
+    gets every match of a candidate that passes, so rooftops displaced by parallax are not lost."""
+    if len(q_xy) < 3:
+        return 0
+    _, inl = cv2.estimateAffinePartial2D(q_xy.astype(np.float32), t_xy.astype(np.float32), method=cv2.RANSAC,
+                                         ransacReprojThreshold=max(3.0, 0.01 * tile_px), maxIters=500,
+                                         confidence=0.99)
+    return 0 if inl is None else int(inl.sum())
+
+
+def min_agreement(cfg: LocalizerConfig) -> int:
+    """Fewest 2D-agreeing matches for a candidate to get PnP.  Measured on the dev town: most
+    wrong tiles reach 8-17 agreeing matches at 1 % of the tile width, right ones 29-480; half
+    the inlier gate keeps a margin for parallax."""
+    return max(6, cfg.gates.min_inliers // 2)
+
+
+def screens(cfg: LocalizerConfig, uses_cached: bool, gallery: Gallery) -> bool:
+    # The screen reads cached float descriptors: extracting tens of tiles per frame, or binary
+    # (ORB) descriptors, are not what it is for.
+    return (cfg.strategy == 'topn' and checks_2d(cfg) and uses_cached
+            and gallery.local_desc.dtype != np.uint8)
+
+
+def shortlist_order(feats: Features, gallery: Gallery, tile_ids: np.ndarray, n_keypoints: int) -> np.ndarray:
+    """Retrieval ranks of ``tile_ids`` re-ordered by 2D agreement on their strongest keypoints.
+
+    The ImageNet-trained global descriptor often ranks the right tile far down (80 dev views
+    of Autzen: R@5 0.63, R@50 0.84, R@100 0.87); a north-up, GSD-matched rectified view lets a
+    2D similarity on MNN matches of the strongest keypoints (about 0.5 ms a tile) find it
+    there.  Ties keep the retrieval order."""
+    qf = feats.top(n_keypoints)
+    tiles = [gallery.tile_features(int(t), limit=n_keypoints) for t in tile_ids]
+    pairs = mutual_nearest_batch(qf.descriptors, [tf.descriptors for tf in tiles])
+    score = np.zeros(len(tile_ids), dtype=np.int64)
+    for i, (tf, idx) in enumerate(zip(tiles, pairs)):
+        if len(idx) >= 3:
+            score[i] = agreement_2d(qf.keypoints[idx[:, 0]], tf.keypoints[idx[:, 1]], tf.image_size[0])
+    return np.argsort(-score, kind='stable')
+
+
+def worth_solving(n_agree: int, best_agree: int, ambiguity_ratio: float) -> bool:
+    """RANSAC runs its full iterations on a wrong tile, so PnP is the costliest stage; a candidate
+    whose 2D agreement is below half the ambiguity share of the best one's can neither win nor
+    make the frame ambiguous (its agreement stands in as its score)."""
+    return not (best_agree > 0 and 0 <= n_agree < 0.5 * ambiguity_ratio * best_agree)
+
+
+def correspondences(matcher: Matcher, feats: Features, view: QueryView, tile_feats: Features, grid: RasterGrid,
+                    refmap: ReferenceMap, cfg: LocalizerConfig) -> Correspondences:
+    """Match the view's features to a map image's and lift the matches onto the DSM.  With the 2D
+    check on, a candidate below :func:`min_agreement` gets no correspondences."""
+    none = (np.zeros((0, 2)), np.zeros((0, 3)))
+    m = matcher.match(feats, tile_feats)
+    if len(m) == 0:
+        return Correspondences(*none, n_matches=0)
+    q_xy, t_xy = m.points(feats, tile_feats)
+    agree = agreement_2d(q_xy, t_xy, grid.shape[0]) if checks_2d(cfg) else -1
+    if agree >= 0 and agree < min_agreement(cfg):
+        return Correspondences(*none, n_matches=len(m), n_agree=agree)
+    XY = grid.pixel_to_map(t_xy.astype(np.float64))
+    Z = refmap.dsm_height(XY)
+    ok = np.isfinite(Z)
+    uv = view.to_raw(q_xy[ok])
+    return Correspondences(uv, np.concatenate([XY[ok], Z[ok, None]], axis=1), n_matches=len(m), n_agree=agree)
