@@ -1,12 +1,16 @@
 """Local features and matchers: classical parts always; ONNX parts when models/ is exported."""
 from __future__ import annotations
 
+import dataclasses
+
 import cv2
 import numpy as np
 import pytest
 
+from anyvisloc_ros import catalog
+from anyvisloc_ros.config import ConfigError, LocalizerConfig, build_config
 from anyvisloc_ros.core import features as F
-from anyvisloc_ros.core.features import FeatureConfig, Features, create_extractor, create_matcher
+from anyvisloc_ros.core.features import FeatureConfig, Features, create_extractor, create_matcher, registry
 from anyvisloc_ros.tools.bench import procedural_texture
 
 
@@ -66,10 +70,57 @@ def test_extractors_reject_bad_images():
 
 
 def test_unknown_names_are_refused():
-    with pytest.raises(ValueError, match='unknown extractor'):
+    with pytest.raises(ValueError, match="unknown extractor 'superpoint'; choose one of xfeat, aliked_n16rot, "
+                                         "aliked_t16, sift, orb"):
         create_extractor('superpoint')
-    with pytest.raises(ValueError, match='unknown matcher'):
+    with pytest.raises(ValueError, match="unknown matcher 'nn'; choose one of mnn, lighterglue, lightglue, ratio, "
+                                         "hamming"):
         create_matcher('nn')
+
+
+def test_registry_covers_the_catalog_and_the_config():
+    assert list(registry.EXTRACTORS) == list(catalog.EXTRACTORS)
+    assert list(registry.MATCHERS) == list(catalog.MATCHERS)
+    fields = {f.name: f.metadata for f in dataclasses.fields(LocalizerConfig)}
+    assert fields['extractor']['choices'] == ('xfeat', 'aliked_n16rot', 'aliked_t16', 'sift', 'orb')
+    assert fields['matcher']['choices'] == ('mnn', 'lighterglue', 'lightglue', 'ratio', 'hamming')
+    assert fields['refine_matcher']['choices'] == ('', 'lighterglue', 'lightglue')
+    assert fields['matcher']['doc'] == ("Matcher: mnn, lighterglue (xfeat), lightglue (aliked), ratio (sift), "
+                                        "hamming (orb).")
+    # every catalog pairing is accepted by the config, every other one refused
+    for m, entry in catalog.MATCHERS.items():
+        for e in catalog.EXTRACTORS:
+            layer = {'localizer': {'extractor': e, 'matcher': m}}
+            if e in entry.takes:
+                assert build_config(layer).localizer.matcher == m
+            else:
+                with pytest.raises(ConfigError, match=f"{m!r} cannot match {e!r} features"):
+                    build_config(layer)
+
+
+@pytest.mark.parametrize('matcher', ['mnn', 'ratio', 'hamming'])
+def test_classical_matchers_take_what_the_catalog_pairs_them_with(texture, matcher):
+    """A matcher accepts features of each extractor the catalog pairs it with (ONNX ones: by kind)."""
+    m = create_matcher(matcher)
+    assert m.name == matcher
+    taken = [e for e in ('sift', 'orb') if e in catalog.MATCHERS[matcher].takes]
+    refused = [e for e in ('sift', 'orb') if e not in taken]
+    assert len(taken) == len(refused) == 1
+    for e in taken:
+        f = create_extractor(e, FeatureConfig(top_k=300)).extract(texture)
+        assert len(m.match(f, f)) > 100
+    for e in refused:
+        f = create_extractor(e, FeatureConfig(top_k=300)).extract(texture)
+        with pytest.raises(ValueError, match=matcher):
+            m.match(f, f)
+
+
+def test_matcher_alias_and_extractor_models_by_name():
+    assert catalog.MATCHER_ALIASES == {'aliked_lightglue': 'lightglue'}
+    assert registry.MATCHERS['lightglue'] is not registry.MATCHERS['lighterglue']
+    assert catalog.MATCHERS['lightglue'].model == 'aliked_lightglue'
+    assert create_extractor(' SIFT ').name == 'sift'
+    assert create_matcher('Ratio').name == 'ratio'
 
 
 # --------------------------------------------------------------------------------------------

@@ -13,12 +13,11 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-render = pytest.importorskip('anyvisloc_ros.data.synthetic.render', reason='the view renderer is not available')
-
-from anyvisloc_ros.core.camera import Camera, Pose  # noqa: E402
-from anyvisloc_ros.core.features import FeatureConfig, Features, Matches, create_extractor, create_matcher  # noqa: E402
-from anyvisloc_ros.core.refmap import ReferenceMap  # noqa: E402
-from anyvisloc_ros.tools.bench import procedural_texture  # noqa: E402
+from anyvisloc_ros.core.camera import Camera, Pose
+from anyvisloc_ros.core.features import FeatureConfig, Features, Matches, create_extractor, create_matcher
+from anyvisloc_ros.core.refmap import ReferenceMap
+from anyvisloc_ros.data.synthetic import render
+from anyvisloc_ros.tools.bench import procedural_texture
 
 TILT = 30.0
 ALTITUDE = 120.0     # above the ground at the view centre, metres

@@ -1,7 +1,7 @@
 """DSM-backed PnP (core/pnp.py) on synthetic correspondences with a known pose.
 
 Ground points are the intersections of random pixel rays with terrain a few metres high (or
-flat ground: DESIGN.md section 6's failure mode), seen from an oblique drone camera at about
+flat ground, the failure mode in docs/design.md, DSM-PnP), seen from an oblique drone camera at about
 150 m; 0.5 px of noise on the inliers and 40 % gross outliers.
 """
 from __future__ import annotations
@@ -71,7 +71,7 @@ def test_recovers_pose_and_true_inliers(solver):
 @pytest.mark.parametrize('solver', sorted(pnp.SOLVERS))
 def test_near_planar_ground(solver, seed):
     """Flat ground, where OpenCV's final EPnP refit flips to a mirror pose 150+ m away that
-    explains ~15 of 120 inliers (DESIGN.md section 6); the planar-safe refit must recover."""
+    explains ~15 of 120 inliers (docs/design.md, DSM-PnP); the planar-safe refit must recover."""
     rng = np.random.default_rng(seed)
     uv, X = ground_points(200, relief_m=0.0, rng=rng)
     noisy, true_in = corrupt(uv, rng)

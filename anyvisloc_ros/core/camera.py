@@ -1,6 +1,6 @@
 """Camera model, camera poses and the attitude conventions shared by every module.
 
-Frames (DESIGN.md section 4):
+Frames (docs/design.md, Frames):
 
 * ``map``   -- ENU, right-handed: x east, y north, z up (metres).  All core geometry is here.
 * ``local`` -- the AnyVisLoc scene-local frame: x east, y south, z up.  Left-handed; it only

@@ -1,6 +1,6 @@
 """``localize(frame, prior) -> Result``: rectify -> retrieve -> screen -> match -> DSM-PnP -> gated fix.
 
-Each stage is a module the evaluator can switch (docs/design.md, Method): query geometry and
+Each stage is a module the evaluator can switch (docs/design.md, Data flow): query geometry and
 attitude prior (:mod:`.query`: ``rectify`` / ``baseline``, ``yp`` / ``p`` / ``unknown``), the
 candidate strategy (``top1`` / ``topn`` / ``all`` / ``none``, screened by :mod:`.screen`), the
 PnP solver (:mod:`.pnp`), the covariance model (:mod:`.covariance`) and the quality gates
@@ -59,7 +59,7 @@ class Localizer:
     def __init__(self, refmap: ReferenceMap, gallery: Gallery, descriptor, extractor: Extractor, matcher: Matcher,
                  cfg: LocalizerConfig | None = None, tile_cache: int = 64, refine_matcher: Matcher | None = None):
         self.refmap = refmap
-        # A slower, stronger matcher run only on the best few candidates (docs/design.md, Matchers:
+        # A slower, stronger matcher run only on the best few candidates (docs/design.md, Candidate choice:
         # LighterGlue belongs to the final candidate, MNN to the re-ranking).
         self.refine_matcher = refine_matcher
         self.gallery = gallery

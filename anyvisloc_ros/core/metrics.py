@@ -1,4 +1,4 @@
-"""The seed paper's metrics (DESIGN.md section 7), exactly as defined there.
+"""The seed paper's metrics (docs/design.md, Metrics), exactly as defined there.
 
 * A@T over **all** attempted queries: a failed query counts as a miss (error = inf).
 * Recall@K: the gallery tile whose centre is nearest the true view centre is in the top K.

@@ -1,7 +1,7 @@
 """DSM-backed PnP: RANSAC with a minimal solver at the paper's defaults, a planar-safe refit, and a
 covariance from the reprojection Jacobian.
 
-DESIGN.md section 6: OpenCV's RANSAC with a final EPnP refit on near-planar ground once returned
+docs/design.md, DSM-PnP: OpenCV's RANSAC with a final EPnP refit on near-planar ground once returned
 a pose 90 m off with 160+ good inliers.  So the refit uses SQPnP (globally optimal, fine on
 planes) followed by LM, and is only kept when it explains the RANSAC inliers at least as well.
 """
@@ -54,7 +54,7 @@ def _pose_jacobian(pose: Pose, camera: Camera, uv: np.ndarray, X: np.ndarray, ep
 
 
 def pose_covariance(pose: Pose, camera: Camera, uv: np.ndarray, X: np.ndarray) -> np.ndarray:
-    """sigma^2 (J^T J)^-1 with sigma^2 the residual variance (DESIGN.md section 5)."""
+    """sigma^2 (J^T J)^-1 with sigma^2 the residual variance (docs/design.md, Covariance)."""
     r, J = _pose_jacobian(pose, camera, uv, X)
     dof = max(r.size - 6, 1)
     sigma2 = float(r @ r) / dof
@@ -87,8 +87,8 @@ def solve(uv: np.ndarray, X: np.ndarray, camera: Camera, *, solver: str = 'p3p',
     err = reprojection_errors(best, camera, uv, X)
     inliers = np.flatnonzero(err <= reproj_px)
     # OpenCV refits RANSAC's consensus set with EPnP before returning, and on near-planar ground
-    # that refit can flip to a mirror pose explaining only a handful of points (DESIGN.md
-    # section 6): refit from the consensus set itself when it is the larger.
+    # that refit can flip to a mirror pose explaining only a handful of points (docs/design.md,
+    # DSM-PnP): refit from the consensus set itself when it is the larger.
     seed = inl if len(inl) > len(inliers) else inliers
     used = 'ransac'
     if refine != 'none' and len(seed) >= 6:

@@ -1,6 +1,6 @@
 """The query side of a frame: its height above ground, the attitude hypotheses to try, and for
 each a view warped to look like a gallery tile, with its local features (docs/design.md,
-Rectification)."""
+Query geometry)."""
 from __future__ import annotations
 
 import math
@@ -49,7 +49,7 @@ def attitude_hypotheses(prior: Prior, mode: str) -> list[np.ndarray]:
         roll, tilt, _ = R_to_attitude(R)
     else:
         roll, tilt = 0.0, 0.0
-    # Without a yaw prior, the four 90-degree turns (docs/design.md, Matchers): learned matchers
+    # Without a yaw prior, the four 90-degree turns (docs/design.md, Query geometry): learned matchers
     # hold about +-45 degrees of in-plane rotation.
     return [attitude_to_R(roll, tilt, yaw) for yaw in (0.0, 90.0, 180.0, 270.0)]
 

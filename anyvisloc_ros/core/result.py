@@ -25,7 +25,6 @@ class Reason(str, Enum):
     BAD_PRIOR = 'bad_prior'
     NO_GROUND = 'no_ground_in_view'
     OFF_MAP = 'off_map'
-    NO_CANDIDATES = 'no_candidates'
     FEW_MATCHES = 'few_matches'
     PNP_FAILED = 'pnp_failed'
     NO_CONSISTENT_CANDIDATE = 'no_consistent_candidate'

@@ -1,4 +1,4 @@
-"""Candidate screening and correspondences (docs/design.md, Screen).
+"""Candidate screening and correspondences (docs/design.md, Shortlist screen).
 
 A 2D similarity between the rectified view and a tile is cheap (RANSAC, about 1 ms) and tells
 a hopeless tile from a promising one.  It re-orders the retrieval shortlist

@@ -3,7 +3,7 @@ LightGlue for ALIKED), models exported by ``anyvisloc export-models`` and opened
 :mod:`core.onnx_models`.
 
 onnxruntime's CPU arena grows with every new input shape, so ONNX inputs are padded to a small
-fixed set of bucket sizes (docs/design.md, Models).
+fixed set of bucket sizes (docs/design.md, Matching).
 """
 from __future__ import annotations
 

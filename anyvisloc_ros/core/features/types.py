@@ -16,7 +16,7 @@ MIN_IMAGE_SIDE = 32
 
 #: Canvas sides an ONNX input is padded up to (each a multiple of 32).  Few sides -> few distinct
 #: input shapes -> the onnxruntime arena stops growing after the first frames (docs/design.md,
-#: Models).
+#: Matching).
 DEFAULT_BUCKETS = (256, 384, 512, 640, 768, 1024, 1280, 1536, 2048, 2560, 3072, 4096)
 
 
@@ -106,7 +106,7 @@ class FeatureConfig:
       with a warning (handled in :mod:`core.onnx_models`).
     * ``max_size``: the longest image side is resized down to this before extraction (None: never).
     * ``top_k``: keypoints kept per image (None: the model's own; 4096 for SIFT and ORB).
-    * ``buckets``: canvas sides ONNX inputs are zero-padded up to (memory stays flat, docs/design.md, Models).
+    * ``buckets``: canvas sides ONNX inputs are zero-padded up to (memory stays flat, docs/design.md, Matching).
     * ``min_similarity``: MNN drops pairs whose cosine similarity is below this.
     * ``ratio``: Lowe ratio for ``ratio`` (SIFT) and ``hamming`` (ORB); 1.0 disables it.
     * ``filter_threshold``: LightGlue match confidence; None takes the manifest's value.
