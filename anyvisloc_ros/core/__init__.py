@@ -1,0 +1,8 @@
+"""The ROS-free core (numpy, OpenCV, onnxruntime, pyproj): map, gallery, features and the
+localizer's stages.  ``localize(frame, prior) -> Result`` is :class:`localizer.Localizer`;
+its stages are the modules below, each handing the next a typed record."""
+
+__all__ = [
+    'camera', 'covariance', 'features', 'gallery', 'gates', 'geo', 'localizer', 'metrics', 'onnx_models',
+    'pipeline', 'pnp', 'query', 'rectify', 'refmap', 'result', 'retrieval', 'screen',
+]
