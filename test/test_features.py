@@ -340,7 +340,7 @@ def test_missing_model_says_how_to_export(tmp_path):
 
 
 EXTRACTOR_MODELS = [('xfeat', 2048, 'xfeat_2048', 64), ('xfeat', 4096, 'xfeat_4096', 64),
-                    ('aliked_n16rot', None, 'aliked_n16rot', 128), ('aliked_t16', None, 'aliked_t16', None)]
+                    ('aliked_n16rot', None, 'aliked_n16rot', 128), ('aliked_t16', None, 'aliked_t16', 64)]
 
 
 @pytest.mark.models
@@ -351,8 +351,7 @@ def test_onnx_extractor_outputs_are_sane(texture, name, top_k, model, dim):
     f = ex.extract(texture)
     assert ex.name == model
     assert 500 < len(f) <= (top_k or 100_000)
-    if dim:
-        assert f.dim == dim
+    assert f.dim == dim
     assert f.descriptors.dtype == np.float32 and np.all(np.isfinite(f.descriptors))
     np.testing.assert_allclose(np.linalg.norm(f.descriptors, axis=1), 1.0, atol=1e-3)
     w, h = f.image_size
@@ -430,8 +429,8 @@ def test_onnx_matchers_match_rotated_copy(texture, extractor, matcher, model):
     assert good >= 0.7 * len(m)
     assert np.all((m.idx[:, 0] < len(a)) & (m.idx[:, 1] < len(b)))
     assert len(np.unique(m.idx[:, 0])) == len(m) and len(np.unique(m.idx[:, 1])) == len(m)
-    if matcher != 'mnn':
-        assert np.all((m.scores > mt.filter_threshold) & (m.scores <= 1.0 + 1e-6))
+    # LightGlue scores are match probabilities above its filter threshold; MNN's are cosines
+    assert np.all((m.scores > getattr(mt, 'filter_threshold', -1.0)) & (m.scores <= 1.0 + 1e-6))
 
 
 @pytest.mark.models
