@@ -16,10 +16,7 @@ from pathlib import Path
 import yaml
 
 from anyvisloc_ros import catalog
-
-
-class ConfigError(ValueError):
-    """An invalid config value.  The message names the parameter."""
+from anyvisloc_ros.errors import ConfigError
 
 
 def _f(default, doc: str, choices=None, lo=None, hi=None):

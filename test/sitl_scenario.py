@@ -38,12 +38,12 @@ TIMEOUT_STOPPED_AIDING_S = 40.0
 
 def _scene(work: Path):
     from anyvisloc_ros.core.geo import GeoAnchor
-    from anyvisloc_ros.core.refmap import ReferenceMap
+    from anyvisloc_ros.data.maps import open_anyvisloc
     from anyvisloc_ros.data.anyvisloc import read_reference
     from anyvisloc_ros.data.synthetic.town import TownSpec, generate_town
     scene = generate_town(TownSpec(seed=4, size_px=800, gsd=0.5, dsm_gsd=1.0), work / 'scene')
     declare_vertical_datum(scene)
-    refmap = ReferenceMap.open_anyvisloc(scene, 'aerial')
+    refmap = open_anyvisloc(scene, 'aerial')
     anchor = GeoAnchor.from_geo_block(read_reference(scene).geo)
     return scene, refmap, anchor
 

@@ -19,7 +19,7 @@ from anyvisloc_ros.core.features import FeatureConfig, create_extractor
 from anyvisloc_ros.core.gallery import (CACHE_VERSION, OBLIQUE_FOOTPRINT_FACTOR, Gallery, GalleryCacheError,
                                         build_gallery, plan_levels, read_tile, tile_centres)
 from anyvisloc_ros.core.refmap import ReferenceMap
-from anyvisloc_ros.tools.bench import procedural_texture
+from anyvisloc_ros.tools.benchkit import procedural_texture
 
 MAP_PX, MAP_GSD = 320, 0.5      # 160 m square
 

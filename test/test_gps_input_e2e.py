@@ -40,7 +40,7 @@ def town(tmp_path_factory):
             raise ModelError('no effnet_lite0_gem in the manifest')
     except ModelError as e:
         pytest.skip(f"the global descriptor model is missing ({e}); run `anyvisloc export-models`")
-    from anyvisloc_ros.core.refmap import ReferenceMap
+    from anyvisloc_ros.data.maps import open_anyvisloc
     from anyvisloc_ros.data.anyvisloc import read_reference
     from anyvisloc_ros.data.synthetic.town import TownSpec, generate_town
     from anyvisloc_ros.data.synthetic.views import ViewSamplingConfig, render_views, sample_views
@@ -50,10 +50,10 @@ def town(tmp_path_factory):
     scene = generate_town(TownSpec(seed=4, size_px=800, gsd=0.5, dsm_gsd=1.0), root / 'scene')
     declare_vertical_datum(scene)
     other = generate_town(TownSpec(seed=9, size_px=480, gsd=0.5, dsm_gsd=1.0, scene_id='L02'), root / 'other')
-    refmap = ReferenceMap.open_anyvisloc(scene, 'aerial')
+    refmap = open_anyvisloc(scene, 'aerial')
     sources = []
     for name, sc, sid, n in (('views', scene, 'L01', 5), ('views_other', other, 'L02', 2)):
-        rm = ReferenceMap.open_anyvisloc(sc, 'aerial')
+        rm = open_anyvisloc(sc, 'aerial')
         views = sample_views(rm, ViewSamplingConfig(n=n, seed=3, altitude_range=(100.0, 140.0),
                                                     pitch_range=(65.0, 90.0), width=480, height=360, scene_id=sid))
         render_views(rm, views, root / name, sid, progress=False)

@@ -15,7 +15,7 @@ import pytest
 
 from anyvisloc_ros.cli import main as cli_main
 from anyvisloc_ros.core.camera import Camera, Pose
-from anyvisloc_ros.core.refmap import ReferenceMap
+from anyvisloc_ros.data.maps import open_anyvisloc
 from anyvisloc_ros.data.anyvisloc import read_reference
 from anyvisloc_ros.data.synthetic.hard_case_spec import HardCase, parse_hard_cases
 from anyvisloc_ros.data.synthetic.hard_cases import HARD_CASES_FILE, HardCaseRecorder, write_hard_case_town
@@ -203,7 +203,7 @@ def test_recorder_reports_what_the_view_sees(pair):
     gap = [min(math.hypot(fx - ax, fy - ay) - ar for ax, ay, ar, _ in town.world.open_areas) for fx, fy in grid]
     fx, fy = grid[int(np.argmax(gap))]
     assert max(gap) > 20.0
-    with ReferenceMap.open_anyvisloc(world, 'aerial') as refmap:
+    with open_anyvisloc(world, 'aerial') as refmap:
         def nadir(px, py):
             z = float(refmap.dsm_height(np.array([[px, -py]]))[0]) + 30.0
             pose = Pose.from_attitude([px, -py, z], 0.0, 0.0, 0.0)

@@ -16,8 +16,9 @@ import pytest
 from anyvisloc_ros.core.camera import Camera, Pose
 from anyvisloc_ros.core.features import FeatureConfig, Features, Matches, create_extractor, create_matcher
 from anyvisloc_ros.core.refmap import ReferenceMap
+from anyvisloc_ros.data.maps import open_anyvisloc
 from anyvisloc_ros.data.synthetic import render
-from anyvisloc_ros.tools.bench import procedural_texture
+from anyvisloc_ros.tools.benchkit import procedural_texture
 
 TILT = 30.0
 ALTITUDE = 120.0     # above the ground at the view centre, metres
@@ -102,7 +103,7 @@ def _town_map(tmp_path_factory) -> ReferenceMap | None:
     except ImportError:
         return None
     scene_dir = town.generate_town(town.TownSpec(seed=3, size_px=1600), tmp_path_factory.mktemp('town'))
-    return ReferenceMap.open_anyvisloc(scene_dir)
+    return open_anyvisloc(scene_dir)
 
 
 @pytest.fixture(scope='module')

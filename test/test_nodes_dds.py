@@ -204,7 +204,7 @@ def system(tmp_path_factory):
     if descriptor is None:
         pytest.skip("no global descriptor model is available (run `anyvisloc export-models` to create "
                     "models/effnet_lite0_gem or xfeat_dense for VLAD)")
-    from anyvisloc_ros.core.pipeline import open_map
+    from anyvisloc_ros.data.maps import open_map
     from anyvisloc_ros.data.anyvisloc import read_reference
 
     tmp = tmp_path_factory.mktemp('dds')

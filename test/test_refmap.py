@@ -274,14 +274,6 @@ def test_content_hash_stable_and_sensitive(tmp_path):
     assert a.content_hash() == b.content_hash() != c.content_hash()
 
 
-def test_old_entry_points_open_the_same_map(tmp_path):
-    """ReferenceMap.open / open_anyvisloc still work (they hand over to data.maps) until callers move."""
-    write_scene(tmp_path / 's', random_ortho(), ramp_dsm())
-    h = open_map(tmp_path / 's').content_hash()
-    assert ReferenceMap.open(tmp_path / 's').content_hash() == h
-    assert ReferenceMap.open_anyvisloc(tmp_path / 's', memmap_threshold_px=0).content_hash() == h
-
-
 def test_missing_and_bad_files(tmp_path):
     with pytest.raises(FileNotFoundError, match='reference map not found'):
         open_map(tmp_path / 'nope')

@@ -14,6 +14,7 @@ import pytest
 
 from anyvisloc_ros.core.camera import Camera, Pose
 from anyvisloc_ros.core.refmap import ReferenceMap
+from anyvisloc_ros.data.maps import open_anyvisloc
 from anyvisloc_ros.data.synthetic.facades import auto_facade
 from anyvisloc_ros.data.synthetic.raycast import (HIT_GROUND, HIT_OFFMAP, HIT_SKY, HIT_WALL, GridArray,
                                                   cast_rays)
@@ -333,7 +334,7 @@ def test_reads_only_the_window_the_view_sees():
 def test_autzen_views_are_mostly_valid():
     if not (AUTZEN / 'L01_reference.json').exists():
         pytest.skip(f"Autzen scene not available at {AUTZEN}")
-    with ReferenceMap.open_anyvisloc(AUTZEN, 'aerial') as refmap:
+    with open_anyvisloc(AUTZEN, 'aerial') as refmap:
         cam = Camera.from_fov(256, 192, 70.0, dist=DIST)
         xmin, ymin, xmax, ymax = refmap.bounds
         cx, cy = 0.5 * (xmin + xmax), 0.5 * (ymin + ymax)
@@ -356,7 +357,7 @@ def test_autzen_views_are_mostly_valid():
 def test_generated_town_facades_come_from_its_facade_raster(tmp_path):
     from anyvisloc_ros.data.synthetic.town import TownSpec, generate_town
     scene = generate_town(TownSpec(seed=4, size_px=384, gsd=0.5, dsm_gsd=0.5), tmp_path / 'town')
-    with ReferenceMap.open_anyvisloc(scene, 'aerial') as refmap:
+    with open_anyvisloc(scene, 'aerial') as refmap:
         facade = auto_facade(refmap)
         assert facade is not None and facade.shape[:2] == refmap.ortho.shape
         cam = camera(w=240, h=180)

@@ -231,9 +231,9 @@ def test_imu_convention_against_rep103_by_hand(tmp_path):
 
 def test_optical_axis_hits_the_rendered_image_centre(bag, samples, scene):
     from anyvisloc_ros.data.synthetic import render
-    from anyvisloc_ros.core.refmap import ReferenceMap
+    from anyvisloc_ros.data.maps import open_anyvisloc
     a = anchor()
-    with ReferenceMap.open_anyvisloc(scene) as refmap:
+    with open_anyvisloc(scene) as refmap:
         for f, s in zip(bagio.iter_frames(bag), samples):
             cam = s.camera
             out = render.render_view(refmap, cam, s.pose)

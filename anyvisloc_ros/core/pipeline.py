@@ -5,7 +5,6 @@ the same thing everywhere.
 """
 from __future__ import annotations
 
-from pathlib import Path
 
 from anyvisloc_ros.config import Config
 from anyvisloc_ros.core.features import FeatureConfig, create_extractor, create_matcher
@@ -41,10 +40,6 @@ def make_matcher(cfg: Config):
 def make_refine_matcher(cfg: Config):
     name = cfg.localizer.refine_matcher
     return create_matcher(name, feature_config(cfg)) if name else None
-
-
-def open_map(map_path, mode: str = 'aerial') -> ReferenceMap:
-    return ReferenceMap.open(Path(map_path), mode=mode)
 
 
 def make_gallery(refmap: ReferenceMap, cfg: Config, descriptor=None, extractor=None, *, cache_path=None,

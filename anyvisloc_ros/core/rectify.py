@@ -18,13 +18,10 @@ import cv2
 import numpy as np
 
 from anyvisloc_ros.core.camera import Camera
+from anyvisloc_ros.errors import QueryGeometryError
 
 # The ground must be at least this far below the ray direction's horizon to count (cos of angle).
 _MIN_DOWN = 0.02
-
-
-class QueryGeometryError(ValueError):
-    """The prior gives no usable view of the ground (sky, horizon, degenerate height)."""
 
 
 @dataclass(frozen=True)

@@ -124,20 +124,6 @@ class ReferenceMap:
                    ortho_src=ArrayRaster('ortho', o.shape[:2], array=o),
                    dsm_src=ArrayRaster('dsm', d.shape, array=d))
 
-    # The AnyVisLoc loader and the path dispatcher moved to data.maps (a lower layer must not
-    # import a higher one); these two entry points stay until their callers import data.maps.
-    @classmethod
-    def open_anyvisloc(cls, scene, mode: str = 'aerial', **kw) -> ReferenceMap:
-        """Deprecated: :func:`anyvisloc_ros.data.maps.open_anyvisloc`."""
-        from anyvisloc_ros.data import maps  # noqa: PLC0415
-        return maps.open_anyvisloc(scene, mode=mode, **kw)
-
-    @classmethod
-    def open(cls, path, mode: str = 'aerial', dsm_path=None, **kw) -> ReferenceMap:
-        """Deprecated: :func:`anyvisloc_ros.data.maps.open_map`."""
-        from anyvisloc_ros.data import maps  # noqa: PLC0415
-        return maps.open_map(path, mode=mode, dsm_path=dsm_path, **kw)
-
     def close(self):
         for s in (self._ortho_src, self._dsm_src):
             s.close()

@@ -168,8 +168,7 @@ def open_reference_map(values: dict):
     import dataclasses  # noqa: PLC0415
 
     from anyvisloc_ros.core.geo import GeoAnchor  # noqa: PLC0415
-    from anyvisloc_ros.core.pipeline import open_map  # noqa: PLC0415
-    from anyvisloc_ros.core.refmap import ReferenceMap  # noqa: PLC0415
+    from anyvisloc_ros.data.maps import open_map  # noqa: PLC0415
 
     path = resolve_path(values['map_path'])
     if not values['map_path'] or not path.exists():
@@ -180,7 +179,7 @@ def open_reference_map(values: dict):
             dsm = resolve_path(values['dsm_path'])
             if not dsm.exists():
                 raise ConfigError(f"parameter 'dsm_path': {dsm} does not exist")
-            refmap = ReferenceMap.open(path, mode=values['map_mode'], dsm_path=dsm)
+            refmap = open_map(path, values['map_mode'], dsm_path=dsm)
         else:
             refmap = open_map(path, values['map_mode'])
     except ConfigError:

@@ -11,11 +11,7 @@ import importlib
 import sys
 from typing import Callable
 
-# Kept importable from here for the tests that take their texture from this module; the
-# benchmarks' helpers live in benchkit.
-from anyvisloc_ros.tools.benchkit import procedural_texture
-
-__all__ = ['BENCHMARKS', 'configure', 'procedural_texture', 'run']
+__all__ = ['BENCHMARKS', 'configure', 'run']
 
 #: benchmark name -> (module[:suffix], help)
 BENCHMARKS: dict[str, tuple[str, str]] = {

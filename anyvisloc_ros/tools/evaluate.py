@@ -18,7 +18,6 @@ import sys
 import time
 from pathlib import Path
 
-from anyvisloc_ros import config
 from anyvisloc_ros.data.priors import PriorNoise
 from anyvisloc_ros.errors import ConfigError
 from anyvisloc_ros.tools.report import compare_table, print_summary, write_json, write_report
@@ -65,7 +64,7 @@ def run(args) -> int:
                 cfg_b = config_from_args(None, args.compare, args.compare_set)
             else:
                 cfg_b = config_from_args(args.compare, None, args.compare_set)
-    except (ConfigError, config.ConfigError) as e:  # one class once config.py takes errors.ConfigError
+    except ConfigError as e:
         print(f"anyvisloc evaluate: {e}", file=sys.stderr)
         return 2
     root = Path(args.scenes)

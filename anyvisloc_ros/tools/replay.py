@@ -47,6 +47,7 @@ from pyproj.exceptions import ProjError
 from anyvisloc_ros import interfaces as itf
 from anyvisloc_ros.core.geo import GeoAnchor
 from anyvisloc_ros.data.anyvisloc import AnyVisLocFormatError, Sample, Scene, find_scenes, iter_samples, open_scene
+from anyvisloc_ros.data.maps import open_anyvisloc
 from anyvisloc_ros.errors import ConfigError
 from anyvisloc_ros.interfaces import AltitudeRef
 from anyvisloc_ros.tools.bagio import TOPIC_REPLAY_INFO
@@ -85,9 +86,8 @@ def _selected(paths: Sequence[Path], pattern: str | None) -> list[Path]:
 
 
 def _open_range_map(scene, mode: str):
-    from anyvisloc_ros.core.refmap import ReferenceMap
     # Only DSM heights are read: a huge threshold keeps the ortho lazy (never decoded).
-    return ReferenceMap.open_anyvisloc(scene.reference.path, mode=mode, memmap_threshold_px=2**62)
+    return open_anyvisloc(scene.reference.path, mode=mode, memmap_threshold_px=2**62)
 
 
 
@@ -242,7 +242,7 @@ def replay(sources: Sequence[Path | str] | Path | str, out: Path | str,
                 bar.close()
 
         if not report.written:
-            raise ReplayError(f"no sample could be written; skipped: "
+            raise ReplayError("no sample could be written; skipped: "
                               + '; '.join(f"{s.path}: {s.reason}" for s in report.skipped[:5]))
         info = replay_info(report, options)
         put(TOPIC_REPLAY_INFO, report.written[0].stamp_ns, make.string(json.dumps(info, sort_keys=True)))

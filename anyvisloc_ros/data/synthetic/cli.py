@@ -90,7 +90,7 @@ def run(args) -> int:
 
 
 def _run(args, out: Path, cases, world_dir) -> int:
-    from ...core.refmap import ReferenceMap
+    from ..maps import open_anyvisloc
     from ..anyvisloc import read_reference
     from .views import Photometric, ViewSamplingConfig, render_views, render_views_parallel, sample_views
 
@@ -119,7 +119,7 @@ def _run(args, out: Path, cases, world_dir) -> int:
     cfg = ViewSamplingConfig(n=args.views, seed=args.view_seed, altitude_range=(args.altitude_min, args.altitude_max),
                              pitch_range=(args.pitch_min, args.pitch_max), width=args.width, height=args.height,
                              hfov_deg=args.hfov, scene_id=scene_id)
-    with ReferenceMap.open_anyvisloc(render_dir, args.mode) as refmap:
+    with open_anyvisloc(render_dir, args.mode) as refmap:
         for name, grid in (('ortho', refmap.ortho), ('dsm', refmap.dsm)):
             h, w = grid.shape
             print(f"  {args.mode} {name}: {w} x {h} px at {grid.res[0]:g} m/px "

@@ -256,8 +256,8 @@ _WORKER: dict = {}     # one worker process's open map and the job's arguments
 
 
 def _worker_start(scene_dir, mode, args):
-    from ...core.refmap import ReferenceMap
-    _WORKER['refmap'] = ReferenceMap.open_anyvisloc(scene_dir, mode)
+    from ..maps import open_anyvisloc
+    _WORKER['refmap'] = open_anyvisloc(scene_dir, mode)
     _WORKER['args'] = args
 
 
