@@ -41,6 +41,7 @@ from std_msgs.msg import String
 
 from anyvisloc_ros import interfaces as itf
 from anyvisloc_ros.config import ConfigError
+from anyvisloc_ros.core import memory
 from anyvisloc_ros.core.gallery import Gallery, GalleryCacheError, GalleryKey
 from anyvisloc_ros.core.localizer import Frame, Localizer, Prior, Reason, Result
 from anyvisloc_ros.core.pipeline import make_descriptor, make_extractor, make_matcher, make_refine_matcher
@@ -495,6 +496,8 @@ class LocalizerNode(Node):
 
 
 def main(args=None):
+    # Before rclpy starts its threads: freed big blocks go back to the kernel (docs/benchmarks.md, Soak).
+    memory.configure_malloc()
     sys.exit(run(LocalizerNode, 'localizer', args))
 
 

@@ -36,6 +36,7 @@ BENCHMARKS: dict[str, tuple[str, str]] = {
     'gallery-memory': ('anyvisloc_ros.tools.bench_gallery', 'peak memory building the gallery of a huge map'),
     'onnx-memory': ('anyvisloc_ros.tools.bench_gallery:onnx', 'onnxruntime memory over hundreds of input shapes'),
     'latency': ('anyvisloc_ros.tools.bag_eval:latency', 'per-frame latency over DDS beside in-process, same frames'),
+    'soak': ('anyvisloc_ros.tools.bench_soak', 'a bag looped through the real nodes: RSS, fds, threads, latency'),
 }
 
 

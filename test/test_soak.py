@@ -1,0 +1,103 @@
+"""A short soak: a replayer bag looped for about a minute through the real gallery and localizer
+nodes over DDS, with the counters of ``anyvisloc bench soak`` checked (not its timings).
+
+The full 30-minute run and its figures are in docs/benchmarks.md ("Soak"); this keeps the same
+counters in the default suite: the localizer's fds and threads constant after the warm-up, RSS
+within a bound, every frame answered and none dropped, the /diagnostics counters moving.
+"""
+from __future__ import annotations
+
+import csv
+import json
+import math
+import os
+
+import pytest
+
+pytestmark = pytest.mark.ros
+
+rclpy = pytest.importorskip('rclpy', reason='rclpy (ros-jazzy-rclpy) is not installed')
+
+from anyvisloc_ros.core.onnx_models import ModelError, load_manifest  # noqa: E402
+from anyvisloc_ros.tools import bench_soak  # noqa: E402
+
+SOAK_S = 60.0
+SAMPLE_S = 5.0
+WARMUP_S = 20.0
+
+
+@pytest.fixture(scope='module')
+def soak_run(tmp_path_factory):
+    try:
+        if 'effnet_lite0_gem' not in load_manifest():
+            raise ModelError('no effnet_lite0_gem in the manifest')
+    except ModelError as e:
+        pytest.skip(f"the global descriptor model is missing ({e}); run `anyvisloc export-models`")
+    from anyvisloc_ros.core.refmap import ReferenceMap
+    from anyvisloc_ros.data.synthetic.town import TownSpec, generate_town
+    from anyvisloc_ros.data.synthetic.views import ViewSamplingConfig, render_views, sample_views
+    from anyvisloc_ros.tools.evaluate import config_from_args
+    from anyvisloc_ros.tools.replay import ReplayOptions, replay
+
+    root = tmp_path_factory.mktemp('soak')
+    scene = generate_town(TownSpec(seed=4, size_px=800, gsd=0.5, dsm_gsd=1.0), root / 'scene')
+    refmap = ReferenceMap.open_anyvisloc(scene, 'aerial')
+    views = sample_views(refmap, ViewSamplingConfig(n=4, seed=3, altitude_range=(100.0, 140.0),
+                                                    pitch_range=(60.0, 90.0), width=480, height=360))
+    samples = root / 'views'
+    render_views(refmap, views, samples, 'L01', progress=False)
+    (samples / 'source.json').write_text(json.dumps({'scene': str(scene), 'mode': 'aerial'}))
+    bag = root / 'bag'
+    replay([samples], bag, ReplayOptions(jpeg_quality=90, progress=False))
+    cfg = config_from_args('sift', None, ['gallery.altitude_min_m=90', 'gallery.altitude_max_m=150',
+                                          f"gallery.cache_dir={root / 'cache'}"])
+    os.environ['ROS_DOMAIN_ID'] = str(180 + os.getpid() % 50)
+    out = root / 'soak'
+    rows = bench_soak.soak(bag, cfg, out, map_path=str(scene), minutes=SOAK_S / 60.0, sample_s=SAMPLE_S,
+                           startup_timeout_s=240.0, progress=False)
+    return rows, out
+
+
+def test_soak_counters_stay_bounded(soak_run):
+    rows, _ = soak_run
+    # a sample at the start and one per window to the end
+    assert len(rows) >= SOAK_S / SAMPLE_S
+    after = [r for r in rows if r.t_s >= WARMUP_S]
+    assert len(after) >= 6
+    # A leak of descriptors or threads shows as a change between samples after the warm-up.
+    assert len({r.fds for r in after}) == 1, [r.fds for r in after]
+    assert len({r.threads for r in after}) == 1, [r.threads for r in after]
+    # RSS: positive, and after the warm-up within 10 % of its warm-up value (the full soak
+    # holds 5 % from minute 5; a one-minute run has less time to settle).
+    assert all(r.rss_mib > 50 and 0 < r.anon_mib < r.rss_mib for r in rows)
+    assert abs(after[-1].rss_mib / after[0].rss_mib - 1) <= 0.10, [round(r.rss_mib) for r in after]
+    # Closed loop: every window got answers, nothing was dropped or stale, and the counters
+    # of /diagnostics moved with the answers.
+    assert all(r.answers > 0 and math.isfinite(r.latency_p50_ms) and r.latency_p95_ms >= r.latency_p50_ms
+               for r in rows[1:])
+    end = rows[-1].counters
+    assert end['dropped_frames'] == 0 and end['stale_frames'] == 0
+    answered = sum(r.answers for r in rows)
+    assert end['frames_processed'] >= answered - 1
+    assert end['frames_received'] >= end['frames_processed'] > 10
+    assert end['fixes'] + end['no_fixes'] == end['frames_processed']
+    assert end['fixes'] >= 0.7 * end['frames_processed']
+
+
+def test_soak_verdict_and_outputs(soak_run, tmp_path):
+    rows, out = soak_run
+    v = bench_soak.verdict(rows, WARMUP_S, rss_tolerance=0.10, latency_tolerance=1.0)
+    assert v['checks']['fds_constant'] and v['checks']['threads_constant']
+    assert v['checks']['no_dropped_frames'] and v['checks']['rss_within_tolerance']
+    assert v['fds_spread'] == 0 and v['dropped_after_warmup'] == 0
+    assert v['rss_peak_mib'] >= v['rss_end_mib'] > 50
+    with open(out / 'soak.csv') as fh:
+        table = list(csv.DictReader(fh))
+    assert len(table) == len(rows)
+    assert float(table[-1]['rss_mib']) == pytest.approx(rows[-1].rss_mib)
+    assert int(table[-1]['dropped_frames']) == 0
+    png = tmp_path / 'soak.png'
+    bench_soak.plot(rows, png, 'test', WARMUP_S)
+    assert png.stat().st_size > 10_000
+    with pytest.raises(ValueError, match='too short'):
+        bench_soak.verdict(rows, SOAK_S * 10)
