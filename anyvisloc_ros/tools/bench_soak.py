@@ -372,6 +372,10 @@ def run(args) -> int:
     if not map_path:
         print(f"anyvisloc bench soak: {bag} names no reference scene; pass --map", file=sys.stderr)
         return 2
+    bad = [kv for kv in args.node_env if '=' not in kv[1:]]
+    if bad:
+        print(f"anyvisloc bench soak: --node-env takes KEY=VALUE, got {bad[0]!r}", file=sys.stderr)
+        return 2
     node_env = dict(kv.split('=', 1) for kv in args.node_env)
     cfg = ev.config_from_args(args.preset, None, overrides)
     out = Path(args.out)
@@ -394,7 +398,8 @@ def run(args) -> int:
     plot(samples, out / 'soak.png', title, args.warmup_min * 60.0)
     print(json.dumps(v, indent=2))
     print(f"soak: {'PASS' if v['pass'] else 'FAIL'}; RSS {v['rss_at_warmup_mib']:.0f} MiB at the warm-up -> "
-          f"{v['rss_end_mib']:.0f} MiB ({v['rss_growth_after_warmup'] * 100:+.1f} %), peak {v['rss_peak_mib']:.0f} MiB; "
+          f"{v['rss_end_mib']:.0f} MiB ({v['rss_growth_after_warmup'] * 100:+.1f} %), "
+          f"peak {v['rss_peak_mib']:.0f} MiB; "
           f"latency p50 {v['latency_p50_first_third_ms']:.0f} -> {v['latency_p50_last_third_ms']:.0f} ms; "
           f"report: {out}")
     return 0 if v['pass'] else 1
