@@ -159,7 +159,7 @@ class _Listener:
 
 
 def soak(bag: Path, cfg: Config, out: Path, *, map_path: str, mode: str = 'aerial', minutes: float = 30.0,
-         rate: str = 'max', sample_s: float = 10.0, node_env: dict | None = None, answer_timeout_s: float = 30.0,
+         rate: str = 'max', sample_s: float = 10.0, node_env: dict | None = None, answer_timeout_s: float = 60.0,
          startup_timeout_s: float = 600.0, progress: bool = True) -> list[Sample]:
     """Run the soak through the real nodes; returns the samples (also written to ``out/soak.csv``)."""
     import rclpy
@@ -252,9 +252,9 @@ def _play(frames, pubs, listener, procs, start: float, duration_s: float, rate: 
                 pubs[topic].publish(msg)
             if interval is None:
                 with listener.cond:
+                    # an unanswered frame is not waited for again; a late answer still counts
                     listener.cond.wait_for(lambda: stamp in listener.answered, timeout=answer_timeout_s)
                     listener.answered.clear()
-                    listener.sent.clear()   # an unanswered frame is not waited for again
         loop += 1
 
 
@@ -345,6 +345,8 @@ def configure(p):
     p.add_argument('--latency-tolerance', type=float, default=0.25)
     p.add_argument('--node-env', action='append', default=[], metavar='KEY=VALUE',
                    help='extra environment of the localizer process (e.g. MALLOC_ARENA_MAX=2, LD_PRELOAD=...)')
+    p.add_argument('--answer-timeout-s', type=float, default=60.0,
+                   help='closed loop: send the next frame after this long without an answer')
     p.add_argument('--in-process', action='store_true', help='the same loop in this process, no nodes')
     p.add_argument('--out', default='runs/soak')
 
@@ -385,7 +387,7 @@ def run(args) -> int:
                                   sample_s=args.sample_s)
     else:
         samples = soak(bag, cfg, out, map_path=map_path, mode=args.mode, minutes=args.minutes, rate=args.rate,
-                       sample_s=args.sample_s, node_env=node_env)
+                       sample_s=args.sample_s, node_env=node_env, answer_timeout_s=args.answer_timeout_s)
     info['load_average_end'] = load_average()
     v = verdict(samples, args.warmup_min * 60.0, args.rss_tolerance, args.latency_tolerance,
                 closed_loop=args.rate == 'max' and not args.in_process)
