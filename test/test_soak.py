@@ -19,7 +19,7 @@ pytestmark = pytest.mark.ros
 rclpy = pytest.importorskip('rclpy', reason='rclpy (ros-jazzy-rclpy) is not installed')
 
 from anyvisloc_ros.core.onnx_models import ModelError, load_manifest  # noqa: E402
-from anyvisloc_ros.tools import bench_soak  # noqa: E402
+from anyvisloc_ros.tools import bench_soak, soak_metrics  # noqa: E402
 
 SOAK_S = 60.0
 SAMPLE_S = 5.0
@@ -86,7 +86,7 @@ def test_soak_counters_stay_bounded(soak_run):
 
 def test_soak_verdict_and_outputs(soak_run, tmp_path):
     rows, out = soak_run
-    v = bench_soak.verdict(rows, WARMUP_S, rss_tolerance=0.10, latency_tolerance=1.0)
+    v = soak_metrics.verdict(rows, WARMUP_S, rss_tolerance=0.10, latency_tolerance=1.0)
     assert v['checks']['fds_constant'] and v['checks']['threads_constant']
     assert v['checks']['no_dropped_frames'] and v['checks']['rss_within_tolerance']
     assert v['fds_spread'] == 0 and v['dropped_after_warmup'] == 0
@@ -97,7 +97,7 @@ def test_soak_verdict_and_outputs(soak_run, tmp_path):
     assert float(table[-1]['rss_mib']) == pytest.approx(rows[-1].rss_mib)
     assert int(table[-1]['dropped_frames']) == 0
     png = tmp_path / 'soak.png'
-    bench_soak.plot(rows, png, 'test', WARMUP_S)
+    soak_metrics.plot(rows, png, 'test', WARMUP_S)
     assert png.stat().st_size > 10_000
     with pytest.raises(ValueError, match='too short'):
-        bench_soak.verdict(rows, SOAK_S * 10)
+        soak_metrics.verdict(rows, SOAK_S * 10)
