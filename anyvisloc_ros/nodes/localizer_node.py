@@ -40,6 +40,7 @@ from std_msgs.msg import String
 from anyvisloc_ros import codec
 from anyvisloc_ros import interfaces as itf
 from anyvisloc_ros.config import ConfigError
+from anyvisloc_ros.core import memory
 from anyvisloc_ros.core.localizer import Localizer
 from anyvisloc_ros.core.pipeline import make_descriptor, make_extractor, make_matcher, make_refine_matcher
 from anyvisloc_ros.interfaces import AltitudeRef
@@ -215,6 +216,8 @@ class LocalizerNode(Node):
 
 
 def main(args=None):
+    # Before rclpy starts its threads: freed big blocks go back to the kernel (docs/benchmarks.md, Soak).
+    memory.configure_malloc()
     sys.exit(run(LocalizerNode, 'localizer', args))
 
 
