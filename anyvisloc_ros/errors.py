@@ -1,4 +1,4 @@
-"""The project's error types, in the one module every layer may import (docs/design.md, Errors).
+"""The project's error types, in the one module every layer may import (docs/design.md, Bad input).
 
 Each is raised for input the project cannot use and its message names the file, field or
 parameter at fault, so a caller can report it without a traceback.  They all derive from

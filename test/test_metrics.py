@@ -1,4 +1,4 @@
-"""Metrics checked against values computed by hand from DESIGN.md section 7."""
+"""Metrics checked against values computed by hand from docs/design.md, Metrics."""
 import math
 
 import numpy as np

@@ -6,7 +6,7 @@
   (m^2, the map-frame covariance turned by the grid convergence), type APPROXIMATED;
   ``status.service`` = 0: no GNSS constellation was used, so a GPS_INPUT/MAVLink bridge cannot
   mistake the source for a satellite receiver.  NO_FIX: status -1, NaN lat/lon/alt, covariance
-  type UNKNOWN (docs/design.md, Outputs).
+  type UNKNOWN (docs/design.md, ROS interface).
 * ``PoseWithCovarianceStamped`` in ``map``: the camera optical frame's pose or the body
   (``base_link``) pose ``R_base = R_cam @ mount^T`` (the mount is a pure rotation, so both share
   the position); the 6x6 row-major covariance is over (x, y, z, rot_x, rot_y, rot_z) with the

@@ -4,7 +4,7 @@ cached local features per tile, and a versioned, content-keyed cache file.
 Tile ground sizes grow in ``scale_step`` (sqrt 2) steps from the nadir footprint at the lowest
 altitude to the rectified oblique footprint at the highest, capped by the map itself.  One
 gallery, built once, serves every query: the localizer rectifies each query to the GSD of the
-level whose tile size matches its footprint (DESIGN.md section 5).
+level whose tile size matches its footprint (docs/design.md, Gallery).
 """
 from __future__ import annotations
 

@@ -1,6 +1,6 @@
 """Geo anchor: the link from the ENU ``map`` frame to a projected CRS and to WGS84.
 
-The ``map`` frame (DESIGN.md section 4) is a local ENU frame whose axes are the *grid* axes of
+The ``map`` frame (docs/design.md, Frames) is a local ENU frame whose axes are the *grid* axes of
 a projected CRS (x = easting, y = northing, metres) and whose origin is the AnyVisLoc
 scene-local origin, i.e. the centre of map pixel (0, 0).  So::
 

@@ -257,7 +257,7 @@ class OnnxModel:
         providers = resolve_providers(provider, spec.name)
         so = ort.SessionOptions()
         so.intra_op_num_threads = int(threads)
-        # DESIGN §6: the default CPU arena kept a block per new input shape and grew until the
+        # docs/design.md, Measured model facts: the default CPU arena kept a block per new input shape and grew until the
         # process was killed; without it memory stays flat over varying sizes
         so.enable_cpu_mem_arena = False
         so.log_severity_level = 3

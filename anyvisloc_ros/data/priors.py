@@ -1,5 +1,5 @@
 """Priors for dataset samples: the true attitude and altitude with Gaussian noise, as a flight
-controller would give them (docs/design.md, Evaluation).
+controller would give them (docs/design.md, Replay and evaluation).
 
 The attitude noise is the replayer's model (:func:`~anyvisloc_ros.core.camera.perturb_attitude`):
 tilt and heading of the optical axis.

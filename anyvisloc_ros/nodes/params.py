@@ -11,7 +11,7 @@ ask for.
 
 Every parameter is read once at start, so each is declared ``read_only`` (with the integer or
 floating-point range of its bounds): ``ros2 param set`` then fails loudly instead of being
-accepted and ignored (docs/design.md, Parameters).
+accepted and ignored (docs/design.md, ROS interface).
 """
 from __future__ import annotations
 

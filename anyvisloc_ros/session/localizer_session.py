@@ -1,5 +1,5 @@
 """The localizer node's logic without ROS: frame admission, prior assembly, statistics and the
-diagnostics model (docs/design.md, Localizer node).
+diagnostics model (docs/design.md, ROS interface).
 
 Callbacks only store: images go with their arrival time into a one-slot mailbox
 (:class:`~anyvisloc_ros.session.sync.LatestSlot`), attitude and altitude into bounded stamp

@@ -93,7 +93,7 @@ def run(args) -> int:
     return 0
 
 
-# -- onnxruntime memory over many input shapes (docs/design.md, Memory) ---------------------
+# -- onnxruntime memory over many input shapes (docs/design.md, Concurrency and bounds) ---------------------
 
 def configure_onnx(p):
     p.add_argument('--frames', type=int, default=300)

@@ -17,7 +17,7 @@ __all__ = ['configure', 'run']
 
 YAW_SIGMAS = (0, 5, 10, 20, 30, 50, 60)
 PITCH_SIGMAS = (0, 3, 5, 7, 10, 20, 30)
-#: AnyVisLoc paper, aerial map, CAMP + RoMa + Top-5: A@5 loss at yaw sigma 30 and 60 (docs/design.md, Evaluation).
+#: AnyVisLoc paper, aerial map, CAMP + RoMa + Top-5: A@5 loss at yaw sigma 30 and 60 (docs/design.md, Replay and evaluation).
 PAPER_YAW_LOSS = {30: 4.1, 60: 25.7}
 
 

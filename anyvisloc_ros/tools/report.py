@@ -1,7 +1,7 @@
 """Shared report code: score each sample, summarize a run, write and plot the report.
 
 Used by ``anyvisloc evaluate`` (offline and ``--bag``), the benchmarks and the demo, so one run
-reads the same whichever command made it (docs/design.md, Evaluation).  ``summary.json`` and the
+reads the same whichever command made it (docs/design.md, Replay and evaluation).  ``summary.json`` and the
 other JSON files are strict JSON: a metric that is not a number (no fixes, no covariance) is
 ``null``, never ``NaN``.
 """

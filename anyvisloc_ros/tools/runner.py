@@ -1,5 +1,5 @@
 """Run a config over AnyVisLoc samples in this process: what ``anyvisloc evaluate`` and the
-benchmarks share besides the report (docs/design.md, Evaluation)."""
+benchmarks share besides the report (docs/design.md, Replay and evaluation)."""
 from __future__ import annotations
 
 import logging

@@ -1,4 +1,4 @@
-"""AnyVisLoc scene folders: the reference JSON and the sample NPZs (docs/design.md, AnyVisLoc format).
+"""AnyVisLoc scene folders: the reference JSON and the sample NPZs (docs/design.md, AnyVisLoc files).
 
 The files are in the scene-local frame (x east, y south, z up); what this package hands out
 (:class:`Sample.pose`) is in the ENU ``map`` frame, converted with the

@@ -1,4 +1,4 @@
-"""``Lxx_reference.json``: the scene's map modes (docs/design.md, AnyVisLoc format).
+"""``Lxx_reference.json``: the scene's map modes (docs/design.md, AnyVisLoc files).
 
 The reference keeps its scene-local coordinates (x east, y south): map pixels are a local-frame
 concept; :mod:`anyvisloc_ros.data.maps` turns a mode into a map-frame reference map.
