@@ -29,7 +29,7 @@ def bag_setup(tmp_path_factory):
     from anyvisloc_ros.data.maps import open_anyvisloc
     from anyvisloc_ros.data.synthetic.town import TownSpec, generate_town
     from anyvisloc_ros.data.synthetic.views import ViewSamplingConfig, render_views, sample_views
-    from anyvisloc_ros.tools.replay import ReplayOptions, replay
+    from anyvisloc_ros.tools.replay_writer import ReplayOptions, replay
 
     root = tmp_path_factory.mktemp('bag_eval')
     scene = generate_town(TownSpec(seed=4, size_px=800, gsd=0.5, dsm_gsd=1.0), root / 'scene')

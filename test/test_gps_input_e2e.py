@@ -44,7 +44,7 @@ def town(tmp_path_factory):
     from anyvisloc_ros.data.anyvisloc import read_reference
     from anyvisloc_ros.data.synthetic.town import TownSpec, generate_town
     from anyvisloc_ros.data.synthetic.views import ViewSamplingConfig, render_views, sample_views
-    from anyvisloc_ros.tools.replay import ReplayOptions, replay
+    from anyvisloc_ros.tools.replay_writer import ReplayOptions, replay
 
     root = tmp_path_factory.mktemp('gps_input_e2e')
     scene = generate_town(TownSpec(seed=4, size_px=800, gsd=0.5, dsm_gsd=1.0), root / 'scene')

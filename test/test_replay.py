@@ -306,7 +306,7 @@ def test_corrupt_sample_is_skipped_and_named(tmp_path, caplog):
     scene = write_scene(tmp_path / 'L01', default_poses(4))
     bad = scene / 'L01_0003.npz'
     bad.write_bytes(bad.read_bytes()[:200])          # truncated mid-archive
-    with caplog.at_level(logging.WARNING, logger='anyvisloc_ros.tools.replay'):
+    with caplog.at_level(logging.WARNING, logger='anyvisloc_ros.tools.replay_writer'):
         assert replay(scene, tmp_path / 'bag') == 0
     assert 'L01_0003' in caplog.text
     counts = {t: c for t, (_, c) in bagio.bag_topics(tmp_path / 'bag').items()}

@@ -37,7 +37,7 @@ def soak_run(tmp_path_factory):
     from anyvisloc_ros.data.synthetic.town import TownSpec, generate_town
     from anyvisloc_ros.data.synthetic.views import ViewSamplingConfig, render_views, sample_views
     from anyvisloc_ros.tools.evaluate import config_from_args
-    from anyvisloc_ros.tools.replay import ReplayOptions, replay
+    from anyvisloc_ros.tools.replay_writer import ReplayOptions, replay
 
     root = tmp_path_factory.mktemp('soak')
     scene = generate_town(TownSpec(seed=4, size_px=800, gsd=0.5, dsm_gsd=1.0), root / 'scene')

@@ -15,7 +15,7 @@ from anyvisloc_ros.data.anyvisloc import find_reference_json
 from anyvisloc_ros.data.maps import open_anyvisloc
 from anyvisloc_ros.data.synthetic.town import TownSpec, generate_town
 from anyvisloc_ros.data.synthetic.views import ViewSamplingConfig, render_views, sample_views
-from anyvisloc_ros.tools.replay import ReplayOptions, replay
+from anyvisloc_ros.tools.replay_writer import ReplayOptions, replay
 
 __all__ = ['DEMO_BAG', 'DEMO_OVERRIDES', 'ensure_scene', 'make_bag']
 
