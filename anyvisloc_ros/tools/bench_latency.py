@@ -10,13 +10,12 @@ import numpy as np
 
 from anyvisloc_ros import interfaces as itf
 from anyvisloc_ros.config import Config
-from anyvisloc_ros.core.geo import GeoAnchor
 from anyvisloc_ros.core.localizer import Frame, Prior
 from anyvisloc_ros.core.pipeline import make_localizer
 from anyvisloc_ros.data.maps import open_map
 from anyvisloc_ros.tools import demo_scene
-from anyvisloc_ros.tools.bagio import iter_frames, read_replay_info
-from anyvisloc_ros.tools.dds_eval import evaluate_bag, map_from_bag
+from anyvisloc_ros.tools.bagio import iter_frames
+from anyvisloc_ros.tools.dds_eval import bag_anchor, evaluate_bag, map_from_bag
 from anyvisloc_ros.tools.runner import config_from_args
 
 __all__ = ['configure', 'in_process_latency', 'run']
@@ -27,13 +26,7 @@ def in_process_latency(bag: Path, cfg: Config, map_path: str, mode: str = 'aeria
     accuracy, for the side-by-side comparison with the DDS figures."""
     refmap = open_map(map_path, mode)
     loc = make_localizer(refmap, cfg, progress=False)
-    anchor = refmap.anchor
-    try:
-        scenes = read_replay_info(bag).get('scenes') or []
-        if scenes and scenes[0].get('anchor'):
-            anchor = GeoAnchor.from_geo_block(scenes[0]['anchor'])
-    except Exception:  # no info topic: the map's own anchor
-        pass
+    anchor = bag_anchor(bag, refmap)
     mount = itf.default_mount()
     lat, errs = [], []
     for f in iter_frames(bag):

@@ -26,7 +26,6 @@ import importlib
 import json
 import math
 import os
-import subprocess
 import sys
 import threading
 import time
@@ -34,11 +33,12 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
-import yaml
 
 from anyvisloc_ros import interfaces as itf
-from anyvisloc_ros.config import Config, flatten
+from anyvisloc_ros.config import Config
 from anyvisloc_ros.core import memory
+from anyvisloc_ros.tools.dds_eval import (bag_anchor, is_dataset_replay, params_file, ros_env, spawn_node,
+                                          stop_nodes)
 from anyvisloc_ros.tools.soak_metrics import Sample, plot, process_probe, verdict, write_csv
 
 # Inputs first, image last: the localizer pairs each image with attitude/altitude already received.
@@ -96,28 +96,14 @@ def _set_stamp(msg, stamp_ns: int) -> None:
 # through the nodes
 
 
-def _spawn(exe: str, params: Path, env: dict, log_path: Path) -> subprocess.Popen:
-    fh = open(log_path, 'w')   # noqa: SIM115 -- the child owns it until it exits
-    return subprocess.Popen([str(Path(sys.executable).parent / exe), '--ros-args', '--params-file', str(params)],
-                            stdout=fh, stderr=subprocess.STDOUT, env=env)
-
-
 def _node_params(cfg: Config, bag: Path, map_path: str, mode: str, path: Path) -> None:
-    from anyvisloc_ros.tools.bagio import read_replay_info
-    try:
-        independent = read_replay_info(bag).get('tool') == 'anyvisloc replay'
-    except Exception:  # noqa: BLE001 -- a flight bag without replay info
-        independent = False
-    flat = flatten(cfg)
     common = {'map_path': str(map_path), 'map_mode': mode}
     loc = {**common, 'publish_no_fix': True}
-    if independent:
+    if is_dataset_replay(bag):
         # The replayer's views are independent samples, not a trajectory: the jump gate would
         # reject every other frame (the evaluator resets the localizer per sample likewise).
         loc['localizer.gates.max_speed_mps'] = 1e6
-    body = {'gallery': {'ros__parameters': {**flat, **common}},
-            'localizer': {'ros__parameters': {**flat, **loc}}}
-    path.write_text(yaml.safe_dump(body, sort_keys=False))
+    params_file(cfg, {'gallery': common, 'localizer': loc}, path)
 
 
 class _Listener:
@@ -169,15 +155,12 @@ def soak(bag: Path, cfg: Config, out: Path, *, map_path: str, mode: str = 'aeria
 
     out.mkdir(parents=True, exist_ok=True)
     frames, types = load_frames(bag)
-    env = dict(os.environ)
-    env.setdefault('ROS_DOMAIN_ID', str(100 + os.getpid() % 100))
-    env.setdefault('ROS_AUTOMATIC_DISCOVERY_RANGE', 'LOCALHOST')
-    os.environ.update({k: env[k] for k in ('ROS_DOMAIN_ID', 'ROS_AUTOMATIC_DISCOVERY_RANGE')})
+    env = ros_env()
     loc_env = {**env, **(node_env or {})}
     params = out / 'nodes_params.yaml'
     _node_params(cfg, bag, map_path, mode, params)
-    procs = [_spawn('gallery', params, env, out / 'gallery_node.log'),
-             _spawn('localizer', params, loc_env, out / 'localizer_node.log')]
+    procs = [spawn_node('gallery', params, env, out / 'gallery_node.log'),
+             spawn_node('localizer', params, loc_env, out / 'localizer_node.log')]
     localizer_pid = procs[1].pid
     rclpy.init()
     node = Node('anyvisloc_soak_player')
@@ -218,13 +201,7 @@ def soak(bag: Path, cfg: Config, out: Path, *, map_path: str, mode: str = 'aeria
         time.sleep(max(0.0, sample_s - (time.perf_counter() - start) % sample_s) + 0.5)
     finally:
         stop.set()
-        for p in procs:
-            p.terminate()
-        for p in procs:
-            try:
-                p.wait(10)
-            except subprocess.TimeoutExpired:
-                p.kill()
+        stop_nodes(procs)
         node.destroy_node()
         rclpy.shutdown()
     write_csv(samples, out / 'soak.csv')
@@ -276,22 +253,15 @@ def _sample(pid: int, listener: _Listener, t: float) -> Sample:
 def soak_in_process(bag: Path, cfg: Config, out: Path, *, map_path: str, mode: str = 'aerial',
                     minutes: float = 5.0, sample_s: float = 10.0, progress: bool = True) -> list[Sample]:
     """The same loop through the core in this process (no DDS); samples this process."""
-    from anyvisloc_ros.core.geo import GeoAnchor
     from anyvisloc_ros.core.localizer import Frame, Prior
     from anyvisloc_ros.core.pipeline import make_localizer
     from anyvisloc_ros.data.maps import open_map
-    from anyvisloc_ros.tools.bagio import iter_frames, read_replay_info
+    from anyvisloc_ros.tools.bagio import iter_frames
 
     out.mkdir(parents=True, exist_ok=True)
     refmap = open_map(map_path, mode)
     loc = make_localizer(refmap, cfg, progress=False)
-    anchor = refmap.anchor
-    try:
-        scenes = read_replay_info(bag).get('scenes') or []
-        if scenes and scenes[0].get('anchor'):
-            anchor = GeoAnchor.from_geo_block(scenes[0]['anchor'])
-    except Exception:  # noqa: BLE001 -- no info topic: the map's own anchor
-        pass
+    anchor = bag_anchor(bag, refmap)
     frames = [f for f in iter_frames(bag) if f.image is not None and f.camera is not None
               and f.imu_R is not None and f.altitude is not None]
     mount = itf.default_mount()

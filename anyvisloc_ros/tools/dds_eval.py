@@ -23,11 +23,13 @@ import yaml
 from anyvisloc_ros import interfaces as itf
 from anyvisloc_ros.config import Config, flatten
 from anyvisloc_ros.core.camera import R_to_attitude
+from anyvisloc_ros.core.geo import GeoAnchor
 from anyvisloc_ros.data.maps import open_map
 from anyvisloc_ros.tools.bagio import pose_stamped_to_pose, read_replay_info
 from anyvisloc_ros.tools.report import SampleRecord, summarize, write_report
 
-__all__ = ['evaluate_bag', 'map_from_bag']
+__all__ = ['bag_anchor', 'evaluate_bag', 'is_dataset_replay', 'map_from_bag', 'params_file', 'ros_env',
+           'spawn_node', 'stop_nodes']
 
 # Inputs first, image last: the localizer syncs each image with attitude/altitude already received.
 _ORDER = {itf.TOPIC_CAMERA_INFO: 0, itf.TOPIC_IMU: 1, itf.TOPIC_ALTITUDE: 2, itf.TOPIC_IMAGE_RAW: 3,
@@ -77,17 +79,50 @@ def _message_class(msgtype: str):
     return getattr(importlib.import_module(f"{pkg}.msg"), name)
 
 
-def _params_file(cfg: Config, node_params: dict, path: Path):
+def params_file(cfg: Config, node_params: dict, path: Path):
+    """One params file for both nodes: the config tree plus each node's own values."""
     flat = {k: v for k, v in flatten(cfg).items()}
     body = {name: {'ros__parameters': {**flat, **node_params.get(name, {})}} for name in ('gallery', 'localizer')}
     path.write_text(yaml.safe_dump(body, sort_keys=False))
 
 
-def _spawn(exe: str, params: Path, env: dict, log_path: Path) -> subprocess.Popen:
-    bindir = Path(sys.executable).parent
-    fh = open(log_path, 'w')
-    return subprocess.Popen([str(bindir / exe), '--ros-args', '--params-file', str(params)], stdout=fh,
-                            stderr=subprocess.STDOUT, env=env)
+def ros_env() -> dict:
+    """The environment for the nodes: a domain of this process's own, discovery on loopback only
+    (also set here, so this process's own rclpy node joins the same domain)."""
+    env = dict(os.environ)
+    env.setdefault('ROS_DOMAIN_ID', str(100 + os.getpid() % 100))
+    env.setdefault('ROS_AUTOMATIC_DISCOVERY_RANGE', 'LOCALHOST')
+    os.environ.update({k: env[k] for k in ('ROS_DOMAIN_ID', 'ROS_AUTOMATIC_DISCOVERY_RANGE')})
+    return env
+
+
+def spawn_node(exe: str, params: Path, env: dict, log_path: Path) -> subprocess.Popen:
+    """Start a node's console script (``gallery`` / ``localizer``) from this interpreter's venv."""
+    fh = open(log_path, 'w')   # noqa: SIM115 -- the child owns it until it exits
+    return subprocess.Popen([str(Path(sys.executable).parent / exe), '--ros-args', '--params-file', str(params)],
+                            stdout=fh, stderr=subprocess.STDOUT, env=env)
+
+
+def stop_nodes(procs: list[subprocess.Popen]):
+    """SIGTERM every node, then wait for each (killing one that does not stop in 10 s)."""
+    for p in procs:
+        p.terminate()
+    for p in procs:
+        try:
+            p.wait(10)
+        except subprocess.TimeoutExpired:
+            p.kill()
+
+
+def bag_anchor(bag: Path, refmap):
+    """The geo anchor the replayer wrote into the bag's info topic, else the map's own."""
+    try:
+        scenes = read_replay_info(bag).get('scenes') or []
+        if scenes and scenes[0].get('anchor'):
+            return GeoAnchor.from_geo_block(scenes[0]['anchor'])
+    except Exception:  # noqa: BLE001 -- no info topic: the map's own anchor
+        pass
+    return refmap.anchor
 
 
 def evaluate_bag(bag: Path, cfg: Config, out: Path, *, map_path: str, mode: str = 'aerial', rate: str = 'max',
@@ -103,13 +138,10 @@ def evaluate_bag(bag: Path, cfg: Config, out: Path, *, map_path: str, mode: str 
     out.mkdir(parents=True, exist_ok=True)
     samples, types, raw_images = _load_samples(bag)
     if independent_samples is None:
-        independent_samples = _is_dataset_replay(bag)
+        independent_samples = is_dataset_replay(bag)
     if not samples:
         raise ValueError(f"{bag}: no input messages")
-    env = dict(os.environ)
-    env.setdefault('ROS_DOMAIN_ID', str(100 + os.getpid() % 100))
-    env.setdefault('ROS_AUTOMATIC_DISCOVERY_RANGE', 'LOCALHOST')
-    os.environ.update({k: env[k] for k in ('ROS_DOMAIN_ID', 'ROS_AUTOMATIC_DISCOVERY_RANGE')})
+    env = ros_env()
     node_params = {'gallery': {'map_path': str(map_path), 'map_mode': mode},
                    'localizer': {'map_path': str(map_path), 'map_mode': mode, 'publish_no_fix': True,
                                  'image_transport': 'raw' if raw_images else 'compressed',
@@ -119,9 +151,9 @@ def evaluate_bag(bag: Path, cfg: Config, out: Path, *, map_path: str, mode: str 
         # reject every other frame.  The offline evaluator likewise resets the localizer per sample.
         node_params['localizer']['localizer.gates.max_speed_mps'] = 1e6
     params = out / 'nodes_params.yaml'
-    _params_file(cfg, node_params, params)
-    procs = [_spawn('gallery', params, env, out / 'gallery_node.log'),
-             _spawn('localizer', params, env, out / 'localizer_node.log')]
+    params_file(cfg, node_params, params)
+    procs = [spawn_node('gallery', params, env, out / 'gallery_node.log'),
+             spawn_node('localizer', params, env, out / 'localizer_node.log')]
     rclpy.init()
     node = Node('anyvisloc_bag_player')
     pubs = {t: node.create_publisher(_message_class(mt), t, QoSProfile(depth=50, reliability=ReliabilityPolicy.RELIABLE))
@@ -186,13 +218,7 @@ def evaluate_bag(bag: Path, cfg: Config, out: Path, *, map_path: str, mode: str 
         with lock:  # let the last answers arrive
             lock.wait_for(lambda: all(s.stamp_ns in answers for s in samples), timeout=answer_timeout_s)
     finally:
-        for p in procs:
-            p.terminate()
-        for p in procs:
-            try:
-                p.wait(10)
-            except subprocess.TimeoutExpired:
-                p.kill()
+        stop_nodes(procs)
         node.destroy_node()
         rclpy.shutdown()
 
@@ -253,7 +279,7 @@ def evaluate_bag(bag: Path, cfg: Config, out: Path, *, map_path: str, mode: str 
     return summary
 
 
-def _is_dataset_replay(bag: Path) -> bool:
+def is_dataset_replay(bag: Path) -> bool:
     """Bags written by ``anyvisloc replay`` hold independent AnyVisLoc samples, not a trajectory."""
     try:
         return read_replay_info(bag).get('tool') == 'anyvisloc replay'
