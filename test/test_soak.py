@@ -33,7 +33,7 @@ def soak_run(tmp_path_factory):
             raise ModelError('no effnet_lite0_gem in the manifest')
     except ModelError as e:
         pytest.skip(f"the global descriptor model is missing ({e}); run `anyvisloc export-models`")
-    from anyvisloc_ros.core.refmap import ReferenceMap
+    from anyvisloc_ros.data.maps import open_anyvisloc
     from anyvisloc_ros.data.synthetic.town import TownSpec, generate_town
     from anyvisloc_ros.data.synthetic.views import ViewSamplingConfig, render_views, sample_views
     from anyvisloc_ros.tools.evaluate import config_from_args
@@ -41,7 +41,7 @@ def soak_run(tmp_path_factory):
 
     root = tmp_path_factory.mktemp('soak')
     scene = generate_town(TownSpec(seed=4, size_px=800, gsd=0.5, dsm_gsd=1.0), root / 'scene')
-    refmap = ReferenceMap.open_anyvisloc(scene, 'aerial')
+    refmap = open_anyvisloc(scene, 'aerial')
     views = sample_views(refmap, ViewSamplingConfig(n=4, seed=3, altitude_range=(100.0, 140.0),
                                                     pitch_range=(60.0, 90.0), width=480, height=360))
     samples = root / 'views'
