@@ -16,6 +16,7 @@ COMMANDS = {
     'export-models': ('anyvisloc_ros.tools.export_models', 'export the ONNX models from PyPI weights'),
     'replay': ('anyvisloc_ros.tools.replay', 'convert AnyVisLoc scenes to an MCAP bag'),
     'evaluate': ('anyvisloc_ros.tools.evaluate', 'localize every sample and score it'),
+    'sweep': ('anyvisloc_ros.tools.sweep', 'run a grid of config overrides over the same samples, one table'),
     'calibrate': ('anyvisloc_ros.tools.calibrate', 'refit a covariance-model term on an evaluation run'),
     'bench': ('anyvisloc_ros.tools.bench', 'benchmarks (models, localizer, prior noise)'),
     'demo': ('anyvisloc_ros.tools.demo', 'run the main job on the embedded demo scene'),

@@ -45,9 +45,11 @@ class PriorNoise:
         if isinstance(self.seed, bool) or not isinstance(self.seed, (int, np.integer)):
             raise ConfigError(f"prior noise seed: must be an integer, got {self.seed!r}")
 
-    def rng(self) -> np.random.Generator:
-        """A fresh generator: every scene draws the same noise sequence."""
-        return np.random.default_rng(self.seed)
+    def rng(self, index: int | None = None) -> np.random.Generator:
+        """A fresh generator.  With ``index`` (the sample's place in its scene) it is that sample's
+        own, so a sample draws the same noise whichever worker runs it, in whatever order, and when
+        a run resumes; without, one sequence for the caller to draw from."""
+        return np.random.default_rng(self.seed if index is None else (self.seed, index))
 
 
 def make_prior(sample: Sample, refmap: ReferenceMap, noise: PriorNoise, rng: np.random.Generator,

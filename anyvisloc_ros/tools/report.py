@@ -23,7 +23,8 @@ from anyvisloc_ros.core.localizer import Localizer, Result
 from anyvisloc_ros.core.refmap import ReferenceMap
 from anyvisloc_ros.data.anyvisloc import Sample
 
-__all__ = ['CHI2_2DOF_2SIGMA', 'PITCH_BANDS', 'SampleRecord', 'compare_table', 'json_text', 'plot_report',
+__all__ = ['CHI2_2DOF_2SIGMA', 'PITCH_BANDS', 'SampleRecord', 'compare_csv', 'compare_rows', 'compare_table',
+           'json_text', 'plot_report',
            'print_summary', 'score_sample', 'strict_json', 'summarize', 'view_centre', 'write_json', 'write_report']
 
 log = logging.getLogger(__name__)
@@ -311,22 +312,38 @@ def plot_report(out_dir: Path, records: list[SampleRecord], refmap: ReferenceMap
     plt.close(fig)
 
 
-def compare_table(a: dict, b: dict) -> str:
-    """Two summaries side by side as a markdown table."""
-    rows = [('A@1m', 'accuracy'), ('A@5m', 'accuracy'), ('A@10m', 'accuracy'), ('A@20m', 'accuracy')]
-    lines = [f"| metric | {a['name']} | {b['name']} |", "|---|---|---|"]
-    for key, grp in rows:
-        lines.append(f"| {key} (FIX) | {a[grp][key]*100:.1f} | {b[grp][key]*100:.1f} |")
-        lines.append(f"| {key} (ungated) | {a['accuracy_ungated'][key]*100:.1f} | "
-                     f"{b['accuracy_ungated'][key]*100:.1f} |")
+def compare_rows(summaries: list[dict]) -> list[tuple[str, str, list]]:
+    """The comparison of ``summaries``: (metric, number format, one value per summary) rows.
+    Accuracies are in percent."""
+    getters = [('samples', 'd', lambda s: s['samples']), ('fixes', 'd', lambda s: s['fixes'])]
+    for key in ('A@1m', 'A@5m', 'A@10m', 'A@20m'):
+        getters.append((f"{key} (FIX)", '.1f', lambda s, k=key: s['accuracy'][k] * 100))
+        getters.append((f"{key} (ungated)", '.1f', lambda s, k=key: s['accuracy_ungated'][k] * 100))
     for band in ('pitch>=45', 'pitch20-45', 'pitch<60'):
-        lines.append(f"| A@5m {band} (FIX) | {a['bands'][band]['accuracy']['A@5m']*100:.1f} | "
-                     f"{b['bands'][band]['accuracy']['A@5m']*100:.1f} |")
+        getters.append((f"A@5m {band} (FIX)", '.1f', lambda s, b=band: s['bands'][b]['accuracy']['A@5m'] * 100))
     for key in ('R@1', 'R@5', 'PDM@1', 'median_error_m'):
-        lines.append(f"| {key} | {a[key]:.3f} | {b[key]:.3f} |")
-    lines.append(f"| total ms p50 | {a['timing_ms'].get('total', {}).get('p50', float('nan')):.0f} | "
-                 f"{b['timing_ms'].get('total', {}).get('p50', float('nan')):.0f} |")
+        getters.append((key, '.3f', lambda s, k=key: s[k]))
+    getters.append(('total ms p50', '.0f', lambda s: s['timing_ms'].get('total', {}).get('p50', float('nan'))))
+    return [(label, fmt, [get(s) for s in summaries]) for label, fmt, get in getters]
+
+
+def compare_table(*summaries: dict) -> str:
+    """Summaries side by side as a markdown table, one column each (``evaluate --compare``: two;
+    ``sweep``: one per run)."""
+    lines = ['| metric | ' + ' | '.join(s['name'] for s in summaries) + ' |',
+             '|---|' + '---|' * len(summaries)]
+    for label, fmt, values in compare_rows(list(summaries)):
+        lines.append(f"| {label} | " + ' | '.join(format(v, fmt) for v in values) + ' |')
     return '\n'.join(lines) + '\n'
+
+
+def compare_csv(path: Path, summaries: list[dict]) -> None:
+    """The rows of :func:`compare_table` as CSV, unrounded (empty cell: not a number)."""
+    with open(path, 'w', newline='') as fh:
+        w = csv.writer(fh)
+        w.writerow(['metric'] + [s['name'] for s in summaries])
+        for label, _, values in compare_rows(summaries):
+            w.writerow([label] + ['' if isinstance(v, float) and not math.isfinite(v) else v for v in values])
 
 
 def print_summary(s: dict):
