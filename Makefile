@@ -5,7 +5,7 @@ VENV ?= .venv
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed-stamp
 
-.PHONY: demo test test-all models bench clean
+.PHONY: demo test test-all test-scale-deps models bench clean
 
 $(STAMP): setup.py package.xml
 	$(PYTHON) -m venv $(VENV)
@@ -23,6 +23,11 @@ demo: models
 test: models
 	$(VENV)/bin/lint-imports
 	$(PY) -m pytest -q -m "not slow" test
+
+# The optional Ray extra (anyvisloc evaluate/sweep --ray); `make test` runs its tests when it is
+# installed and skips them, saying so, when not.  CI installs it (.ci/run).
+test-scale-deps: $(STAMP)
+	$(PY) -m pip install --quiet -e '.[scale]'
 
 test-all: models
 	$(PY) -m pytest -q test

@@ -85,33 +85,45 @@ class RayPool:
         import ray  # noqa: PLC0415 - optional dependency
 
         self._ray = ray
-        self._owns = not ray.is_initialized()
-        if self._owns:
-            kw = {'include_dashboard': False, 'log_to_driver': False}
-            if address is None:
-                ray.init(address='local', num_cpus=local_cpus, object_store_memory=LOCAL_OBJECT_STORE_BYTES, **kw)
-            else:
-                ray.init(address=address, **kw)
+        self._address = address
+        self._local_cpus = local_cpus
+        self._owns = False
         self.worker_cpus = worker_cpus
-        self.workers = workers or max(1, int(ray.cluster_resources().get('CPU', 1) // worker_cpus))
+        self.workers = workers
         self._actor_cls = ray.remote(SampleActor).options(num_cpus=worker_cpus, max_restarts=0, max_task_retries=0)
         self._args = None
         self.actors: list = []
         self._pids: list = []
 
+    def _connect(self) -> None:
+        """Start or join Ray on the first run that has samples to do (a fully resumed run needs none)."""
+        ray = self._ray
+        if not ray.is_initialized():
+            kw = {'include_dashboard': False, 'log_to_driver': False}
+            if self._address is None:
+                ray.init(address='local', num_cpus=self._local_cpus, object_store_memory=LOCAL_OBJECT_STORE_BYTES,
+                         **kw)
+            else:
+                ray.init(address=self._address, **kw)
+            self._owns = True
+        if self.workers is None:
+            self.workers = max(1, int(ray.cluster_resources().get('CPU', 1) // self.worker_cpus))
+
     @property
     def worker_pids(self) -> list[int]:
         """Process id of each worker (slot order), for logs and for tests that kill one; waits
         for a replacement worker to start."""
-        return self._ray.get(self._pids)
+        return self._ray.get(self._pids) if self._pids else []
 
     def start(self, cfg: Config, opts: RunOptions, scene_dirs, progress: bool = True) -> dict:
         """Build the galleries, then start the actors of one config -> map key -> refmap."""
         self.stop()
+        self._connect()
         maps = prepare_galleries(cfg, opts, scene_dirs, progress)
         self._args = (cfg, opts)
-        self.actors = [self._actor_cls.remote(cfg, opts) for _ in range(self.workers)]
-        self._pids = [a.pid.remote() for a in self.actors]
+        actors = [self._actor_cls.remote(cfg, opts) for _ in range(self.workers)]
+        self._pids = [a.pid.remote() for a in actors]
+        self.actors = actors
         log.info("Ray: %d workers of %g CPU (pids %s)", self.workers, self.worker_cpus, self.worker_pids)
         return maps
 
@@ -171,3 +183,4 @@ class RayPool:
         self.stop()
         if self._owns:
             self._ray.shutdown()
+            self._owns = False

@@ -33,6 +33,7 @@ from pathlib import Path
 import yaml
 
 from anyvisloc_ros import config
+from anyvisloc_ros.config import Config
 from anyvisloc_ros.errors import AnyVisLocError, ConfigError
 from anyvisloc_ros.tools.evaljob import RunSpec, add_run_arguments, default_out, evaluate_runs, open_pool, run_options
 from anyvisloc_ros.tools.runner import collect_sample_paths, config_from_args
@@ -73,6 +74,13 @@ def _safe_name(name: str) -> str:
     return re.sub(r'[^A-Za-z0-9._=,+-]', '_', name)
 
 
+def _config(path: Path, where: str, preset, cfg_path, sets) -> Config:
+    try:
+        return config_from_args(preset, cfg_path, sets)
+    except (ConfigError, config.ConfigError) as e:  # config.ConfigError until config.py takes errors.ConfigError
+        raise ConfigError(f"{path} [{where}]: {e}") from None
+
+
 def read_grid(path) -> tuple[list[RunSpec], Path | None]:
     """The runs a grid file names, and its scenes (None if it names none)."""
     path = Path(path)
@@ -95,15 +103,15 @@ def read_grid(path) -> tuple[list[RunSpec], Path | None]:
             combo = dict(zip(keys, values))
             preset = combo.pop('preset', base.get('preset'))
             name = ','.join(f"{k}={v}" for k, v in zip(keys, values))
-            specs.append(RunSpec(_safe_name(name), config_from_args(
-                preset, base_cfg, base_sets + _sets(path, 'grid', combo))))
+            specs.append(RunSpec(_safe_name(name), _config(path, name, preset, base_cfg,
+                                                           base_sets + _sets(path, 'grid', combo))))
     for i, entry in enumerate(doc.get('runs') or []):
         entry = _run_entry(path, f"runs[{i}]", entry, _RUN)
         if not entry.get('name'):
             raise ConfigError(f"{path} [runs[{i}].name]: each listed run needs a name")
         cfg_path = str(here / entry['config']) if entry.get('config') else base_cfg
-        specs.append(RunSpec(_safe_name(str(entry['name'])), config_from_args(
-            entry.get('preset', base.get('preset')), cfg_path,
+        specs.append(RunSpec(_safe_name(str(entry['name'])), _config(
+            path, f"runs[{i}]", entry.get('preset', base.get('preset')), cfg_path,
             base_sets + _sets(path, f"runs[{i}]", entry.get('set')))))
     if not specs:
         raise ConfigError(f"{path}: names no runs (give grid: and/or runs:)")
