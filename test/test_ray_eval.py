@@ -193,3 +193,37 @@ def test_a_killed_worker_has_its_samples_retried(scene, serial, ray_local):
     for f in retried:
         assert f['attempts'] >= 2 and f['sample_id'].startswith('L01_')
     assert {f['sample'] for f in retried} == {json.loads(x)['sample'] for x in lines if json.loads(x)['attempts'] > 1}
+
+
+def test_each_sample_has_its_own_prior_noise():
+    """A sample's noise depends on the seed and its place in its scene, not on what ran before."""
+    from anyvisloc_ros.data.priors import PriorNoise
+    noise = PriorNoise(yaw_deg=5.0, seed=1)
+    draws = {i: noise.rng(i).normal(size=3).tolist() for i in range(4)}
+    assert [noise.rng(i).normal(size=3).tolist() for i in (3, 1, 0, 2)] == [draws[i] for i in (3, 1, 0, 2)]
+    assert len({tuple(v) for v in draws.values()}) == 4
+    assert PriorNoise(yaw_deg=5.0, seed=2).rng(0).normal(size=3).tolist() != draws[0]
+
+
+def test_a_checkpoint_record_reads_back_bit_for_bit():
+    import math
+    from dataclasses import asdict
+
+    import numpy as np
+
+    from anyvisloc_ros.tools.checkpoint import record_from_json, record_to_json
+    from anyvisloc_ros.tools.report import SampleRecord, json_text
+    rec = SampleRecord(sample_id='L01_0007', scene='L01', status='NO_FIX', reason='few_inliers', detail='12 < 35',
+                       error_m=math.inf, error_ungated_m=0.1 + 0.2, pred_x=np.float64(1 / 3), pred_y=-math.inf,
+                       true_x=2.5, true_y=-7.25, altitude_m=120.0, pitch_deg=61.0, yaw_deg=359.9, n_inliers=np.int64(12),
+                       n_matches=40, reproj_rms=math.nan, sigma_xy_m=3.0, mahalanobis2=math.nan, level=2,
+                       retrieved_all=True, timings_ms={'total': 251.125, 'pnp': 1e-9})
+    text = json_text(record_to_json(rec), indent=None)
+    assert 'NaN' not in text and 'Infinity' not in text   # strict JSON
+    back = record_from_json(json.loads(text))
+    for name, value in asdict(rec).items():
+        got = getattr(back, name)
+        assert got == value or (math.isnan(got) and math.isnan(value)), name
+        assert type(got) is type(value.item() if isinstance(value, np.generic) else value), name
+    assert back.error_m == math.inf and back.pred_y == -math.inf and math.isnan(back.reproj_rms)
+    assert back.error_ungated_m == 0.1 + 0.2 and back.n_inliers == 12 and back.retrieved_all is True

@@ -127,7 +127,7 @@ def evaluate_run(spec: RunSpec, scenes, out_dir: Path, opts: RunOptions, pool: R
     refmap = None
     if jobs:
         map_key = (str(resolve_map(jobs[-1].scene_dir, opts.map_arg)), opts.mode)
-        refmap = maps.get(map_key) or open_map(*map_key)
+        refmap = maps[map_key] if map_key in maps else open_map(*map_key)
     write_report(out_dir, records, summary, refmap, bad + retried)
     return summary
 

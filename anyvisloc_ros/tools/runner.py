@@ -86,8 +86,8 @@ class SampleJob:
 
     @property
     def key(self) -> str:
-        """What names the sample in a checkpoint."""
-        return str(self.path)
+        """What names the sample in a checkpoint (absolute, so a rerun from another folder matches)."""
+        return str(self.path.absolute())
 
 
 @dataclass
