@@ -2,8 +2,8 @@
 (docs/design.md, Evaluation).
 
 Each actor wraps one :class:`~anyvisloc_ros.tools.runner.SampleWorker`, so it loads the models and
-each scene's gallery once.  The galleries are built here, in the driver, before any actor starts:
-the actors then load the cache file (``gallery.cache_dir``, or the map folder's cache, must be a
+each scene's gallery once.  The galleries are built first, one Ray task per map, before any actor
+starts: the actors then load the cache file (``gallery.cache_dir``, or the map folder's cache, must be a
 path every node reads).  Sample files are read by the actors from their paths, so the scenes
 must be on storage every node sees, as the package and its models must be installed on each.
 
@@ -26,7 +26,7 @@ from anyvisloc_ros.core.pipeline import make_gallery
 from anyvisloc_ros.data.maps import open_map, resolve_map
 from anyvisloc_ros.tools.runner import Outcome, RunOptions, SampleJob, SampleWorker
 
-__all__ = ['INSTALL_HINT', 'MAX_ATTEMPTS', 'RayPool', 'SampleActor', 'prepare_galleries', 'ray_installed']
+__all__ = ['DEPTH', 'INSTALL_HINT', 'MAX_ATTEMPTS', 'RayPool', 'SampleActor', 'build_gallery_cache', 'ray_installed']
 
 log = logging.getLogger(__name__)
 
@@ -47,16 +47,10 @@ def ray_installed() -> bool:
     return True
 
 
-def prepare_galleries(cfg: Config, opts: RunOptions, scene_dirs, progress: bool = True) -> dict:
-    """Build (or check) each scene map's gallery cache once, here -> map key -> refmap."""
-    maps = {}
-    for scene_dir in scene_dirs:
-        map_path = resolve_map(scene_dir, opts.map_arg)
-        key = (str(map_path), opts.mode)
-        if key not in maps:
-            maps[key] = open_map(map_path, opts.mode)
-            make_gallery(maps[key], cfg, progress=progress)
-    return maps
+def build_gallery_cache(cfg: Config, mode: str, map_path: str) -> int:
+    """Build (or check) one map's gallery cache -> its tile count; a Ray task in :meth:`RayPool.start`."""
+    logging.basicConfig(level=logging.INFO, format='%(levelname)s %(name)s: %(message)s')
+    return len(make_gallery(open_map(map_path, mode), cfg, progress=False))
 
 
 class SampleActor:
@@ -117,9 +111,18 @@ class RayPool:
 
     def start(self, cfg: Config, opts: RunOptions, scene_dirs, progress: bool = True) -> dict:
         """Build the galleries, then start the actors of one config -> map key -> refmap."""
+        from tqdm import tqdm  # noqa: PLC0415 - progress bars only where a run shows them
+
         self.stop()
         self._connect()
-        maps = prepare_galleries(cfg, opts, scene_dirs, progress)
+        keys = sorted({(str(resolve_map(d, opts.map_arg)), opts.mode) for d in scene_dirs})
+        # One task per map, all at once: a many-scene job builds its galleries in parallel.
+        build = self._ray.remote(build_gallery_cache).options(num_cpus=self.worker_cpus)
+        refs = [build.remote(cfg, mode, path) for path, mode in keys]
+        log.info("Ray: checking (building where missing) the gallery caches of %d maps", len(refs))
+        for ref in tqdm(refs, desc='galleries', unit='map', disable=not progress or len(refs) < 2):
+            self._ray.get(ref)
+        maps = {key: open_map(*key) for key in keys}
         self._args = (cfg, opts)
         actors = [self._actor_cls.remote(cfg, opts) for _ in range(self.workers)]
         self._pids = [a.pid.remote() for a in actors]
