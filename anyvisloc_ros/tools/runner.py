@@ -111,20 +111,25 @@ def plan_jobs(scenes) -> list[SampleJob]:
 
 
 class SampleWorker:
-    """Localizes and scores single samples with one config.  Each map's localizer (models and
-    gallery) is made once, on the map's first sample; ``localizers`` (map key -> (refmap,
-    Localizer)) lets a caller share them between workers of several runs."""
+    """Localizes and scores single samples with one config.  A map's localizer (models and
+    gallery) is made on its first sample and kept while the samples are of that map: jobs come
+    scene by scene, and a gallery can be a gigabyte, so only the current one stays in memory.
+    ``localizers`` (map key -> (refmap, Localizer)), a caller's dict, keeps every map's instead,
+    for a caller that runs one config many times (the prior-noise study)."""
 
     def __init__(self, cfg: Config, opts: RunOptions, *, progress: bool = False, localizers: dict | None = None):
         self.cfg = cfg
         self.opts = opts
         self.progress = progress
+        self._keep_all = localizers is not None
         self.localizers = {} if localizers is None else localizers
 
     def localizer(self, scene_dir: Path) -> tuple[ReferenceMap, Localizer]:
         map_path = resolve_map(Path(scene_dir), self.opts.map_arg)
         key = (str(map_path), self.opts.mode)
         if key not in self.localizers:
+            if not self._keep_all:
+                self.localizers.clear()
             t0 = time.perf_counter()
             refmap = open_map(map_path, self.opts.mode)
             loc = make_localizer(refmap, self.cfg, progress=self.progress)
