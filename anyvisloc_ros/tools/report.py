@@ -313,18 +313,23 @@ def plot_report(out_dir: Path, records: list[SampleRecord], refmap: ReferenceMap
 
 
 def compare_rows(summaries: list[dict]) -> list[tuple[str, str, list]]:
-    """The comparison of ``summaries``: (metric, number format, one value per summary) rows.
+    """The comparison of ``summaries`` (in memory, or read back from summary.json, where a metric
+    that is not a number is null): (metric, number format, one value per summary) rows.
     Accuracies are in percent."""
-    getters = [('samples', 'd', lambda s: s['samples']), ('fixes', 'd', lambda s: s['fixes'])]
+    getters = [('samples', 'd', 1, lambda s: s['samples']), ('fixes', 'd', 1, lambda s: s['fixes'])]
     for key in ('A@1m', 'A@5m', 'A@10m', 'A@20m'):
-        getters.append((f"{key} (FIX)", '.1f', lambda s, k=key: s['accuracy'][k] * 100))
-        getters.append((f"{key} (ungated)", '.1f', lambda s, k=key: s['accuracy_ungated'][k] * 100))
+        getters.append((f"{key} (FIX)", '.1f', 100, lambda s, k=key: s['accuracy'][k]))
+        getters.append((f"{key} (ungated)", '.1f', 100, lambda s, k=key: s['accuracy_ungated'][k]))
     for band in ('pitch>=45', 'pitch20-45', 'pitch<60'):
-        getters.append((f"A@5m {band} (FIX)", '.1f', lambda s, b=band: s['bands'][b]['accuracy']['A@5m'] * 100))
+        getters.append((f"A@5m {band} (FIX)", '.1f', 100, lambda s, b=band: s['bands'][b]['accuracy']['A@5m']))
     for key in ('R@1', 'R@5', 'PDM@1', 'median_error_m'):
-        getters.append((key, '.3f', lambda s, k=key: s[k]))
-    getters.append(('total ms p50', '.0f', lambda s: s['timing_ms'].get('total', {}).get('p50', float('nan'))))
-    return [(label, fmt, [get(s) for s in summaries]) for label, fmt, get in getters]
+        getters.append((key, '.3f', 1, lambda s, k=key: s[k]))
+    getters.append(('total ms p50', '.0f', 1, lambda s: s['timing_ms'].get('total', {}).get('p50', float('nan'))))
+    rows = []
+    for label, fmt, scale, get in getters:
+        values = [get(s) for s in summaries]
+        rows.append((label, fmt, [float('nan') if v is None else v * scale for v in values]))
+    return rows
 
 
 def compare_table(*summaries: dict) -> str:
