@@ -5,7 +5,7 @@ VENV ?= .venv
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed-stamp
 
-.PHONY: demo test test-all models geoid bench clean
+.PHONY: demo test test-all test-scale-deps models geoid bench clean
 
 $(STAMP): setup.py package.xml
 	$(PYTHON) -m venv $(VENV)
@@ -29,12 +29,17 @@ geoid:
 		echo "note: $(GEOID_GRID) is missing; install it with: sudo apt-get install proj-data"; \
 	fi
 
-demo: models
+demo: models geoid
 	$(VENV)/bin/anyvisloc demo
 
 test: models geoid
 	$(VENV)/bin/lint-imports
 	$(PY) -m pytest -q -m "not slow" test
+
+# The optional Ray extra (anyvisloc evaluate/sweep --ray); `make test` runs its tests when it is
+# installed and skips them, saying so, when not.  CI installs it (.ci/run).
+test-scale-deps: $(STAMP)
+	$(PY) -m pip install --quiet -e '.[scale]'
 
 test-all: models geoid
 	$(PY) -m pytest -q test

@@ -22,6 +22,7 @@ BENCHMARKS: dict[str, tuple[str, str]] = {
     'onnx-memory': ('anyvisloc_ros.tools.bench_gallery:onnx', 'onnxruntime memory over hundreds of input shapes'),
     'latency': ('anyvisloc_ros.tools.bench_latency', 'per-frame latency over DDS beside in-process, same frames'),
     'soak': ('anyvisloc_ros.tools.bench_soak', 'a bag looped through the real nodes: RSS, fds, threads, latency'),
+    'ray-overhead': ('anyvisloc_ros.tools.bench_ray', 'what Ray adds per sample of evaluate --ray (no localization)'),
 }
 
 
