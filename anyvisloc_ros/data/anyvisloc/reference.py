@@ -75,20 +75,29 @@ _MODE_KEYS = ('map_path', 'dsm_path', 'map_resolution', 'dsm_resolution', 'map_o
               'dsm_origin_local')
 
 
-def _pair(path, data: dict, key: str, default=None) -> tuple[float, float]:
+def _is_number(v) -> bool:
+    return isinstance(v, (int, float)) and not isinstance(v, bool)
+
+
+def _short(v) -> str:
+    r = repr(v)
+    return r if len(r) <= 80 else r[:77] + '...'
+
+
+def _pair(path, data: dict, where: str, key: str, default=None) -> tuple[float, float]:
+    field_name = f"{where}.{key}"
     if key not in data:
         if default is not None:
             return default
-        raise AnyVisLocFormatError(path, key, "missing key")
+        raise AnyVisLocFormatError(path, field_name, "missing key")
     v = data[key]
-    if isinstance(v, (int, float)):
+    if _is_number(v):
         v = [v, v]
-    try:
-        a, b = (float(x) for x in v)
-    except (TypeError, ValueError):
-        raise AnyVisLocFormatError(path, key, f"expected two numbers, got {v!r}") from None
+    if not (isinstance(v, list) and len(v) == 2 and all(_is_number(x) for x in v)):
+        raise AnyVisLocFormatError(path, field_name, f"expected a number or two numbers, got {_short(v)}")
+    a, b = (float(x) for x in v)
     if not (math.isfinite(a) and math.isfinite(b)):
-        raise AnyVisLocFormatError(path, key, f"values must be finite, got {v!r}")
+        raise AnyVisLocFormatError(path, field_name, f"values must be finite, got {v!r}")
     return a, b
 
 
@@ -113,12 +122,19 @@ def find_reference_json(scene_dir) -> Path:
 
 
 def read_reference(path) -> SceneReference:
-    """Parse a reference JSON (or the scene folder that holds one) and check its map files exist."""
+    """Parse a reference JSON (or the scene folder that holds one) and check its map files exist.
+
+    Every problem raises :class:`AnyVisLocFormatError` naming the file and the field
+    (``modes.<name>.<key>``, ``geo``, ...): unreadable or non-UTF-8 text, bad JSON (also nested
+    too deep, or a number too long to convert), a missing key, a path that is not a file name or
+    names no file, a resolution or origin that is not one or two finite numbers, a resolution
+    that is not positive.
+    """
     path = find_reference_json(path)
     try:
         data = json.loads(path.read_text())
-    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as e:
-        raise AnyVisLocFormatError(path, None, f"not readable JSON: {e}") from None
+    except (OSError, ValueError, RecursionError) as e:   # ValueError: bad JSON, bad UTF-8, a 5000-digit number
+        raise AnyVisLocFormatError(path, None, f"not readable JSON: {type(e).__name__}: {str(e)[:200]}") from None
     if not isinstance(data, dict) or not isinstance(data.get('modes'), dict) or not data['modes']:
         raise AnyVisLocFormatError(path, 'modes', "missing or empty 'modes' object")
     modes = {}
@@ -129,6 +145,8 @@ def read_reference(path) -> SceneReference:
         for key in ('map_path', 'dsm_path'):
             if key not in m:
                 raise AnyVisLocFormatError(path, f"{where}.{key}", "missing key")
+            if not isinstance(m[key], str) or not m[key].strip() or '\0' in m[key]:
+                raise AnyVisLocFormatError(path, f"{where}.{key}", f"must be a file name, got {_short(m[key])}")
             f = path.parent / m[key]
             if not f.exists():
                 raise AnyVisLocFormatError(path, f"{where}.{key}", f"file not found: {f}")
@@ -136,14 +154,15 @@ def read_reference(path) -> SceneReference:
             name=name,
             map_path=path.parent / m['map_path'],
             dsm_path=path.parent / m['dsm_path'],
-            map_resolution=_pair(path, m, 'map_resolution'),
-            dsm_resolution=_pair(path, m, 'dsm_resolution'),
-            map_origin_local=_pair(path, m, 'map_origin_local', (0.0, 0.0)),
-            dsm_origin_local=_pair(path, m, 'dsm_origin_local', (0.0, 0.0)),
+            map_resolution=_pair(path, m, where, 'map_resolution'),
+            dsm_resolution=_pair(path, m, where, 'dsm_resolution'),
+            map_origin_local=_pair(path, m, where, 'map_origin_local', (0.0, 0.0)),
+            dsm_origin_local=_pair(path, m, where, 'dsm_origin_local', (0.0, 0.0)),
             extra={k: v for k, v in m.items() if k not in _MODE_KEYS},
         )
-        if min(mode.map_resolution) <= 0 or min(mode.dsm_resolution) <= 0:
-            raise AnyVisLocFormatError(path, f"{where}.map_resolution", "resolutions must be positive")
+        for key in ('map_resolution', 'dsm_resolution'):
+            if min(getattr(mode, key)) <= 0:
+                raise AnyVisLocFormatError(path, f"{where}.{key}", f"must be positive, got {getattr(mode, key)}")
         modes[name] = mode
     geo = data.get('geo')
     if geo is not None and not isinstance(geo, dict):

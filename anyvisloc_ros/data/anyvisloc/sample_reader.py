@@ -1,8 +1,6 @@
 """Read and check one sample NPZ; every problem raises :class:`AnyVisLocFormatError` naming the key."""
 from __future__ import annotations
 
-import zipfile
-import zlib
 from pathlib import Path
 
 import cv2
@@ -10,6 +8,7 @@ import numpy as np
 
 from anyvisloc_ros.core.camera import (FLIP_Y, Camera, Pose, angle_between_rotations_deg, attitude_to_R,
                                        optical_axis_tilt_heading)
+from anyvisloc_ros.core.npz import load_npz
 from anyvisloc_ros.data.anyvisloc.reference import format_scene_id
 from anyvisloc_ros.data.anyvisloc.sample import SAMPLE_NAME, PoseForm, Sample
 from anyvisloc_ros.errors import AnyVisLocFormatError
@@ -30,34 +29,10 @@ _REQUIRED_KEYS = ('image', 'K', 'dist', 'image_size', 'pose_c2w', 'pose_w2c', 'x
 
 
 def _load_npz(path: Path, trust_pickle: bool) -> dict[str, np.ndarray]:
-    """Every array of the archive, eagerly, so that corruption surfaces here and names its key."""
-    hint = "re-run with trust_pickle=True only if you trust this file (pickle can run code)"
-    try:
-        npz = np.load(path, allow_pickle=trust_pickle)
-    except FileNotFoundError:
-        raise AnyVisLocFormatError(path, None, "file not found") from None
-    except ValueError as e:
-        if 'pickle' in str(e).lower() and not trust_pickle:
-            raise AnyVisLocFormatError(path, None, f"is a pickle, not an npz archive; {hint}") from None
-        raise AnyVisLocFormatError(path, None, f"not a readable npz archive: {e}") from None
-    except (OSError, EOFError, zipfile.BadZipFile, zlib.error) as e:
-        raise AnyVisLocFormatError(path, None, f"not a readable npz archive (truncated or corrupt?): "
-                                               f"{type(e).__name__}: {e}") from None
-    if not isinstance(npz, np.lib.npyio.NpzFile):
-        raise AnyVisLocFormatError(path, None, f"not an npz archive (it holds a {type(npz).__name__})")
-    out = {}
-    with npz:
-        for key in npz.files:
-            try:
-                out[key] = npz[key]
-            except ValueError as e:
-                if 'pickle' in str(e).lower() and not trust_pickle:
-                    raise AnyVisLocFormatError(path, key, f"is an object array that needs pickle; {hint}") from None
-                raise AnyVisLocFormatError(path, key, f"unreadable array: {e}") from None
-            except (OSError, EOFError, zipfile.BadZipFile, zlib.error) as e:
-                raise AnyVisLocFormatError(path, key, f"unreadable array (truncated or corrupt?): "
-                                                      f"{type(e).__name__}: {e}") from None
-    return out
+    """Every array of the archive, eagerly and with bounded memory, so that damage surfaces here
+    and names its key."""
+    return load_npz(path, lambda key, problem: AnyVisLocFormatError(path, key, problem), allow_pickle=trust_pickle,
+                    pickle_hint="re-run with trust_pickle=True only if you trust this file (pickle can run code)")
 
 
 def _numeric(path, data: dict, key: str, shape: tuple | None = None, *, sizes: tuple | None = None,

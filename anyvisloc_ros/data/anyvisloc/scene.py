@@ -52,7 +52,7 @@ def views_source(folder) -> Path:
     src = Path(folder) / VIEWS_SOURCE
     try:
         scene = Path(json.loads(src.read_text())['scene'])
-    except (OSError, ValueError, KeyError, TypeError) as e:
+    except (OSError, ValueError, KeyError, TypeError, RecursionError) as e:
         raise AnyVisLocFormatError(src, 'scene', f"cannot read the scene it names: {e}") from None
     return scene if scene.is_absolute() else (Path(folder) / scene)
 
