@@ -43,25 +43,22 @@ DTYPES = ['uint8', 'int8', 'int16', 'uint16', 'int32', 'int64', 'float16', 'floa
 
 @st.composite
 def odd_arrays(draw, max_side: int = 6) -> np.ndarray:
-    """Any small array: a dtype from :data:`DTYPES`, 0 to 4 dimensions (some of them empty), and for
-    floating dtypes values that include NaN, +-inf and huge magnitudes."""
+    """Any small array: a dtype from :data:`DTYPES`, 0 to 4 dimensions (some of them empty), filled
+    by repeating a few drawn values; floating values include NaN, +-inf and huge magnitudes."""
     dtype = np.dtype(draw(st.sampled_from(DTYPES)))
     shape = tuple(draw(st.lists(st.integers(0, max_side), min_size=0, max_size=4)))
-    n = int(np.prod(shape))
     if dtype.kind in 'fc':
-        vals = draw(st.lists(st.sampled_from([0.0, 1.0, -1.0, 0.5, 1e308, -1e308, np.nan, np.inf, -np.inf, 3.0]),
-                             min_size=n, max_size=n))
-        with np.errstate(over='ignore', invalid='ignore'):
-            return np.array(vals, dtype=np.float64).astype(dtype).reshape(shape)
-    if dtype.kind in 'iu':
+        pool = [0.0, 1.0, -1.0, 0.5, 3.0, 1e308, -1e308, np.nan, np.inf, -np.inf]
+    elif dtype.kind in 'iu':
         info = np.iinfo(dtype)
-        vals = draw(st.lists(st.sampled_from([0, 1, 2, 3, info.max, info.min]), min_size=n, max_size=n))
-        return np.array(vals, dtype=dtype).reshape(shape)
-    if dtype.kind == 'b':
-        return np.array(draw(st.lists(st.booleans(), min_size=n, max_size=n)), dtype=dtype).reshape(shape)
-    if dtype.kind == 'M':
-        return np.zeros(shape, dtype=dtype)
-    return np.full(shape, 'ab', dtype=dtype)
+        pool = [0, 1, 2, 3, int(info.max), int(info.min)]
+    elif dtype.kind == 'b':
+        pool = [False, True]
+    else:
+        return np.zeros(shape, dtype=dtype) if dtype.kind == 'M' else np.full(shape, 'ab', dtype=dtype)
+    vals = draw(st.lists(st.sampled_from(pool), min_size=1, max_size=8))
+    with np.errstate(over='ignore', invalid='ignore'):
+        return np.resize(np.array(vals).astype(dtype), shape)
 
 
 def finite_floats(lo: float = -1e6, hi: float = 1e6):

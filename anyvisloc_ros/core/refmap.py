@@ -61,7 +61,11 @@ class ReferenceMap:
         rasterio's transform is the outer corner of pixel (0, 0) in both PixelIsArea and
         PixelIsPoint files (GDAL shifts PixelIsPoint tie points by half a pixel unless
         GTIFF_POINT_GEO_IGNORE is set), so pixel centres are at +0.5 px.  The map origin (and
-        the anchor origin) is the centre of ortho pixel (0, 0)."""
+        the anchor origin) is the centre of ortho pixel (0, 0).
+
+        A missing file raises FileNotFoundError; every other problem :class:`RefMapError` naming
+        the file: GDAL cannot open it, no CRS, not north-up, CRSs differ, a non-finite
+        geotransform, an ortho not 8-bit with 1/3/4 bands, and (when first read) damaged pixels."""
         ortho_path, dsm_path = Path(ortho_path), Path(dsm_path)
         ods = open_rasterio(ortho_path, 'ortho GeoTIFF')
         try:
@@ -87,9 +91,15 @@ class ReferenceMap:
             except ValueError as e:
                 raise RefMapError(f"{ortho_path}: {e}") from None
             td = dds.transform
-            ortho = RasterGrid((ods.height, ods.width), (to.a, -to.e), (0.0, 0.0))
-            dsm = RasterGrid((dds.height, dds.width), (td.a, -td.e),
-                             (td.c + 0.5 * td.a - e0, td.f + 0.5 * td.e - n0))
+            try:
+                ortho = RasterGrid((ods.height, ods.width), (to.a, -to.e), (0.0, 0.0))
+            except ValueError as e:
+                raise RefMapError(f"{ortho_path}: {e}") from None
+            try:
+                dsm = RasterGrid((dds.height, dds.width), (td.a, -td.e),
+                                 (td.c + 0.5 * td.a - e0, td.f + 0.5 * td.e - n0))
+            except ValueError as e:
+                raise RefMapError(f"{dsm_path}: {e}") from None
             osrc = RasterioRaster('ortho', ortho_path, ods)
             dsrc = RasterioRaster('dsm', dsm_path, dds)
         except Exception:
@@ -104,22 +114,29 @@ class ReferenceMap:
                     anchor: GeoAnchor | None = None, name: str = 'array',
                     mode: str = 'aerial') -> ReferenceMap:
         """In-memory map.  Ortho pixel (0, 0) centre is the map origin; ``dsm_origin`` is the
-        map-frame (x, y) of DSM pixel (0, 0) centre.  Resolutions: a number or (rx, ry)."""
+        map-frame (x, y) of DSM pixel (0, 0) centre.  Resolutions: a number or (rx, ry).
+        Arrays of the wrong dtype or shape, empty ones, and resolutions or an origin that are not
+        finite (resolutions > 0) raise :class:`RefMapError`; the DSM may hold NaN (no data)."""
         o = np.asarray(ortho_rgb)
-        if o.ndim != 3 or o.shape[2] != 3 or o.dtype != np.uint8:
-            raise ValueError(f"ortho_rgb must be an (H, W, 3) uint8 RGB array, got {o.dtype} {o.shape}")
+        if o.ndim != 3 or o.shape[2] != 3 or o.dtype != np.uint8 or o.size == 0:
+            raise RefMapError(f"ortho_rgb must be a non-empty (H, W, 3) uint8 RGB array, got {o.dtype} {o.shape}")
         d = np.asarray(dsm)
-        if d.ndim != 2 or not np.issubdtype(d.dtype, np.number):
-            raise ValueError(f"dsm must be a 2-D numeric array, got {d.dtype} {d.shape}")
+        if d.ndim != 2 or d.dtype.kind not in 'iuf' or d.size == 0:
+            raise RefMapError(f"dsm must be a non-empty 2-D array of real numbers, got {d.dtype} {d.shape}")
 
         def pair(v, what):
             try:
                 v = np.broadcast_to(np.asarray(v, dtype=np.float64), (2,))
             except (TypeError, ValueError):
-                raise ValueError(f"{what} must be a number or two numbers, got {v!r}") from None
+                raise RefMapError(f"{what} must be a number or two numbers, got {v!r}") from None
             return float(v[0]), float(v[1])
-        ortho = RasterGrid(o.shape[:2], pair(ortho_res, 'ortho_res'), (0.0, 0.0))
-        dgrid = RasterGrid(d.shape, pair(dsm_res, 'dsm_res'), pair(dsm_origin, 'dsm_origin'))
+        try:
+            ortho = RasterGrid(o.shape[:2], pair(ortho_res, 'ortho_res'), (0.0, 0.0))
+            dgrid = RasterGrid(d.shape, pair(dsm_res, 'dsm_res'), pair(dsm_origin, 'dsm_origin'))
+        except RefMapError:
+            raise
+        except ValueError as e:
+            raise RefMapError(f"from_arrays: {e}") from None
         return cls(name=name, mode=mode, anchor=anchor, ortho=ortho, dsm=dgrid,
                    ortho_src=ArrayRaster('ortho', o.shape[:2], array=o),
                    dsm_src=ArrayRaster('dsm', d.shape, array=d))

@@ -31,7 +31,13 @@ def open_anyvisloc(scene, mode: str = 'aerial', cache_dir=None, anchor: GeoAncho
     The anchor is ``anchor`` if given, else the JSON's ``geo`` block, else None.  A map
     image above ``memmap_threshold_px`` pixels is cached as a memory-mappable ``.npy`` in
     ``cache_dir`` (default ``<scene>/.anyvisloc_cache``, or the XDG cache directory when
-    the scene folder is read-only)."""
+    the scene folder is read-only).
+
+    Errors: :class:`AnyVisLocFormatError` for the reference JSON and the ``.npy`` DSM (naming the
+    JSON and ``modes.<mode>.<key>``: unreadable, an archive, not a non-empty 2-D real array, a
+    header that claims more than the file holds); :class:`RefMapError` naming a map image or
+    GeoTIFF GDAL/OpenCV cannot open or decode (also when first read), or a PNG whose header
+    claims more pixels than its bytes can hold; FileNotFoundError for a missing GeoTIFF."""
     ref = read_reference(scene)
     m = ref.mode(mode)
     if anchor is None and ref.geo is not None:
@@ -56,27 +62,42 @@ def open_anyvisloc(scene, mode: str = 'aerial', cache_dir=None, anchor: GeoAncho
         else:
             osrc = ArrayRaster('ortho', (h, w), loader=lambda p=map_path: load_image_rgb(p),
                                 files=(map_path,))
-    ortho = RasterGrid(osrc.shape, m.map_resolution, (ox, oy))
+    ortho = _grid(ref.path, f"modes.{mode}.map_path", map_path, osrc.shape, m.map_resolution, (ox, oy))
 
     dsm_path = m.dsm_path
     if dsm_path.suffix.lower() in GEOTIFF_SUFFIXES:
         dsrc = RasterioRaster('dsm', dsm_path, open_rasterio(dsm_path, 'DSM'))
     else:
-        try:
-            d = np.load(dsm_path, mmap_mode='r', allow_pickle=False)
-        except (OSError, ValueError) as e:
-            raise AnyVisLocFormatError(ref.path, f"modes.{mode}.dsm_path",
-                                       f"cannot read {dsm_path}: {e}") from None
-        if d.ndim == 3 and d.shape[2] == 1:
-            d = d[..., 0]
-        if d.ndim != 2 or not np.issubdtype(d.dtype, np.number):
-            raise AnyVisLocFormatError(ref.path, f"modes.{mode}.dsm_path",
-                                       f"{dsm_path}: DSM must be a 2-D numeric array, "
-                                       f"got {d.dtype} {d.shape}")
-        dsrc = ArrayRaster('dsm', d.shape, array=d, files=(dsm_path,))
-    dsm = RasterGrid(dsrc.shape, m.dsm_resolution, (dx, dy))
+        dsrc = ArrayRaster('dsm', *_npy_dsm(ref.path, f"modes.{mode}.dsm_path", dsm_path))
+    dsm = _grid(ref.path, f"modes.{mode}.dsm_path", dsm_path, dsrc.shape, m.dsm_resolution, (dx, dy))
     return ReferenceMap(name=ref.scene_id, mode=mode, anchor=anchor, ortho=ortho, dsm=dsm, ortho_src=osrc,
                dsm_src=dsrc, ortho_path=map_path, dsm_path=dsm_path, ortho_cache_path=cache_path)
+
+
+def _npy_dsm(ref_path: Path, field_name: str, path: Path) -> tuple[tuple[int, int], np.ndarray]:
+    """A ``.npy`` DSM, memory-mapped: (shape, array).  The header is checked against the file size
+    by the memory map itself, so a header that claims more than the file holds is refused."""
+    try:
+        d = np.load(path, mmap_mode='r', allow_pickle=False)
+    except (OSError, ValueError, EOFError, OverflowError, MemoryError) as e:
+        raise AnyVisLocFormatError(ref_path, field_name, f"cannot read {path}: {type(e).__name__}: "
+                                                         f"{str(e)[:200]}") from None
+    if not isinstance(d, np.ndarray):
+        d.close()   # an npz archive, not one array
+        raise AnyVisLocFormatError(ref_path, field_name, f"{path}: DSM must be one .npy array, not an archive")
+    if d.ndim == 3 and d.shape[2] == 1:
+        d = d[..., 0]
+    if d.ndim != 2 or d.dtype.kind not in 'iuf' or d.size == 0:
+        raise AnyVisLocFormatError(ref_path, field_name, f"{path}: DSM must be a non-empty 2-D array of "
+                                                         f"real numbers, got {d.dtype} {d.shape}")
+    return d.shape, d
+
+
+def _grid(ref_path: Path, field_name: str, path: Path, shape, res, origin) -> RasterGrid:
+    try:
+        return RasterGrid(shape, res, origin)
+    except ValueError as e:
+        raise AnyVisLocFormatError(ref_path, field_name, f"{path}: {e}") from None
 
 
 def open_map(path, mode: str = 'aerial', dsm_path=None, **kw) -> ReferenceMap:

@@ -9,7 +9,7 @@ import numpy as np
 
 from anyvisloc_ros.errors import RefMapError
 
-__all__ = ['DSM_IN_MEMORY_PX', 'GATHER_WINDOW_PX', 'GEOTIFF_SUFFIXES', 'RasterioRaster', 'check_north_up',
+__all__ = ['DSM_IN_MEMORY_PX', 'GATHER_WINDOW_PX', 'GEOTIFF_SUFFIXES', 'READ_ERRORS', 'RasterioRaster', 'check_north_up',
            'iter_file', 'open_rasterio']
 
 #: A GeoTIFF DSM up to this size is decoded once for point queries (64 MB as float32).
@@ -17,6 +17,8 @@ DSM_IN_MEMORY_PX = 16_000_000
 #: Larger DSMs: point queries read their bounding window up to this size, else 512 px tiles.
 GATHER_WINDOW_PX = 4_000_000
 GEOTIFF_SUFFIXES = ('.tif', '.tiff')
+# What GDAL raises through rasterio for a damaged file, besides rasterio's own RasterioError.
+READ_ERRORS = (OSError, ValueError, RuntimeError, MemoryError)
 
 
 class RasterioRaster:
@@ -48,20 +50,25 @@ class RasterioRaster:
         a[~np.isfinite(a)] = np.nan
         return a
 
+    def _read(self, **kw) -> np.ndarray:
+        from rasterio.errors import RasterioError
+        with self._lock:
+            try:
+                return self._ds.read(self._indexes, **kw)
+            except (RasterioError, *READ_ERRORS) as e:   # a damaged tile or strip, found when first read
+                raise RefMapError(f"{self.path}: cannot read the {self.kind} pixels (corrupt or truncated "
+                                  f"file?): {type(e).__name__}: {str(e)[:200]}") from None
+
     def read(self, r0: int, c0: int, h: int, w: int) -> np.ndarray:
         from rasterio.windows import Window
-        with self._lock:
-            a = self._ds.read(self._indexes, window=Window(c0, r0, w, h))
-        return self._finish(a)
+        return self._finish(self._read(window=Window(c0, r0, w, h)))
 
     def read_blocks(self, br0: int, bc0: int, nbr: int, nbc: int, ky: int, kx: int) -> np.ndarray:
         # GDAL averages while decimating (and uses overviews when the file has them).
         from rasterio.enums import Resampling
         from rasterio.windows import Window
-        with self._lock:
-            a = self._ds.read(self._indexes, window=Window(bc0 * kx, br0 * ky, nbc * kx, nbr * ky),
-                              out_shape=(len(self._indexes), nbr, nbc), resampling=Resampling.average)
-        return self._finish(a)
+        return self._finish(self._read(window=Window(bc0 * kx, br0 * ky, nbc * kx, nbr * ky),
+                                       out_shape=(len(self._indexes), nbr, nbc), resampling=Resampling.average))
 
     def gather(self, rows: np.ndarray, cols: np.ndarray) -> np.ndarray:
         if self.kind == 'dsm' and self.shape[0] * self.shape[1] <= DSM_IN_MEMORY_PX:
@@ -107,16 +114,18 @@ def iter_file(path: Path, chunk: int = 1 << 20):
 
 
 def open_rasterio(path: Path, what: str):
+    """``rasterio.open(path)``; a missing file raises FileNotFoundError, one GDAL cannot open
+    (damaged, truncated, not a raster) :class:`RefMapError` naming it."""
     import rasterio
-    from rasterio.errors import NotGeoreferencedWarning, RasterioIOError
+    from rasterio.errors import NotGeoreferencedWarning, RasterioError
     if not path.exists():
         raise FileNotFoundError(f"{what} not found: {path}")
     try:
         with warnings.catch_warnings():
             warnings.simplefilter('ignore', NotGeoreferencedWarning)
             return rasterio.open(path)
-    except RasterioIOError as e:
-        raise RefMapError(f"{path}: cannot open the {what}: {e}") from None
+    except (RasterioError, *READ_ERRORS) as e:
+        raise RefMapError(f"{path}: cannot open the {what}: {type(e).__name__}: {str(e)[:200]}") from None
 
 
 

@@ -14,7 +14,8 @@ import cv2
 import numpy as np
 
 from anyvisloc_ros.core.raster.array import STRIP_BYTES
-from anyvisloc_ros.core.raster.geotiff import open_rasterio
+from anyvisloc_ros.core.npz import DEFLATE_MAX_RATIO
+from anyvisloc_ros.core.raster.geotiff import READ_ERRORS, open_rasterio
 from anyvisloc_ros.errors import RefMapError
 
 __all__ = ['dir_writable', 'image_size', 'load_image_rgb', 'png_memmap', 'rgb_from_bands', 'user_cache_dir']
@@ -82,6 +83,7 @@ def png_memmap(path: Path, shape: tuple[int, int], cache_dir: Path) -> tuple[np.
     log.info("converting %s (%d x %d px) into a memory-mappable cache %s (once)", path, w, h, out)
     tmp = out.with_name(out.name + f".tmp{os.getpid()}")
     import rasterio
+    from rasterio.errors import RasterioError
     from rasterio.windows import Window
     # GDAL's block cache defaults to 5 % of RAM; a strip-by-strip copy needs none of it.
     with rasterio.Env(GDAL_CACHEMAX=64):
@@ -93,7 +95,12 @@ def png_memmap(path: Path, shape: tuple[int, int], cache_dir: Path) -> tuple[np.
             step = max(1, STRIP_BYTES // (w * 3))
             for r in range(0, h, step):   # top to bottom: the order a PNG decoder reads in
                 n = min(step, h - r)
-                mm[r:r + n] = rgb_from_bands(ds.read(window=Window(0, r, w, n)), path)
+                try:
+                    block = ds.read(window=Window(0, r, w, n))
+                except (RasterioError, *READ_ERRORS) as e:
+                    raise RefMapError(f"{path}: cannot decode rows {r}..{r + n - 1} (corrupt or truncated "
+                                      f"PNG?): {type(e).__name__}: {str(e)[:200]}") from None
+                mm[r:r + n] = rgb_from_bands(block, path)
             mm.flush()
             del mm
             os.replace(tmp, out)
@@ -109,16 +116,29 @@ def png_memmap(path: Path, shape: tuple[int, int], cache_dir: Path) -> tuple[np.
 
 
 def load_image_rgb(path: Path) -> np.ndarray:
-    img = cv2.imread(str(path), cv2.IMREAD_COLOR)  # BGR
+    """The whole image, RGB uint8; :class:`RefMapError` naming it when OpenCV cannot decode it."""
+    try:
+        img = cv2.imread(str(path), cv2.IMREAD_COLOR)  # BGR
+    except cv2.error as e:
+        raise RefMapError(f"{path}: OpenCV could not decode the map image: {str(e).strip()[:200]}") from None
     if img is None:
-        raise RefMapError(f"{path}: OpenCV could not decode the map image")
+        raise RefMapError(f"{path}: OpenCV could not decode the map image (corrupt, truncated or not an image?)")
     return cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
 
 
 def image_size(path: Path) -> tuple[int, int]:
-    """(H, W) from the header only (GDAL reads just the PNG IHDR)."""
+    """(H, W) from the header only (GDAL reads just the PNG IHDR).
+
+    A PNG whose header declares more pixels than its bytes can hold (deflate expands at most
+    1032:1) is refused with :class:`RefMapError` before anything is allocated or cached."""
     ds = open_rasterio(path, 'map image')
     try:
-        return ds.height, ds.width
+        h, w, bands, driver = ds.height, ds.width, ds.count, ds.driver
     finally:
         ds.close()
+    raw = h * (w * bands + 1)   # + 1: the filter byte of each row
+    size = path.stat().st_size
+    if driver == 'PNG' and raw > DEFLATE_MAX_RATIO * size:
+        raise RefMapError(f"{path}: the PNG header says {w}x{h} px x {bands} bands ({raw} bytes), more than "
+                          f"its {size} bytes can hold (corrupt or hostile file)")
+    return h, w
