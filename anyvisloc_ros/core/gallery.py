@@ -4,7 +4,7 @@ cached local features per tile, and a versioned, content-keyed cache file.
 Tile ground sizes grow in ``scale_step`` (sqrt 2) steps from the nadir footprint at the lowest
 altitude to the rectified oblique footprint at the highest, capped by the map itself.  One
 gallery, built once, serves every query: the localizer rectifies each query to the GSD of the
-level whose tile size matches its footprint (DESIGN.md section 5).
+level whose tile size matches its footprint (docs/design.md, Gallery).
 """
 from __future__ import annotations
 
@@ -14,7 +14,6 @@ import logging
 import math
 import os
 import tempfile
-import zipfile
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
@@ -22,6 +21,7 @@ import numpy as np
 
 from anyvisloc_ros.config import GalleryConfig
 from anyvisloc_ros.core.features import Features
+from anyvisloc_ros.core.gallery_file import read_cache_arrays
 from anyvisloc_ros.core.raster import dir_writable  # one writability rule for the map and gallery caches
 from anyvisloc_ros.core.refmap import RasterGrid, ReferenceMap
 from anyvisloc_ros.errors import GalleryCacheError
@@ -160,37 +160,18 @@ class Gallery:
 
     @classmethod
     def load(cls, path, expected: GalleryKey | None = None) -> Gallery:
-        """Load a cache; raise GalleryCacheError when it is corrupt or its key differs from ``expected``."""
+        """Load a cache; raise :class:`GalleryCacheError` naming the file (and the field) when it is
+        unreadable, truncated or malformed (see :func:`~anyvisloc_ros.core.gallery_file.read_cache_arrays`)
+        or its key differs from ``expected``."""
         path = Path(path)
-        try:
-            with np.load(path, allow_pickle=False) as z:
-                data = {k: z[k] for k in z.files}
-        except (OSError, ValueError, EOFError, zipfile.BadZipFile, KeyError) as e:
-            raise GalleryCacheError(f"gallery cache {path} is unreadable ({e})") from None
-        try:
-            key = GalleryKey(**json.loads(str(data['key'])))
-            lv = data['levels']
-            levels = [TileLevel(int(r[0]), float(r[1]), int(r[2]), float(r[3])) for r in lv]
-            g = cls(levels=levels, centres=data['centres'], heights=data['heights'],
-                    level_of=data['level_of'].astype(np.int64), descriptors=data['descriptors'], key=key,
-                    feature_kind=str(data['feature_kind']),
-                    kp_offsets=data.get('kp_offsets'), keypoints=data.get('keypoints'), scores=data.get('scores'),
-                    local_desc=data.get('local_desc'), vlad_centroids=data.get('vlad_centroids'))
-        except (KeyError, TypeError, ValueError, IndexError) as e:
-            raise GalleryCacheError(f"gallery cache {path} is missing or has malformed fields ({e})") from None
-        feats = (g.kp_offsets, g.keypoints, g.scores, g.local_desc)
-        # The local-feature arrays come all together, and exactly when the key says they were cached.
-        if any(a is None for a in feats) and (any(a is not None for a in feats) or key.extractor_id):
-            raise GalleryCacheError(f"gallery cache {path} has incomplete local-feature arrays")
-        n = len(g.centres)
-        shapes_ok = (g.centres.shape == (n, 2) and g.heights.shape == (n,) and g.level_of.shape == (n,)
-                     and g.descriptors.ndim == 2 and g.descriptors.shape[0] == n
-                     and np.all(np.isfinite(g.descriptors)) and (n == 0 or g.level_of.max() < len(levels)))
-        if g.kp_offsets is not None:
-            shapes_ok &= (g.kp_offsets.shape == (n + 1,) and g.kp_offsets[-1] == len(g.keypoints)
-                          == len(g.local_desc) == len(g.scores) and bool(np.all(np.diff(g.kp_offsets) >= 0)))
-        if not shapes_ok:
-            raise GalleryCacheError(f"gallery cache {path} has inconsistent array shapes")
+        key_fields, data = read_cache_arrays(path)
+        key = GalleryKey(**key_fields)
+        levels = [TileLevel(int(r[0]), float(r[1]), int(r[2]), float(r[3])) for r in data['levels']]
+        g = cls(levels=levels, centres=data['centres'], heights=data['heights'],
+                level_of=data['level_of'].astype(np.int64), descriptors=data['descriptors'], key=key,
+                feature_kind=str(data['feature_kind']),
+                kp_offsets=data.get('kp_offsets'), keypoints=data.get('keypoints'), scores=data.get('scores'),
+                local_desc=data.get('local_desc'), vlad_centroids=data.get('vlad_centroids'))
         if expected is not None and key != expected:
             diff = [f for f in asdict(key) if getattr(key, f) != getattr(expected, f)]
             raise GalleryCacheError(f"gallery cache {path} is stale: {', '.join(diff)} changed")
