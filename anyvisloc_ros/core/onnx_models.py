@@ -11,6 +11,7 @@ import dataclasses
 import hashlib
 import json
 import logging
+import math
 import os
 import sys
 import threading
@@ -18,6 +19,8 @@ from pathlib import Path
 from typing import Any, Mapping
 
 import numpy as np
+
+from anyvisloc_ros.errors import ModelError
 
 log = logging.getLogger(__name__)
 
@@ -34,10 +37,6 @@ PROVIDERS = {
 }
 _NP_DTYPES = {'float32': np.float32, 'float16': np.float16, 'int64': np.int64, 'int32': np.int32,
               'uint8': np.uint8, 'bool': np.bool_}
-
-
-class ModelError(RuntimeError):
-    """A model or the manifest is missing, corrupt, stale or does not match its contract."""
 
 
 @dataclasses.dataclass(frozen=True)
@@ -120,14 +119,32 @@ def default_models_dir() -> Path:
 
 
 # --------------------------------------------------------------------------- manifest
+# Every way a hand-edited or damaged manifest value fails to convert.
+_VALUE_ERRORS = (KeyError, TypeError, ValueError, AttributeError, OverflowError, IndexError)
+
+
+def _positive_int(v) -> int:
+    if isinstance(v, bool) or int(v) != v or int(v) < 1:
+        raise ValueError(f"expected a positive integer, got {v!r}")
+    return int(v)
+
+
+def _finite(v, positive: bool = False) -> float:
+    if isinstance(v, bool) or not math.isfinite(float(v)) or (positive and float(v) <= 0):
+        raise ValueError(f"expected a finite{' positive' if positive else ''} number, got {v!r}")
+    return float(v)
+
+
 def _tensor(entry: Mapping, where: str) -> TensorSpec:
     try:
-        shape = tuple(d if isinstance(d, str) else int(d) for d in entry['shape'])
+        if not isinstance(entry['shape'], list):
+            raise TypeError(f"shape must be a list, got {entry['shape']!r}")
+        shape = tuple(d if isinstance(d, str) else _positive_int(d) for d in entry['shape'])
         dtype = str(entry['dtype'])
         if dtype not in _NP_DTYPES:
             raise ValueError(f'unknown dtype {dtype!r}')
         return TensorSpec(str(entry['name']), shape, dtype)
-    except (KeyError, TypeError, ValueError) as e:
+    except _VALUE_ERRORS as e:
         raise ModelError(f'{where}: bad tensor spec {entry!r} ({e}); {FIX_HINT}') from None
 
 
@@ -136,12 +153,14 @@ def _preprocess(p: Mapping | None, where: str) -> Preprocess | None:
         return None
     try:
         size = p.get('input_size')
-        return Preprocess(color=str(p['color']), scale=float(p['scale']),
-                          mean=tuple(float(v) for v in p['mean']), std=tuple(float(v) for v in p['std']),
-                          size_multiple=int(p.get('size_multiple') or 1),
-                          input_size=None if size is None else (int(size[0]), int(size[1])))
-    except (KeyError, TypeError, ValueError, IndexError) as e:
-        raise ModelError(f'{where}: bad "preprocess" block ({e}); {FIX_HINT}') from None
+        mean, std = tuple(_finite(v) for v in p['mean']), tuple(_finite(v, True) for v in p['std'])
+        if len(mean) != 3 or len(std) != 3:
+            raise ValueError(f"mean and std need 3 values, got {len(mean)} and {len(std)}")
+        return Preprocess(color=str(p['color']), scale=_finite(p['scale'], True), mean=mean, std=std,
+                          size_multiple=_positive_int(p.get('size_multiple') or 1),
+                          input_size=None if size is None else (_positive_int(size[0]), _positive_int(size[1])))
+    except _VALUE_ERRORS as e:
+        raise ModelError(f'{where}: bad "preprocess" block ({type(e).__name__}: {e}); {FIX_HINT}') from None
 
 
 _KNOWN = {'file', 'sha256', 'kind', 'inputs', 'outputs', 'preprocess', 'descriptor_dim', 'top_k',
@@ -151,27 +170,43 @@ _KNOWN = {'file', 'sha256', 'kind', 'inputs', 'outputs', 'preprocess', 'descript
 
 def _spec(name: str, e: Mapping, models_dir: Path, manifest: Path) -> ModelSpec:
     where = f'{manifest}: model {name!r}'
+    if not isinstance(e, dict):
+        raise ModelError(f'{where}: entry must be an object, got {type(e).__name__}; {FIX_HINT}')
+    field_name = 'kind'
+
+    def opt(k, f):
+        return None if e.get(k) is None else f(e[k])
     try:
         kind = str(e['kind'])
         if kind not in KINDS:
             raise ValueError(f'kind {kind!r} is not one of {KINDS}')
-        opt = lambda k, f: None if e.get(k) is None else f(e[k])  # noqa: E731
-        return ModelSpec(
-            name=name, path=models_dir / str(e['file']), sha256=str(e['sha256']).lower(), kind=kind,
-            inputs=tuple(_tensor(t, where) for t in e['inputs']),
-            outputs=tuple(_tensor(t, where) for t in e['outputs']),
-            preprocess=_preprocess(e.get('preprocess'), where),
-            descriptor_dim=opt('descriptor_dim', int), top_k=opt('top_k', int),
-            matcher_for=opt('matcher_for', str), filter_threshold=opt('filter_threshold', float),
-            exporter=str(e.get('exporter', 'unknown')), opset=int(e.get('opset', 0)),
-            max_abs_diff=float(e['max_abs_diff']),
-            checked_shapes=tuple(tuple(int(v) for v in s) for s in e.get('checked_shapes', ())),
-            license=str(e.get('license', 'unknown')), source=dict(e.get('source') or {}),
-            extra={k: v for k, v in e.items() if k not in _KNOWN})
+        values = {}
+        for field_name, get in (
+                ('file', lambda: models_dir / _file_name(e['file'])), ('sha256', lambda: str(e['sha256']).lower()),
+                ('inputs', lambda: tuple(_tensor(t, where) for t in e['inputs'])),
+                ('outputs', lambda: tuple(_tensor(t, where) for t in e['outputs'])),
+                ('preprocess', lambda: _preprocess(e.get('preprocess'), where)),
+                ('descriptor_dim', lambda: opt('descriptor_dim', _positive_int)),
+                ('top_k', lambda: opt('top_k', _positive_int)),
+                ('matcher_for', lambda: opt('matcher_for', str)),
+                ('filter_threshold', lambda: opt('filter_threshold', _finite)),
+                ('exporter', lambda: str(e.get('exporter', 'unknown'))), ('opset', lambda: int(e.get('opset', 0))),
+                ('max_abs_diff', lambda: _finite(e['max_abs_diff'])),
+                ('checked_shapes', lambda: tuple(tuple(int(v) for v in s) for s in e.get('checked_shapes', ()))),
+                ('license', lambda: str(e.get('license', 'unknown'))), ('source', lambda: dict(e.get('source') or {}))):
+            values[field_name] = get()
     except ModelError:
         raise
-    except (KeyError, TypeError, ValueError) as ex:
-        raise ModelError(f'{where}: bad entry ({type(ex).__name__}: {ex}); {FIX_HINT}') from None
+    except _VALUE_ERRORS as ex:
+        raise ModelError(f'{where}: bad {field_name!r} ({type(ex).__name__}: {ex}); {FIX_HINT}') from None
+    return ModelSpec(name=name, path=values.pop('file'), kind=kind, **values,
+                     extra={k: v for k, v in e.items() if k not in _KNOWN})
+
+
+def _file_name(v) -> str:
+    if not isinstance(v, str) or not v.strip() or '\0' in v:
+        raise ValueError(f"expected a file name, got {v!r}")
+    return v
 
 
 def read_manifest(models_dir: Path | str | None = None) -> dict:
@@ -183,8 +218,8 @@ def read_manifest(models_dir: Path | str | None = None) -> dict:
                          f'(or point $ANYVISLOC_MODELS at a folder that has one)')
     try:
         data = json.loads(path.read_text())
-    except (OSError, ValueError) as e:
-        raise ModelError(f'cannot read {path}: {e}; {FIX_HINT}') from None
+    except (OSError, ValueError, RecursionError) as e:
+        raise ModelError(f'{path}: cannot read ({type(e).__name__}: {str(e)[:200]}); {FIX_HINT}') from None
     if not isinstance(data, dict) or data.get('version') != MANIFEST_VERSION \
             or not isinstance(data.get('models'), dict):
         raise ModelError(f'{path}: not a version-{MANIFEST_VERSION} model manifest; {FIX_HINT}')
