@@ -15,8 +15,8 @@ from anyvisloc_ros.codec.fields import (fill, header_fields, header_stamp_ns, st
                                         stamp_to_ns, stamp_to_sec)
 from anyvisloc_ros.codec.gallery_cloud import (MANIFEST_FORMAT, cloud_to_gallery, gallery_cloud_fields,
                                                gallery_manifest, manifest_mismatches, parse_manifest)
-from anyvisloc_ros.codec.image import (JPEG_FORMAT, RAW_ENCODINGS, compressed_image_fields, decode_compressed,
-                                       decode_image, decode_raw, encode_jpeg, raw_image_fields)
+from anyvisloc_ros.codec.image import (JPEG_FORMAT, MAX_DECODED_PX, RAW_ENCODINGS, compressed_image_fields,
+                                       decode_compressed, decode_image, decode_raw, encode_jpeg, raw_image_fields)
 from anyvisloc_ros.codec.imu import (imu_fields, imu_orientation_cov, imu_rotation, quaternion_fields,
                                      quaternion_to_R)
 from anyvisloc_ros.codec.odometry import PositionPrior, odometry_position
@@ -26,7 +26,7 @@ from anyvisloc_ros.codec.outputs import (COVARIANCE_TYPE_APPROXIMATED, COVARIANC
 
 __all__ = [
     'ALTITUDE_MSGTYPES', 'COVARIANCE_TYPE_APPROXIMATED', 'COVARIANCE_TYPE_UNKNOWN', 'DISTORTION_MODELS',
-    'JPEG_FORMAT', 'MANIFEST_FORMAT', 'POSE_FRAMES', 'RANGE_FOV_RAD', 'RANGE_MAX_M', 'RANGE_MIN_M',
+    'JPEG_FORMAT', 'MANIFEST_FORMAT', 'MAX_DECODED_PX', 'POSE_FRAMES', 'RANGE_FOV_RAD', 'RANGE_MAX_M', 'RANGE_MIN_M',
     'RAW_ENCODINGS', 'STATUS_FIX', 'STATUS_NO_FIX', 'InputError', 'PositionPrior',
     'altitude_fields', 'altitude_ref_of', 'altitude_value', 'camera_from_info', 'camera_info_fields',
     'cloud_to_gallery', 'compressed_image_fields', 'decode_compressed', 'decode_image', 'decode_raw',

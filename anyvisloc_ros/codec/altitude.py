@@ -31,8 +31,8 @@ def altitude_value(msg) -> tuple[float, AltitudeRef]:
             raise InputError('bad_altitude', f"PointStamped altitude z = {z!r} is not finite")
         return z, ref
     r = float(msg.range)
-    if not math.isfinite(r):
-        raise InputError('bad_altitude', f"Range {r!r} is not finite (out of range?)")
+    if not math.isfinite(r) or r < 0:
+        raise InputError('bad_altitude', f"Range {r!r} is not a finite distance >= 0 (out of range?)")
     lo, hi = float(msg.min_range), float(msg.max_range)
     if (math.isfinite(lo) and r < lo) or (math.isfinite(hi) and hi > 0 and r > hi):
         raise InputError('bad_altitude', f"Range {r:.2f} m is outside [{lo}, {hi}] m")

@@ -1,11 +1,10 @@
-"""The codec's one error type."""
+"""The codec's one error type: the project's :class:`~anyvisloc_ros.errors.InputError`.
+
+A message that cannot be used raises it with a short stable ``reason`` code (counted in
+diagnostics, the NO_FIX reason of a node) and a message saying what was wrong with which field.
+"""
 from __future__ import annotations
 
+from anyvisloc_ros.errors import InputError
 
-class InputError(ValueError):
-    """A message that cannot be used.  ``reason`` is a short stable code (counted in diagnostics,
-    the NO_FIX reason of a node); the message says what was wrong with which field."""
-
-    def __init__(self, reason: str, message: str):
-        super().__init__(message)
-        self.reason = reason
+__all__ = ['InputError']

@@ -8,11 +8,14 @@ manifest says what the gallery is, so a consumer can check it against its own ma
 from __future__ import annotations
 
 import json
+import math
 import sys
 
 import numpy as np
 
+from anyvisloc_ros.codec.errors import InputError
 from anyvisloc_ros.core.gallery import Gallery, GalleryKey, TileLevel
+from anyvisloc_ros.core.gallery_file import KEY_FIELDS, MAX_TILE_PX
 
 MANIFEST_FORMAT = 'anyvisloc_ros.gallery/1'
 
@@ -59,24 +62,32 @@ def gallery_cloud_fields(gallery: Gallery) -> dict:
             'point_step': dtype.itemsize, 'row_step': dtype.itemsize * n, 'is_dense': True, 'data': arr.tobytes()}
 
 
+def _bad(message: str) -> InputError:
+    return InputError('bad_gallery', message)
+
+
 def _parse_cloud(msg) -> np.ndarray:
-    """A structured array from any PointCloud2 field layout (names, offsets and counts as sent)."""
+    """A structured array from any PointCloud2 field layout (names, offsets and counts as sent),
+    a view of the message's bytes; a layout numpy cannot express, or data shorter than the
+    points, raises :class:`InputError`."""
     endian = '>' if msg.is_bigendian else '<'
     names, formats, offsets = [], [], []
     for f in msg.fields:
         if f.datatype not in _PF:
-            raise ValueError(f"gallery cloud field {f.name!r} has unknown datatype {f.datatype}")
+            raise _bad(f"gallery cloud field {f.name!r} has unknown datatype {f.datatype}")
         base = endian + _PF[f.datatype]
-        names.append(f.name)
+        names.append(str(f.name))
         formats.append((base, (int(f.count),)) if f.count > 1 else base)
         offsets.append(int(f.offset))
-    n = int(msg.width) * int(msg.height)
-    if int(msg.point_step) * n > len(msg.data):
-        raise ValueError(f"gallery cloud has {len(msg.data)} bytes, expected point_step*points = "
-                         f"{int(msg.point_step) * n}")
-    dtype = np.dtype({'names': names, 'formats': formats, 'offsets': offsets, 'itemsize': int(msg.point_step)})
+    n, step = int(msg.width) * int(msg.height), int(msg.point_step)
     raw = bytes(msg.data) if not isinstance(msg.data, (bytes, bytearray)) else msg.data
-    return np.frombuffer(raw, dtype=dtype, count=n)
+    if step * n > len(raw) or (n and step <= 0):
+        raise _bad(f"gallery cloud has {len(raw)} bytes, expected point_step*points = {step} * {n}")
+    try:
+        dtype = np.dtype({'names': names, 'formats': formats, 'offsets': offsets, 'itemsize': step})
+        return np.frombuffer(raw, dtype=dtype, count=n) if n else np.zeros(0, dtype=dtype)
+    except (ValueError, TypeError, OverflowError) as e:
+        raise _bad(f"gallery cloud fields {names} do not fit point_step {step}: {e}") from None
 
 
 def gallery_manifest(gallery: Gallery, refmap, cache_path=None, frame_id: str = 'map') -> dict:
@@ -101,17 +112,55 @@ def gallery_manifest(gallery: Gallery, refmap, cache_path=None, frame_id: str = 
 
 
 def parse_manifest(text: str) -> dict:
+    """The gallery manifest JSON, every field a consumer reads checked for its type and range;
+    anything else raises :class:`InputError` (``bad_gallery``) naming the field."""
     try:
         m = json.loads(text)
-    except json.JSONDecodeError as e:
-        raise ValueError(f"gallery manifest is not JSON: {e}") from None
+    except (ValueError, TypeError, RecursionError) as e:
+        raise _bad(f"gallery manifest is not JSON: {type(e).__name__}: {str(e)[:200]}") from None
     if not isinstance(m, dict) or m.get('format') != MANIFEST_FORMAT:
-        raise ValueError(f"gallery manifest format is {m.get('format') if isinstance(m, dict) else None!r}, "
-                         f"expected {MANIFEST_FORMAT!r}")
+        raise _bad(f"gallery manifest format is {m.get('format') if isinstance(m, dict) else None!r}, "
+                   f"expected {MANIFEST_FORMAT!r}")
     for k in ('key', 'tiles', 'descriptor_dim', 'levels'):
         if k not in m:
-            raise ValueError(f"gallery manifest has no {k!r}")
+            raise _bad(f"gallery manifest has no {k!r}")
+    if not _is_int(m['tiles']) or m['tiles'] < 0:
+        raise _bad(f"gallery manifest 'tiles' must be an integer >= 0, got {m['tiles']!r}")
+    if not _is_int(m['descriptor_dim']) or m['descriptor_dim'] < 1:
+        raise _bad(f"gallery manifest 'descriptor_dim' must be an integer >= 1, got {m['descriptor_dim']!r}")
+    key = m['key']
+    if not isinstance(key, dict) or set(key) != set(KEY_FIELDS) or any(type(key[k]) is not t
+                                                                          for k, t in KEY_FIELDS.items()):
+        raise _bad(f"gallery manifest 'key' must have {sorted(KEY_FIELDS)} of types "
+                   f"{[t.__name__ for t in KEY_FIELDS.values()]}, got {str(key)[:200]}")
+    levels = m['levels']
+    if not isinstance(levels, list) or not levels or not all(_level_ok(lv) for lv in levels):
+        raise _bad(f"gallery manifest 'levels' must be a non-empty list of {{index, size_m, tile_px, stride_m}} "
+                   f"with positive sizes, got {str(levels)[:200]}")
+    for k in ('map_hash', 'descriptor_id', 'cache_path'):
+        if m.get(k) is not None and not isinstance(m[k], str):
+            raise _bad(f"gallery manifest {k!r} must be a string, got {m[k]!r}")
+    vc = m.get('vlad_centroids')
+    if vc is not None:
+        try:
+            a = np.asarray(vc, dtype=np.float64)
+        except (ValueError, TypeError, OverflowError):
+            a = np.zeros(0)
+        if a.ndim != 2 or a.size == 0 or not np.all(np.isfinite(a)):
+            raise _bad("gallery manifest 'vlad_centroids' must be a non-empty 2-D list of finite numbers")
     return m
+
+
+def _is_int(v) -> bool:
+    return isinstance(v, int) and not isinstance(v, bool)
+
+
+def _level_ok(lv) -> bool:
+    def num(v):
+        return isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
+    return (isinstance(lv, dict) and all(num(lv.get(k)) for k in ('index', 'size_m', 'tile_px', 'stride_m'))
+            and lv['size_m'] > 0 and lv['stride_m'] > 0 and 1 <= lv['tile_px'] <= MAX_TILE_PX
+            and float(lv['tile_px']).is_integer() and float(lv['index']).is_integer())
 
 
 def manifest_mismatches(manifest: dict, map_hash: str, descriptor_id: str) -> list[str]:
@@ -125,32 +174,44 @@ def manifest_mismatches(manifest: dict, map_hash: str, descriptor_id: str) -> li
 
 
 def cloud_to_gallery(msg, manifest: dict) -> Gallery:
-    """Rebuild a core Gallery (no local features) from the cloud and its manifest."""
+    """Rebuild a core Gallery (no local features) from the cloud and its manifest (as
+    :func:`parse_manifest` returns it).  A cloud that lacks a field, disagrees with the manifest,
+    or has non-finite centres or descriptors raises :class:`InputError` (``bad_gallery``)."""
     arr = _parse_cloud(msg)
     need = ('x', 'y', 'z', 'level', 'descriptor')
     missing = [k for k in need if k not in arr.dtype.names]
     if missing:
-        raise ValueError(f"gallery cloud lacks fields {missing}")
+        raise _bad(f"gallery cloud lacks fields {missing}")
+    vectors = [k for k in ('x', 'y', 'z', 'level', 'size_m', 'height_valid')
+               if k in arr.dtype.names and arr.dtype[k].shape != ()]
+    if vectors:
+        raise _bad(f"gallery cloud fields {vectors} must have count 1")
     n = len(arr)
     if n != int(manifest['tiles']):
-        raise ValueError(f"gallery cloud has {n} points but the manifest says {manifest['tiles']} tiles")
-    desc = np.asarray(arr['descriptor'], dtype=np.float32).reshape(n, -1)
-    if desc.shape[1] != int(manifest['descriptor_dim']):
-        raise ValueError(f"gallery cloud descriptors have {desc.shape[1]} dims, the manifest says "
-                         f"{manifest['descriptor_dim']}")
+        raise _bad(f"gallery cloud has {n} points but the manifest says {manifest['tiles']} tiles")
+    dim = int(np.prod(arr.dtype['descriptor'].shape))
+    if dim != int(manifest['descriptor_dim']):
+        raise _bad(f"gallery cloud descriptors have {dim} dims, the manifest says {manifest['descriptor_dim']}")
+    with np.errstate(over='ignore', invalid='ignore'):
+        desc = np.asarray(arr['descriptor'], dtype=np.float32).reshape(n, dim)
+        centres = np.stack([arr['x'], arr['y']], axis=1).astype(np.float64)
     if not np.all(np.isfinite(desc)):
-        raise ValueError("gallery cloud descriptors are not finite")
+        raise _bad("gallery cloud descriptors are not finite")
+    if not np.all(np.isfinite(centres)):
+        raise _bad("gallery cloud tile centres (x, y) are not finite")
     levels = [TileLevel(index=int(lv['index']), size_m=float(lv['size_m']), tile_px=int(lv['tile_px']),
                         stride_m=float(lv['stride_m'])) for lv in manifest['levels']]
+    if arr.dtype['level'].kind not in 'iu':
+        raise _bad(f"gallery cloud field 'level' must be an integer type, is {arr.dtype['level']}")
     level_of = np.asarray(arr['level'], dtype=np.int64)
     if n and (level_of.min() < 0 or level_of.max() >= len(levels)):
-        raise ValueError(f"gallery cloud levels span {level_of.min()}..{level_of.max()} but the manifest "
-                         f"has {len(levels)} levels")
+        raise _bad(f"gallery cloud levels span {level_of.min()}..{level_of.max()} but the manifest "
+                   f"has {len(levels)} levels")
     z = np.asarray(arr['z'], dtype=np.float64)
     if 'height_valid' in arr.dtype.names:
         z = np.where(arr['height_valid'] > 0, z, np.nan)
     key = GalleryKey(**manifest['key'])
     vc = manifest.get('vlad_centroids')
-    return Gallery(levels=levels, centres=np.stack([arr['x'], arr['y']], axis=1).astype(np.float64),
+    return Gallery(levels=levels, centres=centres,
                    heights=z, level_of=level_of, descriptors=np.ascontiguousarray(desc), key=key,
                    vlad_centroids=None if vc is None else np.asarray(vc, dtype=np.float32))

@@ -24,8 +24,8 @@ def imu_rotation(msg) -> np.ndarray:
 def imu_orientation_cov(msg) -> np.ndarray:
     """The declared 3x3 orientation covariance (rad^2, about the fixed ENU axes)."""
     c = np.asarray(list(msg.orientation_covariance), dtype=np.float64).ravel()
-    if c.size != 9:
-        raise InputError('bad_attitude', f"Imu orientation_covariance has {c.size} values, expected 9")
+    if c.size != 9 or not np.all(np.isfinite(c)):
+        raise InputError('bad_attitude', f"Imu orientation_covariance must be 9 finite values, got {c.tolist()[:12]}")
     return c.reshape(3, 3)
 
 

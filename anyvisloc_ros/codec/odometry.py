@@ -18,10 +18,16 @@ class PositionPrior:
 
 
 def odometry_position(msg) -> PositionPrior:
+    """The horizontal position and its covariance.  A non-finite position or a covariance that is
+    not 36 values raises :class:`InputError` (``bad_odometry``); a covariance that is all zero
+    or not finite is given as None (unknown)."""
     p = msg.pose.pose.position
     xy = np.array([float(p.x), float(p.y)])
     if not np.all(np.isfinite(xy)):
         raise InputError('bad_odometry', f"Odometry position ({p.x}, {p.y}) is not finite")
-    cov = np.asarray(list(msg.pose.covariance), dtype=np.float64).reshape(6, 6)[:2, :2]
+    cov = np.asarray(list(msg.pose.covariance), dtype=np.float64).ravel()
+    if cov.size != 36:
+        raise InputError('bad_odometry', f"Odometry pose.covariance has {cov.size} values, expected 36")
+    cov = cov.reshape(6, 6)[:2, :2]
     return PositionPrior(stamp_to_sec(msg.header.stamp), str(msg.header.frame_id), xy,
                          cov if np.all(np.isfinite(cov)) and np.any(cov) else None)
