@@ -14,6 +14,7 @@ into :class:`BagFrame`.
 from __future__ import annotations
 
 import json
+import struct
 from collections.abc import Iterable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
@@ -24,13 +25,17 @@ import numpy as np
 from anyvisloc_ros import codec
 from anyvisloc_ros import interfaces as itf
 from anyvisloc_ros.core.camera import Camera, Pose
+from anyvisloc_ros.errors import BagReadError
 from anyvisloc_ros.interfaces import AltitudeRef
 
 TOPIC_REPLAY_INFO = '/anyvisloc/replay_info'
 
 
-class BagReadError(ValueError):
-    """A bag or one of its messages is unusable.  The message names the bag, topic or field."""
+# Every way a damaged bag fails inside rosbags, mcap, mcap_ros2, zstd/lz4 or a CDR decoder: the
+# libraries raise their own types (ReaderError, McapError) and plain ones from deep inside.
+_DECODE_ERRORS = (OSError, EOFError, ValueError, TypeError, KeyError, IndexError, AttributeError, AssertionError,
+                  LookupError, struct.error, OverflowError, MemoryError, RecursionError, NotImplementedError,
+                  RuntimeError)
 
 
 @dataclass(frozen=True)
@@ -76,8 +81,14 @@ def _typestore_for(connections):
     return ts
 
 
+def _problem(e: Exception) -> str:
+    return f"{type(e).__name__}: {str(e)[:200]}"
+
+
 def read_bag(path, topics: Iterable[str] | str | None = None) -> Iterator[BagMessage]:
-    """Messages of a rosbag2 folder, decoded with ``rosbags``, in log-time order."""
+    """Messages of a rosbag2 folder, decoded with ``rosbags``, in log-time order.  A damaged
+    folder, file or message raises :class:`BagReadError` naming the bag (and the topic and log
+    time of a message that does not decode)."""
     from rosbags.rosbag2 import Reader
     from rosbags.rosbag2.errors import ReaderError
 
@@ -88,21 +99,39 @@ def read_bag(path, topics: Iterable[str] | str | None = None) -> Iterator[BagMes
             conns = [c for c in reader.connections if wanted is None or c.topic in wanted]
             ts = _typestore_for(conns)
             for conn, stamp, raw in reader.messages(connections=conns):
-                yield BagMessage(conn.topic, int(stamp), ts.deserialize_cdr(raw, conn.msgtype), conn.msgtype)
-    except ReaderError as e:
-        raise BagReadError(f"{folder}: {e}") from None
+                try:
+                    msg = ts.deserialize_cdr(raw, conn.msgtype)
+                except _DECODE_ERRORS as e:
+                    raise BagReadError(f"{folder}: {conn.topic} message at log time {stamp} ({conn.msgtype}) "
+                                       f"does not decode: {_problem(e)}") from None
+                yield BagMessage(conn.topic, int(stamp), msg, conn.msgtype)
+    except BagReadError:
+        raise
+    except (ReaderError, *_DECODE_ERRORS) as e:
+        raise BagReadError(f"{folder}: cannot read the bag: {_problem(e)}") from None
+
+
+def _metadata(folder: Path) -> dict:
+    import yaml
+    try:
+        meta = yaml.safe_load((folder / 'metadata.yaml').read_text())
+        info = meta['rosbag2_bagfile_information']
+    except (OSError, UnicodeDecodeError, yaml.YAMLError, KeyError, TypeError) as e:
+        raise BagReadError(f"{folder / 'metadata.yaml'}: not a rosbag2 metadata file: {_problem(e)}") from None
+    if not isinstance(info, dict):
+        raise BagReadError(f"{folder / 'metadata.yaml'}: rosbag2_bagfile_information is not a mapping")
+    return info
 
 
 def mcap_files(path) -> list[Path]:
     """The ``.mcap`` file(s) of a bag folder, in the order metadata.yaml lists them (or the file)."""
-    import yaml
     p = Path(path)
     if p.is_file() and p.suffix == '.mcap':
         return [p]
     folder = _bag_folder(p)
-    meta = yaml.safe_load((folder / 'metadata.yaml').read_text())
-    info = (meta or {}).get('rosbag2_bagfile_information', {})
-    files = [folder / f for f in info.get('relative_file_paths', [])]
+    info = _metadata(folder)
+    names = info.get('relative_file_paths') or []
+    files = [folder / f for f in names if isinstance(f, str)] if isinstance(names, list) else []
     files = [f for f in files if f.suffix == '.mcap']
     if not files:
         raise BagReadError(f"{folder}: metadata.yaml lists no .mcap file (storage "
@@ -116,29 +145,37 @@ def read_bag_mcap(path, topics: Iterable[str] | str | None = None) -> Iterator[B
     from mcap.reader import make_reader
     from mcap_ros2.decoder import DecoderFactory
 
+    from mcap.exceptions import McapError
+
     wanted = _topic_set(topics)
     for f in mcap_files(path):
-        with open(f, 'rb') as fh:
-            reader = make_reader(fh, decoder_factories=[DecoderFactory()])
-            for schema, channel, message, msg in reader.iter_decoded_messages(
-                    topics=None if wanted is None else sorted(wanted), log_time_order=True):
-                yield BagMessage(channel.topic, int(message.log_time), msg, schema.name if schema else '')
+        try:
+            with open(f, 'rb') as fh:
+                reader = make_reader(fh, decoder_factories=[DecoderFactory()])
+                for schema, channel, message, msg in reader.iter_decoded_messages(
+                        topics=None if wanted is None else sorted(wanted), log_time_order=True):
+                    yield BagMessage(channel.topic, int(message.log_time), msg, schema.name if schema else '')
+        except (McapError, *_DECODE_ERRORS) as e:
+            raise BagReadError(f"{f}: cannot read the MCAP file: {_problem(e)}") from None
 
 
 def bag_topics(path) -> dict[str, tuple[str, int]]:
     """topic -> (message type, message count), from metadata.yaml."""
-    import yaml
     folder = _bag_folder(path)
-    meta = yaml.safe_load((folder / 'metadata.yaml').read_text())['rosbag2_bagfile_information']
-    return {t['topic_metadata']['name']: (t['topic_metadata']['type'], int(t['message_count']))
-            for t in meta['topics_with_message_count']}
+    meta = _metadata(folder)
+    try:
+        return {str(t['topic_metadata']['name']): (str(t['topic_metadata']['type']), int(t['message_count']))
+                for t in meta['topics_with_message_count']}
+    except (KeyError, TypeError, ValueError, OverflowError) as e:
+        raise BagReadError(f"{folder / 'metadata.yaml'}: topics_with_message_count: {_problem(e)}") from None
 
 
 def bag_custom_data(path) -> dict[str, str]:
-    import yaml
     folder = _bag_folder(path)
-    meta = yaml.safe_load((folder / 'metadata.yaml').read_text())['rosbag2_bagfile_information']
-    return dict(meta.get('custom_data') or {})
+    data = _metadata(folder).get('custom_data') or {}
+    if not isinstance(data, dict):
+        raise BagReadError(f"{folder / 'metadata.yaml'}: custom_data is not a mapping")
+    return {str(k): str(v) for k, v in data.items()}
 
 
 def read_replay_info(path) -> dict:
@@ -148,7 +185,13 @@ def read_replay_info(path) -> dict:
         info = m.msg.data
     if info is None:
         raise BagReadError(f"{path}: no {TOPIC_REPLAY_INFO} message (not made by anyvisloc replay?)")
-    return json.loads(info)
+    try:
+        out = json.loads(info)
+    except (ValueError, TypeError, RecursionError) as e:
+        raise BagReadError(f"{path}: {TOPIC_REPLAY_INFO} is not JSON: {_problem(e)}") from None
+    if not isinstance(out, dict):
+        raise BagReadError(f"{path}: {TOPIC_REPLAY_INFO} is not a JSON object")
+    return out
 
 
 # ---------------------------------------------------------------------------------------------
@@ -176,7 +219,7 @@ def pose_stamped_to_pose(msg) -> Pose:
     C = [float(p.position.x), float(p.position.y), float(p.position.z)]
     try:
         return Pose(R=codec.quaternion_to_R(p.orientation), C=C)
-    except codec.InputError as e:
+    except (codec.InputError, ValueError) as e:   # ValueError: a non-finite position
         raise BagReadError(str(e)) from None
 
 
@@ -212,6 +255,9 @@ def _frame(path, stamp: int, msgs: dict[str, Any]) -> BagFrame:
             return fn(msg)
         except (codec.InputError, BagReadError) as e:
             raise BagReadError(f"{path}: {topic} at stamp {stamp}: {e}") from None
+        except (AttributeError, TypeError, ValueError, OverflowError) as e:   # another type on this topic
+            raise BagReadError(f"{path}: {topic} at stamp {stamp}: not the expected message "
+                               f"({_problem(e)})") from None
 
     img_topic = itf.TOPIC_IMAGE_COMPRESSED if itf.TOPIC_IMAGE_COMPRESSED in msgs else itf.TOPIC_IMAGE_RAW
     alt = decode(itf.TOPIC_ALTITUDE, codec.altitude_value)
@@ -227,14 +273,19 @@ def _frame(path, stamp: int, msgs: dict[str, Any]) -> BagFrame:
 def iter_frames(path, reader: str = 'rosbags') -> Iterator[BagFrame]:
     """Group the per-sample topics by header stamp (the replayer gives all of a sample's messages
     one stamp) and yield one :class:`BagFrame` per stamp, in time order.  Streams: only the
-    current stamp's messages are held."""
+    current stamp's messages are held.  A damaged bag, a message that does not decode or is not
+    the topic's type, stamps that go back in time or repeat a topic raise :class:`BagReadError`
+    naming the bag, the topic and the stamp."""
     read = {'rosbags': read_bag, 'mcap': read_bag_mcap}.get(reader)
     if read is None:
         raise ValueError(f"reader must be 'rosbags' or 'mcap', got {reader!r}")
     current: int | None = None
     msgs: dict[str, Any] = {}
     for m in read(path, _FRAME_TOPICS):
-        stamp = header_stamp_ns(m.msg)
+        try:
+            stamp = header_stamp_ns(m.msg)
+        except (AttributeError, TypeError, ValueError, OverflowError) as e:
+            raise BagReadError(f"{path}: {m.topic} ({m.msgtype}) has no usable header stamp: {_problem(e)}") from None
         if current is not None and stamp != current:
             if stamp < current:
                 raise BagReadError(f"{path}: {m.topic} stamp {stamp} goes back in time (after {current}); "
