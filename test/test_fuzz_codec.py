@@ -1,5 +1,5 @@
-"""Fuzzed ROS message decoders (issue 16, item 4): images raw and compressed, CameraInfo, Imu,
-altitude, odometry, the gallery cloud and its manifest.
+"""Fuzzed ROS message conversions (issue 16, item 4): images raw and compressed, CameraInfo, Imu,
+altitude, odometry, the gallery cloud and its manifest, and the NavSatFix/pose outputs.
 
 Messages are real rclpy messages where their types can hold the value, and plain objects with
 the same fields where a bag's own schema could send what rclpy would not (wrong lengths).  Every
@@ -24,7 +24,10 @@ from nav_msgs.msg import Odometry
 from sensor_msgs.msg import CameraInfo, CompressedImage, Image, Imu, Range
 
 from anyvisloc_ros import codec
+from anyvisloc_ros.core.camera import Pose
 from anyvisloc_ros.core.gallery import Gallery, GalleryKey, TileLevel
+from anyvisloc_ros.core.geo import GeoAnchor
+from anyvisloc_ros.core.localizer import Result, Status
 from anyvisloc_ros.errors import InputError
 from fuzz_helpers import REFUSAL_MEMORY_BYTES, any_floats, mutated, peak_bytes
 
@@ -277,3 +280,30 @@ def test_an_empty_gallery_round_trips():
     m = codec.parse_manifest(json.dumps(codec.gallery_manifest(g, _Map())))
     back = codec.cloud_to_gallery(_cloud(**codec.gallery_cloud_fields(g)), m)
     assert len(back) == 0 and back.descriptors.shape == (0, 5)
+
+
+# -- outputs: a FIX the flight controller cannot weigh is never sent as a fix -------------------
+
+ANCHOR = GeoAnchor(crs='EPSG:32633', origin_easting=436000.0, origin_northing=5272000.0)
+
+
+@pytest.mark.timeout(60)
+@settings(max_examples=150)
+@given(cov=st.one_of(st.none(), st.lists(any_floats, min_size=36, max_size=36), st.lists(any_floats, max_size=9)),
+       xy=st.tuples(st.floats(-1e7, 1e7), st.floats(-1e7, 1e7)))
+def test_a_fix_without_a_finite_covariance_is_published_as_no_fix(cov, xy):
+    c = None if cov is None else np.asarray(cov, dtype=np.float64)
+    if c is not None and c.size == 36:
+        c = c.reshape(6, 6)
+    result = Result(status=Status.FIX, reason=None, pose=Pose(R=np.eye(3), C=[xy[0], xy[1], 100.0]), covariance=c)
+    f = codec.navsatfix_fields(result, ANCHOR)
+    finite = c is not None and c.shape == (6, 6) and bool(np.all(np.isfinite(c)))
+    if f['status']['status'] == codec.STATUS_FIX:
+        assert finite and math.isfinite(f['latitude']) and math.isfinite(f['longitude'])
+        assert all(math.isfinite(v) for v in f['position_covariance'])
+    else:
+        assert math.isnan(f['latitude']) and f['position_covariance_type'] == codec.COVARIANCE_TYPE_UNKNOWN
+    if not finite:
+        assert f['status']['status'] == codec.STATUS_NO_FIX
+        with pytest.raises(ValueError, match='covariance'):
+            codec.pose_fields(result, np.eye(3))

@@ -33,14 +33,25 @@ def no_fix_navsatfix_fields() -> dict:
             'position_covariance': [0.0] * 9, 'position_covariance_type': COVARIANCE_TYPE_UNKNOWN}
 
 
+def _finite_covariance(result: Result) -> np.ndarray | None:
+    cov = None if result.covariance is None else np.asarray(result.covariance, dtype=np.float64)
+    return cov if cov is not None and cov.shape == (6, 6) and np.all(np.isfinite(cov)) else None
+
+
 def navsatfix_fields(result: Result, anchor: GeoAnchor) -> dict:
-    """A FIX as NavSatFix fields (see the module docstring); a NO_FIX as :func:`no_fix_navsatfix_fields`."""
-    if not result.ok or result.pose is None:
+    """A FIX as NavSatFix fields (see the module docstring); a NO_FIX as :func:`no_fix_navsatfix_fields`.
+
+    A FIX without a finite 6x6 covariance, or whose latitude/longitude is not finite, is sent as a
+    NO_FIX: a flight controller must never fuse a fix it cannot weigh."""
+    cov6 = _finite_covariance(result)
+    if not result.ok or result.pose is None or cov6 is None:
         return no_fix_navsatfix_fields()
     C = result.pose.C
     lat, lon, alt = (float(v) for v in anchor.map_to_wgs84(C))
-    cov = np.asarray(result.covariance, dtype=np.float64)[:3, :3]
+    cov = cov6[:3, :3]
     cov_enu = anchor.covariance_to_true_enu(C[:2], 0.5 * (cov + cov.T))
+    if not (math.isfinite(lat) and math.isfinite(lon) and np.all(np.isfinite(cov_enu))):
+        return no_fix_navsatfix_fields()
     return {'status': {'status': STATUS_FIX, 'service': 0}, 'latitude': lat, 'longitude': lon, 'altitude': alt,
             'position_covariance': [float(v) for v in cov_enu.ravel()],
             'position_covariance_type': COVARIANCE_TYPE_APPROXIMATED}
@@ -56,11 +67,14 @@ def output_rotation(R_cam: np.ndarray, mount: np.ndarray, pose_frame: str) -> np
 
 
 def pose_fields(result: Result, mount: np.ndarray, pose_frame: str = 'base_link') -> dict:
-    """PoseWithCovarianceStamped fields (no header) of a FIX."""
+    """PoseWithCovarianceStamped fields (no header) of a FIX.  A result without a pose or a
+    finite 6x6 covariance raises ValueError (the node then publishes nothing for the frame)."""
     if result.pose is None:
         raise ValueError("result has no pose")
+    cov = _finite_covariance(result)
+    if cov is None:
+        raise ValueError(f"result covariance is not a finite 6x6 matrix: {result.covariance!r}"[:200])
     C = result.pose.C
-    cov = np.asarray(result.covariance, dtype=np.float64)
     return {'pose': {'pose': {'position': {'x': float(C[0]), 'y': float(C[1]), 'z': float(C[2])},
                               'orientation': quaternion_fields(output_rotation(result.pose.R, mount, pose_frame))},
                      'covariance': [float(v) for v in (0.5 * (cov + cov.T)).ravel()]}}
