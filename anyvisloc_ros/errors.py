@@ -1,17 +1,21 @@
-"""The project's error types, in the one module every layer may import (docs/design.md, Errors).
+"""The project's error types, in the one module every layer may import (docs/design.md, Bad input).
 
 Each is raised for input the project cannot use and its message names the file, field or
 parameter at fault, so a caller can report it without a traceback.  They all derive from
 :class:`AnyVisLocError` (catch that at a command-line boundary) and from the built-in type
 callers caught before these classes were gathered here (``ValueError`` for bad input,
 ``RuntimeError`` for a step that cannot run).
+
+One error stays outside: ``tools/export/common.CheckError`` (an exported model disagrees with
+PyTorch), because that module runs inside the export step's own venv, which has torch but not
+this package.
 """
 from __future__ import annotations
 
 from pathlib import Path
 
 __all__ = [
-    'AnyVisLocError', 'AnyVisLocFormatError', 'BagReadError', 'CheckError', 'ConfigError', 'ExportError',
+    'AnyVisLocError', 'AnyVisLocFormatError', 'BagReadError', 'ConfigError', 'ExportError',
     'GalleryCacheError', 'GeoAnchorError', 'InputError', 'ModelError', 'QueryGeometryError', 'RefMapError',
     'ReplayError',
 ]
@@ -73,7 +77,3 @@ class ReplayError(AnyVisLocError, RuntimeError):
 
 class ExportError(AnyVisLocError, RuntimeError):
     """A model cannot be exported (missing weights package, failed conversion)."""
-
-
-class CheckError(AnyVisLocError, RuntimeError):
-    """An exported ONNX model's outputs disagree with the PyTorch model it came from."""

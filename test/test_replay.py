@@ -231,9 +231,9 @@ def test_imu_convention_against_rep103_by_hand(tmp_path):
 
 def test_optical_axis_hits_the_rendered_image_centre(bag, samples, scene):
     from anyvisloc_ros.data.synthetic import render
-    from anyvisloc_ros.core.refmap import ReferenceMap
+    from anyvisloc_ros.data.maps import open_anyvisloc
     a = anchor()
-    with ReferenceMap.open_anyvisloc(scene) as refmap:
+    with open_anyvisloc(scene) as refmap:
         for f, s in zip(bagio.iter_frames(bag), samples):
             cam = s.camera
             out = render.render_view(refmap, cam, s.pose)
@@ -306,7 +306,7 @@ def test_corrupt_sample_is_skipped_and_named(tmp_path, caplog):
     scene = write_scene(tmp_path / 'L01', default_poses(4))
     bad = scene / 'L01_0003.npz'
     bad.write_bytes(bad.read_bytes()[:200])          # truncated mid-archive
-    with caplog.at_level(logging.WARNING, logger='anyvisloc_ros.tools.replay'):
+    with caplog.at_level(logging.WARNING, logger='anyvisloc_ros.tools.replay_writer'):
         assert replay(scene, tmp_path / 'bag') == 0
     assert 'L01_0003' in caplog.text
     counts = {t: c for t, (_, c) in bagio.bag_topics(tmp_path / 'bag').items()}
@@ -339,7 +339,8 @@ def test_scene_with_anchor_records_no_placeholder(bag):
     info = bagio.read_replay_info(bag)
     assert info['placeholder_anchor'] is None and not info['scenes'][0]['anchor_is_placeholder']
     assert info['scenes'][0]['anchor']['origin_easting'] == GEO['origin_easting']
-    assert info['noise'] == {'yaw_deg': 0.0, 'pitch_deg': 0.0, 'altitude_m': 0.0, 'seed': 0}
+    assert info['noise'] == {'yaw_deg': 0.0, 'pitch_deg': 0.0, 'altitude_m': 0.0, 'position_m': -1.0,
+                             'seed': 0}
 
 
 def test_mcap_is_ros2_profile_with_ros2msg_schemas_and_cdr(bag):

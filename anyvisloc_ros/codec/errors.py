@@ -1,10 +1,5 @@
-"""The codec's one error type: the project's :class:`~anyvisloc_ros.errors.InputError`.
-
-A message that cannot be used raises it with a short stable ``reason`` code (counted in
-diagnostics, the NO_FIX reason of a node) and a message saying what was wrong with which field.
-"""
-from __future__ import annotations
-
+"""The codec's one error type, :class:`anyvisloc_ros.errors.InputError` (re-exported here so the
+codec's public surface names it)."""
 from anyvisloc_ros.errors import InputError
 
 __all__ = ['InputError']

@@ -11,7 +11,7 @@ ask for.
 
 Every parameter is read once at start, so each is declared ``read_only`` (with the integer or
 floating-point range of its bounds): ``ros2 param set`` then fails loudly instead of being
-accepted and ignored (docs/design.md, Parameters).
+accepted and ignored (docs/design.md, ROS interface).
 """
 from __future__ import annotations
 
@@ -96,9 +96,27 @@ def declare_all(node, specs: list[NodeParam]):
     meta = field_meta(Config)
     for name, default in flatten(Config()).items():
         _declare(node, name, default, *meta[name])
+    declare_own(node, specs)
+
+
+def declare_own(node, specs: list[NodeParam]):
+    """Declare only ``specs`` (a node outside the config tree, e.g. the gps_input bridge)."""
     for p in specs:
         default = list(p.default) if isinstance(p.default, tuple) else p.default
         _declare(node, p.name, default, p.type, p.meta)
+
+
+def read_own(node, specs: list[NodeParam]) -> dict:
+    """The validated values of ``specs`` by name; refuses overrides no declared parameter takes."""
+    _refuse_unknown(node)
+    return {p.name: coerce(node.get_parameter(p.name).value, p.type, p.name, p.meta) for p in specs}
+
+
+def _refuse_unknown(node):
+    unknown = unknown_parameters(node)
+    if unknown:
+        raise ConfigError(f"parameter '{unknown[0]}': unknown to node '{node.get_name()}'"
+                          + (f" (and {len(unknown) - 1} more: {unknown[1:]})" if len(unknown) > 1 else ''))
 
 
 def unknown_parameters(node) -> list[str]:
@@ -110,14 +128,10 @@ def unknown_parameters(node) -> list[str]:
 
 def read_all(node, specs: list[NodeParam]) -> tuple[Config, dict]:
     """(validated Config, node parameter values by name).  Raises ConfigError naming the parameter."""
-    unknown = unknown_parameters(node)
-    if unknown:
-        raise ConfigError(f"parameter '{unknown[0]}': unknown to node '{node.get_name()}'"
-                          + (f" (and {len(unknown) - 1} more: {unknown[1:]})" if len(unknown) > 1 else ''))
+    _refuse_unknown(node)
     values = {name: node.get_parameter(name).value for name in flatten(Config())}
     cfg = build_config(unflatten(values))
-    own = {p.name: coerce(node.get_parameter(p.name).value, p.type, p.name, p.meta) for p in specs}
-    return cfg, own
+    return cfg, {p.name: coerce(node.get_parameter(p.name).value, p.type, p.name, p.meta) for p in specs}
 
 
 # -- the reference map (both nodes) ------------------------------------------------------------
@@ -136,8 +150,14 @@ MAP_PARAMS = [
     NodeParam('anchor.height_offset', 0.0, "Geo anchor override: map z + this = height in the CRS's vertical "
               "datum, metres."),
     NodeParam('anchor.geoid_undulation', float('nan'), "Geoid height N (ellipsoid - geoid) of the area, metres; "
-              "NaN = unknown (NavSatFix altitude is then NaN).  Also applies to the map's own anchor.",
-              allow_nan=True, lo=-120.0, hi=120.0),
+              "NaN = unknown.  Used where no geoid grid gives N (see anchor.vertical_datum).  Also applies to "
+              "the map's own anchor.", allow_nan=True, lo=-120.0, hi=120.0),
+    NodeParam('anchor.vertical_datum', '', "Vertical datum of the map heights: ellipsoidal, egm96 or egm2008 "
+              "(N from the geoid grid), unknown (N = anchor.geoid_undulation, or 0 with the vertical variance "
+              "widened to cover the geoid); '' = the map's own declaration (unknown if none).",
+              choices=('', 'ellipsoidal', 'egm96', 'egm2008', 'unknown')),
+    NodeParam('anchor.geoid_grid', '', "Geoid grid file (PROJ .gtx/.tif) for anchor.vertical_datum ('' = the "
+              "datum's standard grid, e.g. egm96_15.gtx from proj-data, searched in the PROJ data dirs)."),
 ]
 
 
@@ -148,8 +168,7 @@ def open_reference_map(values: dict):
     import dataclasses  # noqa: PLC0415
 
     from anyvisloc_ros.core.geo import GeoAnchor  # noqa: PLC0415
-    from anyvisloc_ros.core.pipeline import open_map  # noqa: PLC0415
-    from anyvisloc_ros.core.refmap import ReferenceMap  # noqa: PLC0415
+    from anyvisloc_ros.data.maps import open_map  # noqa: PLC0415
 
     path = resolve_path(values['map_path'])
     if not values['map_path'] or not path.exists():
@@ -160,7 +179,7 @@ def open_reference_map(values: dict):
             dsm = resolve_path(values['dsm_path'])
             if not dsm.exists():
                 raise ConfigError(f"parameter 'dsm_path': {dsm} does not exist")
-            refmap = ReferenceMap.open(path, mode=values['map_mode'], dsm_path=dsm)
+            refmap = open_map(path, values['map_mode'], dsm_path=dsm)
         else:
             refmap = open_map(path, values['map_mode'])
     except ConfigError:
@@ -169,13 +188,22 @@ def open_reference_map(values: dict):
         raise ConfigError(f"parameter 'map_path': cannot open {path}: {e}") from None
     und = values['anchor.geoid_undulation']
     und = None if math.isnan(und) else und
+    vertical = {k: values[f'anchor.{k}'] for k in ('vertical_datum', 'geoid_grid') if values[f'anchor.{k}']}
     try:
         if values['anchor.crs']:
             refmap.anchor = GeoAnchor.from_parameters(values['anchor.crs'], values['anchor.origin_easting'],
                                                       values['anchor.origin_northing'],
-                                                      values['anchor.height_offset'], und)
-        elif und is not None and refmap.anchor is not None:
-            refmap.anchor = dataclasses.replace(refmap.anchor, geoid_undulation=und)
+                                                      values['anchor.height_offset'], und, **vertical)
+        elif refmap.anchor is not None:
+            if und is not None:
+                vertical['geoid_undulation'] = und
+            refmap.anchor = dataclasses.replace(refmap.anchor, **vertical)
     except ValueError as e:
         raise ConfigError(f"parameter 'anchor.crs': {e}") from None
+    if refmap.anchor is not None:
+        from anyvisloc_ros.core.vertical import GeoidError, vertical_reference  # noqa: PLC0415
+        try:
+            vertical_reference(refmap.anchor)   # logs the one warning when the altitude is uncertain
+        except GeoidError as e:
+            raise ConfigError(f"parameter 'anchor.geoid_grid': {e}") from None
     return refmap

@@ -11,11 +11,7 @@ import importlib
 import sys
 from typing import Callable
 
-# Kept importable from here for the tests that take their texture from this module; the
-# benchmarks' helpers live in benchkit.
-from anyvisloc_ros.tools.benchkit import procedural_texture
-
-__all__ = ['BENCHMARKS', 'configure', 'procedural_texture', 'run']
+__all__ = ['BENCHMARKS', 'configure', 'run']
 
 #: benchmark name -> (module[:suffix], help)
 BENCHMARKS: dict[str, tuple[str, str]] = {
@@ -25,6 +21,7 @@ BENCHMARKS: dict[str, tuple[str, str]] = {
     'gallery-memory': ('anyvisloc_ros.tools.bench_gallery', 'peak memory building the gallery of a huge map'),
     'onnx-memory': ('anyvisloc_ros.tools.bench_gallery:onnx', 'onnxruntime memory over hundreds of input shapes'),
     'latency': ('anyvisloc_ros.tools.bench_latency', 'per-frame latency over DDS beside in-process, same frames'),
+    'soak': ('anyvisloc_ros.tools.bench_soak', 'a bag looped through the real nodes: RSS, fds, threads, latency'),
 }
 
 
