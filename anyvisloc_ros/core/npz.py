@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import math
 import struct
+import tokenize
 import zipfile
 import zlib
 from collections.abc import Callable
@@ -18,13 +19,15 @@ from pathlib import Path
 
 import numpy as np
 
-__all__ = ['DEFLATE_MAX_RATIO', 'load_npz']
+__all__ = ['DEFLATE_MAX_RATIO', 'NPY_READ_ERRORS', 'load_npz']
 
 #: The most deflate can expand its input (258-byte matches from 2-bit codes); more is a lie.
 DEFLATE_MAX_RATIO = 1032
-# Every way a damaged zip entry or .npy header fails in zipfile, zlib and numpy.format.
-_READ_ERRORS = (OSError, EOFError, ValueError, TypeError, KeyError, IndexError, zipfile.BadZipFile, zlib.error,
-                NotImplementedError, RuntimeError, struct.error, OverflowError, MemoryError)
+#: Every way a damaged zip entry or ``.npy`` header fails in zipfile, zlib and numpy.format (which
+#: parses the header with ``tokenize`` and ``ast``).
+NPY_READ_ERRORS = (OSError, EOFError, ValueError, TypeError, KeyError, IndexError, zipfile.BadZipFile, zlib.error,
+                   NotImplementedError, RuntimeError, struct.error, OverflowError, MemoryError, SyntaxError,
+                   tokenize.TokenError)
 _HEADER_READERS = {(1, 0): np.lib.format.read_array_header_1_0, (2, 0): np.lib.format.read_array_header_2_0}
 _NPY_MAGIC = b'\x93NUMPY'
 
@@ -46,7 +49,7 @@ def load_npz(path, error: ErrorFactory, *, allow_pickle: bool = False, pickle_hi
         zf = zipfile.ZipFile(path)
     except FileNotFoundError:
         raise error(None, "file not found") from None
-    except _READ_ERRORS as e:
+    except NPY_READ_ERRORS as e:
         raise error(None, _not_a_zip(path, e, allow_pickle, hint)) from None
     out = {}
     with zf:
@@ -85,7 +88,7 @@ def _read_entry(zf: zipfile.ZipFile, info: zipfile.ZipInfo, key: str, archive_si
             if header is not None:
                 shape, _, dtype = header(fh)
                 data_bytes = info.file_size - fh.tell()
-    except _READ_ERRORS as e:
+    except NPY_READ_ERRORS as e:
         raise error(key, _unreadable(e, allow_pickle, hint)) from None
     if header is None:
         raise error(key, f"unsupported .npy format version {version}")
@@ -98,7 +101,7 @@ def _read_entry(zf: zipfile.ZipFile, info: zipfile.ZipInfo, key: str, archive_si
     try:
         with zf.open(info) as fh:
             return np.lib.format.read_array(fh, allow_pickle=allow_pickle)
-    except _READ_ERRORS as e:
+    except NPY_READ_ERRORS as e:
         raise error(key, _unreadable(e, allow_pickle, hint)) from None
 
 

@@ -12,6 +12,7 @@ import numpy as np
 
 from anyvisloc_ros.core.camera import local_to_map
 from anyvisloc_ros.core.geo import GeoAnchor
+from anyvisloc_ros.core.npz import NPY_READ_ERRORS
 from anyvisloc_ros.core.raster import (GEOTIFF_SUFFIXES, ArrayRaster, RasterGrid, RasterioRaster, dir_writable,
                                        image_size, load_image_rgb, open_rasterio, png_memmap, user_cache_dir)
 from anyvisloc_ros.core.refmap import ReferenceMap
@@ -79,7 +80,7 @@ def _npy_dsm(ref_path: Path, field_name: str, path: Path) -> tuple[tuple[int, in
     by the memory map itself, so a header that claims more than the file holds is refused."""
     try:
         d = np.load(path, mmap_mode='r', allow_pickle=False)
-    except (OSError, ValueError, EOFError, OverflowError, MemoryError) as e:
+    except NPY_READ_ERRORS as e:
         raise AnyVisLocFormatError(ref_path, field_name, f"cannot read {path}: {type(e).__name__}: "
                                                          f"{str(e)[:200]}") from None
     if not isinstance(d, np.ndarray):
