@@ -23,6 +23,10 @@ from fuzz_helpers import REFUSAL_MEMORY_BYTES, mutated, npy_header, odd_arrays, 
 FIELDS = ('key', 'levels', 'centres', 'heights', 'level_of', 'descriptors', 'feature_kind', 'kp_offsets',
           'keypoints', 'scores', 'local_desc', 'vlad_centroids')
 
+GROUPS = (('key', 'kp_offsets', 'keypoints', 'scores', 'local_desc'),   # the key says whether features exist
+          ('centres', 'heights', 'level_of', 'descriptors', 'kp_offsets'), ('levels', 'level_of'),
+          ('feature_kind',), ('vlad_centroids',))
+
 
 def _gallery() -> Gallery:
     rng = np.random.default_rng(4)
@@ -115,7 +119,9 @@ def test_any_array_in_any_field_loads_usably_or_names_the_field(saved, name, val
     except GalleryCacheError as e:
         msg = str(e)
         assert msg.startswith(f"gallery cache {path}"), msg
-        assert f"field {name!r}" in msg or 'incomplete local-feature' in msg or "field 'key'" in msg, msg
+        # The field itself, or one that must agree with it (counts per tile, per keypoint, per level).
+        related = next(g for g in GROUPS if name in g)
+        assert any(f"field {f!r}" in msg for f in related) or 'incomplete local-feature' in msg, msg
 
 
 @pytest.mark.parametrize('name, value, contains', [

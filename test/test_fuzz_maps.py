@@ -215,7 +215,7 @@ def test_damaged_geotiff_reads_or_raises_refmaperror_naming_it(geotiffs, data, w
         with ReferenceMap.open_geotiff(d / 'ortho.tif', d / 'dsm.tif') as m:
             _exercise(m)
     except RefMapError as e:
-        assert str(e).startswith(str(d / f'{which}.tif')), str(e)
+        assert str(d / f'{which}.tif') in str(e), str(e)   # e.g. "dsm.tif: DSM CRS ... differs from ortho.tif's"
     finally:
         (d / f'{which}.tif').write_bytes(raw[which])
 

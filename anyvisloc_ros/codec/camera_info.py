@@ -15,7 +15,11 @@ def _floats(v) -> np.ndarray:
 
 
 def camera_from_info(msg) -> Camera:
-    """CameraInfo (plumb_bob or rational_polynomial, no binning/ROI) -> Camera."""
+    """CameraInfo (plumb_bob or rational_polynomial, no binning/ROI) -> Camera.
+
+    Raises :class:`InputError`: ``uncalibrated`` for an all-zero K, ``bad_camera_info`` for a K
+    that is not 9 finite values with fx, fy > 0, another distortion model or coefficient count,
+    non-finite coefficients, binning, a region of interest or a zero size."""
     k = _floats(msg.k)
     if k.size != 9:
         raise InputError('bad_camera_info', f"CameraInfo k has {k.size} values, expected 9")

@@ -192,7 +192,11 @@ def _normalize_pose(path: Path, c2w: np.ndarray, w2c: np.ndarray, xyz: np.ndarra
 
 def read_sample(path, *, trust_pickle: bool = False, check_pose: bool = True, angle_tol_deg: float = 2.0,
                 pos_tol_m: float = 0.05) -> Sample:
-    """Read and check one ``Lxx_NNNN.npz``; every problem raises :class:`AnyVisLocFormatError`.
+    """Read and check one ``Lxx_NNNN.npz``; every problem raises :class:`AnyVisLocFormatError`
+    naming the file and the key: missing, truncated or corrupt file or entry, an entry whose
+    header claims more than it holds (refused before allocating), pickled data unless
+    ``trust_pickle``, a missing key, a wrong dtype or shape, a non-finite number, an image that
+    disagrees with ``image_size``, a pose that is not a rotation or disagrees with the other fields.
 
     ``check_pose=False`` skips the cross-field pose checks (euler_deg agreement, pose_w2c being
     the inverse, and the centre matching xyz: the handedness of pose_c2w then picks the form).
