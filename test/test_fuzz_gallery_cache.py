@@ -35,8 +35,9 @@ def _gallery() -> Gallery:
     counts = rng.integers(0, 5, n)
     m = int(counts.sum())
     desc = rng.normal(size=(n, 16)).astype(np.float32)
-    return Gallery(levels=levels, centres=rng.uniform(-100, 100, (n, 2)), heights=np.r_[rng.uniform(0, 50, n - 1), np.nan],
-                   level_of=np.array([0, 0, 0, 0, 1, 1, 1]), descriptors=desc / np.linalg.norm(desc, axis=1, keepdims=True),
+    return Gallery(levels=levels, centres=rng.uniform(-100, 100, (n, 2)),
+                   heights=np.r_[rng.uniform(0, 50, n - 1), np.nan], level_of=np.array([0, 0, 0, 0, 1, 1, 1]),
+                   descriptors=desc / np.linalg.norm(desc, axis=1, keepdims=True),
                    key=GalleryKey(version=4, map_hash='ab' * 32, descriptor_id='thumbnail:4', extractor_id='orb:x:64',
                                   tiling='0123456789abcdef'),
                    feature_kind='orb', kp_offsets=np.r_[0, np.cumsum(counts)].astype(np.int64),

@@ -9,8 +9,8 @@ import numpy as np
 
 from anyvisloc_ros.errors import RefMapError
 
-__all__ = ['DSM_IN_MEMORY_PX', 'GATHER_WINDOW_PX', 'GEOTIFF_SUFFIXES', 'READ_ERRORS', 'RasterioRaster', 'check_north_up',
-           'iter_file', 'open_rasterio']
+__all__ = ['DSM_IN_MEMORY_PX', 'GATHER_WINDOW_PX', 'GEOTIFF_SUFFIXES', 'READ_ERRORS', 'RasterioRaster',
+           'check_north_up', 'iter_file', 'open_rasterio']
 
 #: A GeoTIFF DSM up to this size is decoded once for point queries (64 MB as float32).
 DSM_IN_MEMORY_PX = 16_000_000
