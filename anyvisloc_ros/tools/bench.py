@@ -25,6 +25,7 @@ BENCHMARKS: dict[str, tuple[str, str]] = {
     'gallery-memory': ('anyvisloc_ros.tools.bench_gallery', 'peak memory building the gallery of a huge map'),
     'onnx-memory': ('anyvisloc_ros.tools.bench_gallery:onnx', 'onnxruntime memory over hundreds of input shapes'),
     'latency': ('anyvisloc_ros.tools.bench_latency', 'per-frame latency over DDS beside in-process, same frames'),
+    'integrity': ('anyvisloc_ros.tools.bench_integrity', 'false fixes and covariance coverage over the hard cases'),
 }
 
 

@@ -21,6 +21,7 @@ from pathlib import Path
 from anyvisloc_ros import config
 from anyvisloc_ros.data.priors import PriorNoise
 from anyvisloc_ros.errors import ConfigError
+from anyvisloc_ros.tools.integrity import annotate_run
 from anyvisloc_ros.tools.report import compare_table, print_summary, write_json, write_report
 from anyvisloc_ros.tools.runner import collect_sample_paths, config_from_args, run_config
 
@@ -85,6 +86,7 @@ def run(args) -> int:
             name = name + '-b'
         records, summary, bad, refmap = run_config(name, cfg, scenes, map_arg=args.map, mode=args.mode, noise=noise,
                                                    altitude_ref=args.altitude_ref, progress=progress)
+        annotate_run(records, scenes, bad, summary)   # per hard case, where the samples have them
         sub = out / name if len(runs) > 1 else out
         write_report(sub, records, summary, refmap, bad)
         print_summary(summary)

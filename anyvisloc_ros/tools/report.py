@@ -118,6 +118,7 @@ class SampleRecord:
     cov_xy: float = float('nan')
     cov_yy: float = float('nan')
     dsm_cell_m: float = float('nan')
+    hard_cases: str | None = None   # the view's hard cases, '+'-joined (tools/integrity.py); None: not known
     timings_ms: dict = field(default_factory=dict)
 
 
@@ -231,10 +232,11 @@ def summarize(records: list[SampleRecord], cfg: Config, extra: dict | None = Non
 # -- report files -------------------------------------------------------------------------------
 
 def write_report(out_dir: Path, records: list[SampleRecord], summary: dict, refmap: ReferenceMap | None = None,
-                 bad: list[dict] | None = None):
+                 bad: list[dict] | None = None, plots: bool = True):
     out_dir.mkdir(parents=True, exist_ok=True)
     write_json(out_dir / 'summary.json', summary)
-    cols = [f for f in SampleRecord.__dataclass_fields__ if f != 'timings_ms'] + ['total_ms']
+    skip = {'timings_ms'} | (set() if any(r.hard_cases is not None for r in records) else {'hard_cases'})
+    cols = [f for f in SampleRecord.__dataclass_fields__ if f not in skip] + ['total_ms']
     with open(out_dir / 'samples.csv', 'w', newline='') as fh:
         w = csv.writer(fh)
         w.writerow(cols)
@@ -249,7 +251,8 @@ def write_report(out_dir: Path, records: list[SampleRecord], summary: dict, refm
                                     'error_ungated_m': r.error_ungated_m}, indent=None) + '\n')
         for b in bad or []:
             fh.write(json_text(b, indent=None) + '\n')
-    plot_report(out_dir, records, refmap)
+    if plots:
+        plot_report(out_dir, records, refmap)
 
 
 def plot_report(out_dir: Path, records: list[SampleRecord], refmap: ReferenceMap | None):
