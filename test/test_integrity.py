@@ -79,7 +79,8 @@ def test_group_stats_hand_computed():
 
 def test_group_stats_of_no_views_and_no_fixes():
     empty = group_stats([])
-    assert empty['n'] == 0 and math.isnan(empty['fix_rate']) and math.isnan(empty['false_fix_20m']['per_view']['upper95'])
+    assert empty['n'] == 0 and math.isnan(empty['fix_rate'])
+    assert math.isnan(empty['false_fix_20m']['per_view']['upper95'])
     s = group_stats([_nofix('few_matches')] * 3)
     assert s['fixes'] == 0 and math.isnan(s['coverage_2sigma']) and s['false_fix_20m']['per_view']['k'] == 0
     assert s['false_fix_20m']['per_view']['upper95'] == pytest.approx(1 - 0.05 ** (1 / 3))
@@ -207,6 +208,13 @@ def test_bench_integrity_end_to_end(tmp_path, capsys):
     assert main(argv) == 0
     assert '[integrity]' not in capsys.readouterr().out
     assert ((scene / 'L01_0001.npz').stat().st_mtime_ns, (run / 'samples.csv').stat().st_mtime_ns) == stamp
+    # --report-only: what is complete, and the rest named as missing (2 seeds x 2 views = 4 per case)
+    assert main(argv[:5] + ['2001,2002', '--cases', 'shift', '--views-per-case', '4', '--presets', 'fast',
+                            '--report-only']) == 0
+    partial = json.loads((out / 'integrity.json').read_text(), parse_constant=_no_nan)
+    assert partial['missing_runs'] == ['fast shift seed 2002']
+    assert partial['presets']['fast']['by_scene_case']['shift'] == s
+    assert not (out / 'scenes' / 'shift-s2002-n2').exists()
 
 
 def test_bench_integrity_rejects_bad_options(tmp_path, capsys):

@@ -25,6 +25,7 @@ from pathlib import Path
 
 from anyvisloc_ros.data.priors import PriorNoise
 from anyvisloc_ros.data.synthetic import cli as synth_cli
+from anyvisloc_ros.data.synthetic.hard_case_spec import CASES as HARD_CASES
 from anyvisloc_ros.tools.integrity import (CHI2_2DOF_3SIGMA, FALSE_FIX_M, OVERALL, annotate_run, group_stats,
                                            outcomes_from_csv, per_case)
 from anyvisloc_ros.tools.report import json_text, write_report
@@ -34,7 +35,7 @@ __all__ = ['CASES', 'DEV_SEED', 'HELD_OUT_SEEDS', 'configure', 'run']
 
 CONTROL = 'none'
 #: the control, then every hard case of ``anyvisloc synth`` at its default amount
-CASES = (CONTROL, 'season', 'shadows', 'buildings', 'cars', 'repetitive', 'water', 'shift', 'rotate')
+CASES = (CONTROL, *HARD_CASES)
 HELD_OUT_SEEDS = '3001-3009'
 DEV_SEED = 2001
 TARGET_FALSE_FIX_RATE = 0.001
@@ -55,6 +56,8 @@ def configure(p):
                    help='presets to run; PRESET:N localizes only the first N views of each scene with it')
     p.add_argument('--cases', default=','.join(CASES), help=f'cases (default: all; {CONTROL} is the control)')
     p.add_argument('--jobs', type=int, default=1, help='render processes per scene (default 1)')
+    p.add_argument('--report-only', action='store_true',
+                   help='render and localize nothing: report the runs already complete, name the missing ones')
     p.add_argument('--quiet', action='store_true', help='no progress bars')
 
 
@@ -71,7 +74,7 @@ def run(args) -> int:
     per_scene = math.ceil(args.views_per_case / len(seeds))
     out = Path(args.out)
     t0 = time.perf_counter()
-    for seed in seeds:
+    for seed in seeds if not args.report_only else ():
         for case in cases:
             scene = _ensure_scene(out / 'scenes', case, seed, per_scene, args.jobs, args.quiet)
             for preset, cap in presets:
@@ -163,13 +166,17 @@ def _ensure_run(run_dir: Path, preset: str, scene: Path, cap: int | None, quiet:
 
 def _report(out: Path, seeds, cases, presets, per_scene: int, args) -> dict:
     by_preset = {}
-    everything = []
+    everything, missing = [], []
     for preset, cap in presets:
         by_case, views = {}, []
         for case in cases:
             group = []
             for seed in seeds:
-                group += outcomes_from_csv(_run_dir(out, preset, cap, f"{case}-s{seed}-n{per_scene}") / 'samples.csv')
+                run_dir = _run_dir(out, preset, cap, f"{case}-s{seed}-n{per_scene}")
+                if (run_dir / DONE).is_file():
+                    group += outcomes_from_csv(run_dir / 'samples.csv')
+                else:
+                    missing.append(f"{preset} {case} seed {seed}")
             by_case[case] = group_stats(group)
             views += group
         by_case[OVERALL] = group_stats(views)
@@ -181,10 +188,11 @@ def _report(out: Path, seeds, cases, presets, per_scene: int, args) -> dict:
         'command': 'anyvisloc bench integrity ' + ' '.join(_argv(args)),
         'date_utc': time.strftime('%Y-%m-%d %H:%M', time.gmtime()),
         'machine': f"{platform.machine()}, {platform.processor() or 'cpu'}, python {platform.python_version()}",
-        'seeds': seeds, 'held_out': DEV_SEED not in seeds, 'dev_seed': DEV_SEED, 'cases': cases, 'views_per_scene': per_scene,
+        'seeds': seeds, 'held_out': DEV_SEED not in seeds, 'dev_seed': DEV_SEED, 'cases': cases,
+        'views_per_scene': per_scene,
         'false_fix_m': FALSE_FIX_M, 'false_fix_mahalanobis2': CHI2_2DOF_3SIGMA,
         'targets': {'false_fix_rate': TARGET_FALSE_FIX_RATE, 'coverage_2sigma': TARGET_COVERAGE},
-        'presets': by_preset,
+        'presets': by_preset, 'missing_runs': missing,
         'all_presets': {'stats': overall, 'verdict': _verdict({OVERALL: overall}, short=[
             f"{preset} {case}" for preset, p in by_preset.items() for case in p['verdict']['coverage_short_in']])},
     }
@@ -192,7 +200,8 @@ def _report(out: Path, seeds, cases, presets, per_scene: int, args) -> dict:
 
 def _argv(args) -> list[str]:
     return [f"--out {args.out}", f"--seeds {args.seeds}", f"--views-per-case {args.views_per_case}",
-            f"--presets {args.presets}", f"--cases {args.cases}", f"--jobs {args.jobs}"]
+            f"--presets {args.presets}", f"--cases {args.cases}", f"--jobs {args.jobs}"] \
+        + (['--report-only'] if args.report_only else [])
 
 
 def _verdict(by_case: dict, short: list[str] | None = None) -> dict:
@@ -213,6 +222,8 @@ def _pct(x, digits=1) -> str:
 
 
 def _row(case: str, s: dict) -> str:
+    if not s['n']:
+        return f"| {case} | 0 |" + " - |" * 8
     f20, f3 = s['false_fix_20m'], s['false_fix_3sigma']
     reasons = ', '.join(f"{k} {v}" for k, v in list(s['no_fix_reasons'].items())[:3]) or '-'
     return (f"| {case} | {s['n']} | {_pct(s['fix_rate'])} (>= {_pct(s['fix_rate_lower95'])}) | "
@@ -245,10 +256,12 @@ def _markdown(r: dict) -> str:
              f"`{r['command']}`", '',
              f"Seeds {_span(r['seeds'])} ({len(r['seeds'])} towns; "
              + ('held out: the dev seed ' + str(r['dev_seed']) + ' is not among them' if r['held_out']
-                else 'NOT held out: the dev seed is among them') + f"); machine: {r['machine']}.  A false fix is a FIX more than "
-             f"{r['false_fix_m']:g} m off, or more than 3σ off (Mahalanobis distance 3 in its horizontal covariance; "
-             "a consistent covariance still has 1.1 % of fixes beyond it).  Bounds are one-sided 95 % "
-             "Clopper-Pearson.", '']
+                else 'NOT held out: the dev seed is among them') + f"); machine: {r['machine']}.",
+             f"A false fix is a FIX more than {r['false_fix_m']:g} m off, or more than 3σ off (Mahalanobis "
+             "distance 3 in its horizontal covariance; a consistent covariance still has 1.1 % of fixes "
+             "beyond it).  Bounds are one-sided 95 % Clopper-Pearson.", '']
+    if r['missing_runs']:
+        lines += [f"Not run (left out of every figure below): {', '.join(r['missing_runs'])}.", '']
     for preset, p in r['presets'].items():
         lines += [f"## {preset} ({p['views_per_scene']} views per town and case)", '', HEADER]
         lines += [_row(c, s) for c, s in p['by_scene_case'].items()]

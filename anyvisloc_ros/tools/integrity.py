@@ -20,14 +20,14 @@ from typing import Iterable, Sequence
 
 from scipy.stats import beta
 
+from anyvisloc_ros.data.synthetic import HARD_CASES_FILE
 from anyvisloc_ros.errors import AnyVisLocFormatError
 from anyvisloc_ros.tools.report import CHI2_2DOF_2SIGMA
 
-__all__ = ['CASE_SEPARATOR', 'CHI2_2DOF_3SIGMA', 'CONFIDENCE', 'FALSE_FIX_M', 'HARD_CASES_FILE', 'NO_CASE', 'OVERALL', 'Outcome',
+__all__ = ['CASE_SEPARATOR', 'CHI2_2DOF_3SIGMA', 'CONFIDENCE', 'FALSE_FIX_M', 'NO_CASE', 'OVERALL', 'Outcome',
            'annotate_run', 'case_labels', 'clopper_pearson_lower', 'clopper_pearson_upper', 'group_stats',
            'outcomes_from_csv', 'per_case', 'read_case_table']
 
-HARD_CASES_FILE = 'hard_cases.json'   # the name anyvisloc synth writes beside the samples
 NO_CASE = 'none'
 OVERALL = 'overall'
 CONFIDENCE = 0.95
