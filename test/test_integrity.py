@@ -199,7 +199,7 @@ def test_bench_integrity_end_to_end(tmp_path, capsys):
     per_run = json.loads((run / 'summary.json').read_text(), parse_constant=_no_nan)
     assert per_run['per_case']['shift']['fixes'] == s['fixes']
     assert report['all_presets']['stats']['n'] == 2
-    assert report['all_presets']['verdict']['false_fix_rate_met'] is (s['false_fix_20m']['per_view']['k'] == 0)
+    assert report['all_presets']['verdict']['false_fix_20m']['rate_met'] is (s['false_fix_20m']['per_view']['k'] == 0)
     md = (out / 'integrity.md').read_text()
     assert '| shift | 2 |' in md and 'NOT held out' in md
     # resumed: nothing is rendered or localized again

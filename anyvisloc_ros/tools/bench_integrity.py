@@ -41,8 +41,7 @@ DEV_SEED = 2001
 TARGET_FALSE_FIX_RATE = 0.001
 TARGET_COVERAGE = 0.90
 #: the scenes: 256 m towns at 0.25 m/px, 512 x 384 views (70 deg hfov) 30-150 m above ground
-SYNTH_ARGS = ['--size-px', '1024', '--width', '512', '--height', '384',
-              '--altitude-min', '30', '--altitude-max', '150', '--quiet']
+SYNTH_ARGS = ['--size-px', '1024', '--width', '512', '--height', '384', '--altitude-min', '30', '--altitude-max', '150']
 DONE = '.complete'
 
 
@@ -136,7 +135,7 @@ def _ensure_scene(root: Path, case: str, seed: int, views: int, jobs: int, quiet
         return scene
     print(f"[integrity] rendering {scene.name}", flush=True)
     argv = ['-o', str(scene), '--seed', str(seed), '--views', str(views), '--view-seed', str(seed),
-            '--jobs', str(jobs), *SYNTH_ARGS]
+            '--jobs', str(jobs), *SYNTH_ARGS] + (['--quiet'] if quiet else [])
     if case != CONTROL:
         argv += ['--hard-case', case]
     parser = argparse.ArgumentParser(prog='anyvisloc synth')
@@ -205,16 +204,18 @@ def _argv(args) -> list[str]:
 
 
 def _verdict(by_case: dict, short: list[str] | None = None) -> dict:
-    """The targets: the false-fix rate (> 20 m, per view) overall, the 2-sigma coverage in each case
+    """The targets: the false-fix rate overall (per view; > 20 m and > 3 sigma), the 2-sigma coverage in each case
     (a case without a fix meets it: no fix was given); ``short`` lists the cases short of it where
     ``by_case`` holds only the overall figures."""
-    o = by_case[OVERALL]['false_fix_20m']['per_view']
     if short is None:
         short = [c for c, s in by_case.items()
                  if c != OVERALL and s['fixes'] and not s['coverage_2sigma'] >= TARGET_COVERAGE]
-    return {'false_fix_rate_met': bool(o['n']) and o['rate'] <= TARGET_FALSE_FIX_RATE,
-            'false_fix_bound_within_target': bool(o['n']) and o['upper95'] <= TARGET_FALSE_FIX_RATE,
-            'coverage_met': not short, 'coverage_short_in': short}
+    out = {}
+    for kind in ('false_fix_20m', 'false_fix_3sigma'):
+        o = by_case[OVERALL][kind]['per_view']
+        out[kind] = {'rate_met': bool(o['n']) and o['rate'] <= TARGET_FALSE_FIX_RATE,
+                     'bound_within_target': bool(o['n']) and o['upper95'] <= TARGET_FALSE_FIX_RATE}
+    return out | {'coverage_met': not short, 'coverage_short_in': short}
 
 
 def _pct(x, digits=1) -> str:
@@ -223,28 +224,30 @@ def _pct(x, digits=1) -> str:
 
 def _row(case: str, s: dict) -> str:
     if not s['n']:
-        return f"| {case} | 0 |" + " - |" * 8
+        return f"| {case} | 0 |" + " - |" * 9
     f20, f3 = s['false_fix_20m'], s['false_fix_3sigma']
     reasons = ', '.join(f"{k} {v}" for k, v in list(s['no_fix_reasons'].items())[:3]) or '-'
     return (f"| {case} | {s['n']} | {_pct(s['fix_rate'])} (>= {_pct(s['fix_rate_lower95'])}) | "
             f"{f20['per_view']['k']} | {_pct(f20['per_view']['rate'], 2)} (<= {_pct(f20['per_view']['upper95'], 2)}) | "
             f"{_pct(f20['per_fix']['rate'], 2)} (<= {_pct(f20['per_fix']['upper95'], 2)}) | "
-            f"{f3['per_fix']['k']} | {_pct(f3['per_fix']['rate'], 2)} (<= {_pct(f3['per_fix']['upper95'], 2)}) | "
+            f"{f3['per_fix']['k']} | {_pct(f3['per_view']['rate'], 2)} (<= {_pct(f3['per_view']['upper95'], 2)}) | "
+            f"{_pct(f3['per_fix']['rate'], 2)} (<= {_pct(f3['per_fix']['upper95'], 2)}) | "
             f"{_pct(s['coverage_2sigma'])} | {reasons} |")
 
 
 HEADER = ("| case | views | FIX % (95 % lower) | > 20 m | > 20 m % of views (95 % upper) | > 20 m % of fixes (upper) | "
-          "> 3σ | > 3σ % of fixes (upper) | 2σ coverage % | top NO_FIX reasons |\n"
-          "|---|---|---|---|---|---|---|---|---|---|")
+          "> 3σ | > 3σ % of views (upper) | > 3σ % of fixes (upper) | 2σ coverage % | top NO_FIX reasons |\n"
+          "|---|---|---|---|---|---|---|---|---|---|---|")
 
 
 def _verdict_line(v: dict) -> str:
-    ff = 'met' if v['false_fix_rate_met'] else 'NOT met'
-    bound = ('and the 95 % bound is within it' if v['false_fix_bound_within_target']
-             else 'but the 95 % bound is above it (too few views to show it)')
+    parts = []
+    for kind, label in (('false_fix_20m', '> 20 m'), ('false_fix_3sigma', '> 3σ')):
+        ff = ('NOT met' if not v[kind]['rate_met'] else 'met, and its 95 % bound is within it'
+              if v[kind]['bound_within_target'] else 'met, but its 95 % bound is above it')
+        parts.append(f"false fixes {label} <= {TARGET_FALSE_FIX_RATE * 100:g} % of views: {ff}")
     cov = 'met in every case' if v['coverage_met'] else f"NOT met in {', '.join(v['coverage_short_in'])}"
-    return (f"false-fix rate <= {TARGET_FALSE_FIX_RATE * 100:g} %: {ff}, {bound}; "
-            f"2σ coverage >= {TARGET_COVERAGE * 100:g} %: {cov}.")
+    return '; '.join(parts) + f"; 2σ coverage >= {TARGET_COVERAGE * 100:g} %: {cov}."
 
 
 def _span(seeds) -> str:
