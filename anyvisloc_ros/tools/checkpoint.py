@@ -49,8 +49,13 @@ def record_to_json(rec: SampleRecord) -> dict:
 def record_from_json(d: dict) -> SampleRecord:
     kw = {}
     for f in fields(SampleRecord):
-        v = d[f.name]
-        kw[f.name] = {k: float(x) for k, x in v.items()} if f.type == 'dict' else _CASTS[f.type](v)
+        v = d.get(f.name, f.default)
+        if f.type == 'dict':
+            kw[f.name] = {k: float(x) for k, x in v.items()}
+        elif f.type.endswith('| None'):   # optional columns, e.g. hard_cases
+            kw[f.name] = None if v is None else _CASTS[f.type.split('|')[0].strip()](v)
+        else:
+            kw[f.name] = _CASTS[f.type](v)
     return SampleRecord(**kw)
 
 

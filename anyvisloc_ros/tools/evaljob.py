@@ -20,6 +20,7 @@ from anyvisloc_ros.data.priors import PriorNoise
 from anyvisloc_ros.errors import ConfigError
 from anyvisloc_ros.tools.checkpoint import Checkpoint
 from anyvisloc_ros.tools.ray_eval import INSTALL_HINT, RayPool, ray_installed
+from anyvisloc_ros.tools.integrity import annotate_run
 from anyvisloc_ros.tools.report import compare_csv, compare_table, print_summary, summarize, write_json, write_report
 from anyvisloc_ros.tools.runner import RunOptions, SampleWorker, plan_jobs, run_extra
 
@@ -124,6 +125,7 @@ def evaluate_run(spec: RunSpec, scenes, out_dir: Path, opts: RunOptions, pool: R
                 'detail': 'a worker died while holding it; it was run again elsewhere'}
                for o in outcomes if o.attempts > 1 and (o.bad or {}).get('reason') != 'worker_died']
     summary = summarize(records, spec.cfg, run_extra(spec.name, len(bad), opts))
+    annotate_run(records, scenes, bad, summary)   # per hard case, where the samples have them
     refmap = None
     if jobs:
         map_key = (str(resolve_map(jobs[-1].scene_dir, opts.map_arg)), opts.mode)
