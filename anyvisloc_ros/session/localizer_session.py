@@ -33,6 +33,9 @@ BAD_INPUT_REASONS = (Reason.BAD_IMAGE, Reason.BAD_PRIOR)
 NO_GALLERY = 'no_gallery'
 FIX, NO_FIX, DROPPED = 'fix', 'no_fix', 'dropped'
 
+#: Longest wall-clock wait for the attitude and altitude of an image that overtook them.
+INPUT_WAIT_S = 0.25
+
 
 @dataclass(frozen=True)
 class SessionSettings:
@@ -229,6 +232,7 @@ class LocalizerSession:
         if camera is None:
             why = self.camera_error or f"no CameraInfo received on {self.s.camera_info_topic} yet"
             return self._no_fix(stamp, 'no_camera_info', why, bad=True, image=image)
+        self._await_inputs(t)
         prior = self.prior_at(t)
         if isinstance(prior, tuple):
             return self._no_fix(stamp, *prior, bad=True, image=image)
@@ -249,6 +253,17 @@ class LocalizerSession:
             s.done.add(now)
             s.last_timings_ms = dict(res.timings_ms)
         return Outcome(FIX, stamp, result=res, image=image)
+
+    def _await_inputs(self, t: float):
+        # The camera and the IMU publish independently, so an image can overtake its Imu or
+        # altitude sample on the way here (seen over DDS on a loaded machine). Wait, bounded by
+        # INPUT_WAIT_S of wall time, until both buffers hold a sample at or after the image stamp.
+        deadline = time.monotonic() + INPUT_WAIT_S
+        while time.monotonic() < deadline:
+            a, b = self.attitudes.latest_stamp, self.altitudes.latest_stamp
+            if a is not None and b is not None and a >= t and b >= t:
+                return
+            time.sleep(0.005)
 
     def prior_at(self, t: float) -> Prior | tuple[str, str]:
         """The prior at image stamp ``t``, or ``(reason, detail)`` when attitude or altitude is missing."""
