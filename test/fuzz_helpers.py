@@ -92,3 +92,14 @@ def npy_header(shape, dtype='<f8') -> bytes:
     pad = 64 - (10 + len(header) + 1) % 64
     header += b' ' * pad + b'\n'
     return b'\x93NUMPY\x01\x00' + len(header).to_bytes(2, 'little') + header
+
+
+def json_paths(value, prefix=()):
+    """Every key path of a JSON-like value (dicts and lists), the root first."""
+    yield prefix
+    if isinstance(value, dict):
+        for k, v in value.items():
+            yield from json_paths(v, prefix + (k,))
+    elif isinstance(value, list):
+        for i, v in enumerate(value):
+            yield from json_paths(v, prefix + (i,))

@@ -22,7 +22,8 @@ from hypothesis import strategies as st
 from anyvisloc_ros.core.camera import Camera, Pose
 from anyvisloc_ros.data.anyvisloc import (AnyVisLocFormatError, SceneReference, open_scene, read_reference,
                                           read_sample, sample_from_pose, write_sample)
-from fuzz_helpers import REFUSAL_MEMORY_BYTES, any_floats, mutated, npy_header, odd_arrays, peak_bytes
+from fuzz_helpers import (REFUSAL_MEMORY_BYTES, any_floats, json_paths, mutated, npy_header, odd_arrays,
+                          peak_bytes)
 
 W, H = 32, 24
 KEYS = ('image', 'K', 'dist', 'image_size', 'original_size', 'uav_downsample', 'pose_c2w', 'pose_w2c', 'xyz',
@@ -191,14 +192,6 @@ def scene(folder):
     return d, body
 
 
-def _paths(value, prefix=()):
-    yield prefix
-    if isinstance(value, dict):
-        for k, v in value.items():
-            yield from _paths(v, prefix + (k,))
-    elif isinstance(value, list):
-        for i, v in enumerate(value):
-            yield from _paths(v, prefix + (i,))
 
 
 def _read_or_refuse(path: Path) -> SceneReference | None:
@@ -214,7 +207,7 @@ def _read_or_refuse(path: Path) -> SceneReference | None:
 @given(data=st.data())
 def test_any_json_value_anywhere_in_the_reference_reads_or_is_refused(scene, data):
     d, body = scene
-    where = data.draw(st.sampled_from(list(_paths(body))[1:]))
+    where = data.draw(st.sampled_from(list(json_paths(body))[1:]))
     value = data.draw(json_values)
     doc = copy.deepcopy(body)
     node = doc

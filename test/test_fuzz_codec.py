@@ -29,7 +29,7 @@ from anyvisloc_ros.core.gallery import Gallery, GalleryKey, TileLevel
 from anyvisloc_ros.core.geo import GeoAnchor
 from anyvisloc_ros.core.localizer import Result, Status
 from anyvisloc_ros.errors import InputError
-from fuzz_helpers import REFUSAL_MEMORY_BYTES, any_floats, mutated, peak_bytes
+from fuzz_helpers import REFUSAL_MEMORY_BYTES, any_floats, json_paths, mutated, peak_bytes
 
 uint32 = st.one_of(st.integers(0, 64), st.sampled_from([2**31, 2**32 - 1, 10**6]))
 RGB = np.random.default_rng(3).integers(0, 256, (12, 16, 3), dtype=np.uint8)
@@ -203,14 +203,6 @@ json_values = st.recursive(
     max_leaves=10)
 
 
-def _paths(value, prefix=()):
-    yield prefix
-    if isinstance(value, dict):
-        for k, v in value.items():
-            yield from _paths(v, prefix + (k,))
-    elif isinstance(value, list):
-        for i, v in enumerate(value):
-            yield from _paths(v, prefix + (i,))
 
 
 def _cloud(**changes):
@@ -237,7 +229,7 @@ def _rebuild(text: str, cloud):
 @settings(max_examples=200)
 @given(data=st.data())
 def test_any_json_value_anywhere_in_the_gallery_manifest_rebuilds_or_is_refused(data):
-    where = data.draw(st.sampled_from(list(_paths(MANIFEST))[1:]))
+    where = data.draw(st.sampled_from(list(json_paths(MANIFEST))[1:]))
     doc = json.loads(json.dumps(MANIFEST))
     node = doc
     for k in where[:-1]:

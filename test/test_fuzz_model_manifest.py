@@ -19,7 +19,7 @@ from hypothesis import strategies as st
 
 from anyvisloc_ros.core.onnx_models import MANIFEST_NAME, OnnxModel, default_models_dir, load_manifest
 from anyvisloc_ros.errors import ModelError
-from fuzz_helpers import any_floats, mutated
+from fuzz_helpers import any_floats, json_paths, mutated
 
 MODEL = 'aliked_t16'   # the smallest exported model
 
@@ -41,14 +41,6 @@ def manifest(tmp_path_factory):
     return d, body
 
 
-def _paths(value, prefix=()):
-    yield prefix
-    if isinstance(value, dict):
-        for k, v in value.items():
-            yield from _paths(v, prefix + (k,))
-    elif isinstance(value, list):
-        for i, v in enumerate(value):
-            yield from _paths(v, prefix + (i,))
 
 
 def _load_or_refuse(d: Path):
@@ -65,7 +57,7 @@ def _load_or_refuse(d: Path):
 @given(data=st.data())
 def test_any_json_value_anywhere_in_the_manifest_parses_or_names_it(manifest, data):
     d, body = manifest
-    where = data.draw(st.sampled_from([p for p in _paths(body) if p and p[0] == 'models' or p == ('version',)]))
+    where = data.draw(st.sampled_from([p for p in json_paths(body) if p and p[0] == 'models' or p == ('version',)]))
     doc = copy.deepcopy(body)
     node = doc
     for k in where[:-1]:
