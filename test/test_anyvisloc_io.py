@@ -2,6 +2,8 @@
 
 Every bad file is built from a real written sample (truncated bytes, a dropped key, ...), and every
 refusal must name the field, so that a user can tell which part of which file is wrong.
+
+Over 400 lines on purpose: one reader, one file; the length is the list of refusals.
 """
 from __future__ import annotations
 

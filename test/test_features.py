@@ -1,4 +1,8 @@
-"""Local features and matchers: classical parts always; ONNX parts when models/ is exported."""
+"""Local features and matchers: classical parts always; ONNX parts when models/ is exported.
+
+Over 400 lines on purpose: one test file for the features package (extractors, matchers,
+registry), one responsibility.
+"""
 from __future__ import annotations
 
 import dataclasses

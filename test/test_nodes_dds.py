@@ -8,6 +8,9 @@ mismatch" for a localizer whose map differs from the gallery's.
 
 Needs a global descriptor model (ONNX, from ``anyvisloc export-models``); skipped with the reason
 otherwise.  Local features are SIFT + ratio test, so no other model is needed.
+
+Over 400 lines on purpose: the processes and the player node are started once per module and
+shared by every DDS test here; splitting the file would start them twice.
 """
 from __future__ import annotations
 

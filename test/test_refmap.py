@@ -1,5 +1,8 @@
 """ReferenceMap / RasterGrid: grids, windowed and resampled reads, DSM sampling, the PNG
-memmap cache, content hashes, errors, and the real Autzen map in both of its forms."""
+memmap cache, content hashes, errors, and the real Autzen map in both of its forms.
+
+Over 400 lines on purpose: one test file for the reference map and its raster backends.
+"""
 import logging
 import os
 from concurrent.futures import ThreadPoolExecutor

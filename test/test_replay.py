@@ -3,6 +3,8 @@
 Every scene is built here from real written files (reference JSON, map PNG, DSM npy, sample NPZs),
 replayed through the CLI, and read back with ``rosbags`` and with ``mcap`` + ``mcap_ros2`` (which
 decodes from the schemas embedded in the file, as Foxglove does).
+
+Over 400 lines on purpose: one test file for the replayer, whose scenes are built once here.
 """
 from __future__ import annotations
 
