@@ -1,8 +1,11 @@
 """Shared test helpers (not a test module)."""
 from __future__ import annotations
 
+import json
+
 import cv2
 import numpy as np
+import pytest
 
 
 class ThumbnailDescriptor:
@@ -27,3 +30,29 @@ class ThumbnailDescriptor:
         if not len(images):
             return np.zeros((0, self.dim), np.float32)
         return np.stack([self.describe(im) for im in images])
+
+
+def town_bag(root):
+    """A small generated town, 4 rendered views of it and their replayed bag under ``root``
+    -> (root, scene, bag, views).  Skips when the global descriptor model is not exported."""
+    from anyvisloc_ros.core.onnx_models import ModelError, load_manifest
+    from anyvisloc_ros.data.maps import open_anyvisloc
+    from anyvisloc_ros.data.synthetic.town import TownSpec, generate_town
+    from anyvisloc_ros.data.synthetic.views import ViewSamplingConfig, render_views, sample_views
+    from anyvisloc_ros.tools.replay_writer import ReplayOptions, replay
+
+    try:
+        if 'effnet_lite0_gem' not in load_manifest():
+            raise ModelError('no effnet_lite0_gem in the manifest')
+    except ModelError as e:
+        pytest.skip(f"the global descriptor model is missing ({e}); run `anyvisloc export-models`")
+    scene = generate_town(TownSpec(seed=4, size_px=800, gsd=0.5, dsm_gsd=1.0), root / 'scene')
+    refmap = open_anyvisloc(scene, 'aerial')
+    views = sample_views(refmap, ViewSamplingConfig(n=4, seed=3, altitude_range=(100.0, 140.0),
+                                                    pitch_range=(60.0, 90.0), width=480, height=360))
+    samples = root / 'views'
+    render_views(refmap, views, samples, 'L01', progress=False)
+    (samples / 'source.json').write_text(json.dumps({'scene': str(scene), 'mode': 'aerial'}))
+    bag = root / 'bag'
+    replay([samples], bag, ReplayOptions(jpeg_quality=90, progress=False))
+    return root, scene, bag, views

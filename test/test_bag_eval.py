@@ -16,32 +16,12 @@ pytestmark = pytest.mark.ros
 
 rclpy = pytest.importorskip('rclpy', reason='rclpy (ros-jazzy-rclpy) is not installed')
 
-from anyvisloc_ros.core.onnx_models import ModelError, load_manifest  # noqa: E402
+from helpers import town_bag  # noqa: E402
 
 
 @pytest.fixture(scope='module')
 def bag_setup(tmp_path_factory):
-    try:
-        if 'effnet_lite0_gem' not in load_manifest():
-            raise ModelError('no effnet_lite0_gem in the manifest')
-    except ModelError as e:
-        pytest.skip(f"the global descriptor model is missing ({e}); run `anyvisloc export-models`")
-    from anyvisloc_ros.data.maps import open_anyvisloc
-    from anyvisloc_ros.data.synthetic.town import TownSpec, generate_town
-    from anyvisloc_ros.data.synthetic.views import ViewSamplingConfig, render_views, sample_views
-    from anyvisloc_ros.tools.replay_writer import ReplayOptions, replay
-
-    root = tmp_path_factory.mktemp('bag_eval')
-    scene = generate_town(TownSpec(seed=4, size_px=800, gsd=0.5, dsm_gsd=1.0), root / 'scene')
-    refmap = open_anyvisloc(scene, 'aerial')
-    views = sample_views(refmap, ViewSamplingConfig(n=4, seed=3, altitude_range=(100.0, 140.0),
-                                                    pitch_range=(60.0, 90.0), width=480, height=360))
-    samples = root / 'views'
-    render_views(refmap, views, samples, 'L01', progress=False)
-    (samples / 'source.json').write_text(json.dumps({'scene': str(scene), 'mode': 'aerial'}))
-    bag = root / 'bag'
-    replay([samples], bag, ReplayOptions(jpeg_quality=90, progress=False))
-    return root, scene, bag, views
+    return town_bag(tmp_path_factory.mktemp('bag_eval'))
 
 
 def test_bag_through_the_nodes(bag_setup, monkeypatch):

@@ -8,7 +8,6 @@ within a bound, every frame answered and none dropped, the /diagnostics counters
 from __future__ import annotations
 
 import csv
-import json
 import math
 import os
 
@@ -18,7 +17,7 @@ pytestmark = pytest.mark.ros
 
 rclpy = pytest.importorskip('rclpy', reason='rclpy (ros-jazzy-rclpy) is not installed')
 
-from anyvisloc_ros.core.onnx_models import ModelError, load_manifest  # noqa: E402
+from helpers import town_bag  # noqa: E402
 from anyvisloc_ros.tools import bench_soak, soak_metrics  # noqa: E402
 
 SOAK_S = 60.0
@@ -28,27 +27,9 @@ WARMUP_S = 20.0
 
 @pytest.fixture(scope='module')
 def soak_run(tmp_path_factory):
-    try:
-        if 'effnet_lite0_gem' not in load_manifest():
-            raise ModelError('no effnet_lite0_gem in the manifest')
-    except ModelError as e:
-        pytest.skip(f"the global descriptor model is missing ({e}); run `anyvisloc export-models`")
-    from anyvisloc_ros.data.maps import open_anyvisloc
-    from anyvisloc_ros.data.synthetic.town import TownSpec, generate_town
-    from anyvisloc_ros.data.synthetic.views import ViewSamplingConfig, render_views, sample_views
     from anyvisloc_ros.tools.evaluate import config_from_args
-    from anyvisloc_ros.tools.replay_writer import ReplayOptions, replay
 
-    root = tmp_path_factory.mktemp('soak')
-    scene = generate_town(TownSpec(seed=4, size_px=800, gsd=0.5, dsm_gsd=1.0), root / 'scene')
-    refmap = open_anyvisloc(scene, 'aerial')
-    views = sample_views(refmap, ViewSamplingConfig(n=4, seed=3, altitude_range=(100.0, 140.0),
-                                                    pitch_range=(60.0, 90.0), width=480, height=360))
-    samples = root / 'views'
-    render_views(refmap, views, samples, 'L01', progress=False)
-    (samples / 'source.json').write_text(json.dumps({'scene': str(scene), 'mode': 'aerial'}))
-    bag = root / 'bag'
-    replay([samples], bag, ReplayOptions(jpeg_quality=90, progress=False))
+    root, scene, bag, views = town_bag(tmp_path_factory.mktemp('soak'))
     cfg = config_from_args('sift', None, ['gallery.altitude_min_m=90', 'gallery.altitude_max_m=150',
                                           f"gallery.cache_dir={root / 'cache'}"])
     os.environ['ROS_DOMAIN_ID'] = str(180 + os.getpid() % 50)
