@@ -48,10 +48,12 @@ def test_soak_counters_stay_bounded(soak_run):
     # A leak of descriptors or threads shows as a change between samples after the warm-up.
     assert len({r.fds for r in after}) == 1, [r.fds for r in after]
     assert len({r.threads for r in after}) == 1, [r.threads for r in after]
-    # RSS: positive, and after the warm-up within 10 % of its warm-up value (the full soak
-    # holds 5 % from minute 5; a one-minute run has less time to settle).
+    # RSS: positive, and after the warm-up it grows by at most 10 % (the full soak holds 5 %
+    # from minute 5; a one-minute run has less time to settle). A leak is growth; RSS falling
+    # after the warm-up (glibc giving arenas back, CI failed on a 12 % drop once) is not one.
     assert all(r.rss_mib > 50 and 0 < r.anon_mib < r.rss_mib for r in rows)
-    assert abs(after[-1].rss_mib / after[0].rss_mib - 1) <= 0.10, [round(r.rss_mib) for r in after]
+    assert after[-1].rss_mib <= 1.10 * after[0].rss_mib, [round(r.rss_mib) for r in after]
+    assert max(r.rss_mib for r in after) <= 1.15 * after[0].rss_mib, [round(r.rss_mib) for r in after]
     # Closed loop: every window got answers, nothing was dropped or stale, and the counters
     # of /diagnostics moved with the answers.
     assert all(r.answers > 0 and math.isfinite(r.latency_p50_ms) and r.latency_p95_ms >= r.latency_p50_ms
