@@ -59,3 +59,28 @@ def test_a_run_without_covariance_columns_is_refused(tmp_path):
         load_fixes(tmp_path, 'dsm')
     # the CLI says why and exits 2 instead of a traceback (no summary.json here either)
     assert main(['calibrate', str(tmp_path)]) == 2
+
+
+def _write_run(folder, f: Fixes, key: str, base: float, col: str, unit: float) -> None:
+    folder.mkdir(parents=True, exist_ok=True)
+    with open(folder / 'samples.csv', 'w', newline='') as fh:
+        w = csv.writer(fh)
+        w.writerow(['sample_id', 'status', 'pred_x', 'pred_y', 'true_x', 'true_y', 'cov_xx', 'cov_xy', 'cov_yy', col])
+        for i, (e, c) in enumerate(zip(f.error, f.cov)):
+            w.writerow([f's{i}', 'FIX', e[0], e[1], 0, 0, c[0, 0], c[0, 1], c[1, 1], unit])
+    (folder / 'summary.json').write_text(json.dumps({'config': {'localizer': {key: base}}}))
+
+
+def test_several_runs_get_the_value_that_brings_each_to_the_target(tmp_path, capsys):
+    # two "cases": errors of 1 m and of 3 m, the query term multiplying a 0.5 m footprint
+    easy, hard = _fixes(2000, 1.0, 0.5, base=0.0, seed=2), _fixes(2000, 3.0, 0.5, base=0.0, seed=3)
+    _write_run(tmp_path / 'easy', easy, 'sigma_query_px', 0.0, 'query_gsd_m', 0.5)
+    _write_run(tmp_path / 'hard', hard, 'sigma_query_px', 0.0, 'query_gsd_m', 0.5)
+    assert main(['calibrate', str(tmp_path / 'easy'), str(tmp_path / 'hard'), '--term', 'query',
+                 '--target', '0.9']) == 0
+    value = float(capsys.readouterr().out.strip().splitlines()[-1].split(':')[-1])
+    hard_alone = fit(load_fixes(tmp_path / 'hard', 'query'), 0.0, 0.9)
+    assert value == pytest.approx(hard_alone, abs=1e-9)
+    assert value > fit(load_fixes(tmp_path / 'easy', 'query'), 0.0, 0.9)
+    for run in (easy, hard):
+        assert coverage(Fixes(run.error, run.cov, np.full(len(run), 0.5)), value, 0.0)[0] >= 0.9

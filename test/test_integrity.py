@@ -10,7 +10,7 @@ from scipy.stats import binom
 
 from anyvisloc_ros.cli import main
 from anyvisloc_ros.errors import AnyVisLocFormatError
-from anyvisloc_ros.tools.integrity import (NO_CASE, OVERALL, Outcome, annotate_run, case_labels,
+from anyvisloc_ros.tools.integrity import (NO_CASE, OVERALL, Outcome, annotate_run, case_labels, declared_map_sigma_m,
                                            clopper_pearson_lower, clopper_pearson_upper, group_stats,
                                            outcomes_from_csv, per_case)
 from anyvisloc_ros.tools.report import SampleRecord, write_report
@@ -168,6 +168,31 @@ def test_samples_csv_round_trip_with_the_case_column(tmp_path):
     assert not (tmp_path / 'success_rate.png').exists()   # plots=False
 
 
+@pytest.mark.parametrize('shift, rotate_deg, want', [
+    ((3.0, 4.0), 0.0, 5.0 / math.sqrt(2.0)),
+    # 1.5 deg about the centre of a 256 m square: RMS radius 256 / sqrt(6) m
+    ((0.0, 0.0), 1.5, math.radians(1.5) * 256.0 / math.sqrt(6.0) / math.sqrt(2.0)),
+])
+def test_declared_map_sigma_is_the_rms_displacement_per_axis(tmp_path, shift, rotate_deg, want):
+    (tmp_path / 'hard_cases.json').write_text(json.dumps(
+        {'samples': {}, 'map_displacement': {'shift_m': list(shift), 'rotate_deg': rotate_deg}}))
+    (tmp_path / 'L01_reference.json').write_text(json.dumps({'synthetic': {'spec': {'size_px': 1024, 'gsd': 0.25}}}))
+    assert declared_map_sigma_m(tmp_path) == pytest.approx(want, rel=1e-9)
+
+
+def test_declared_map_sigma_of_an_undisplaced_or_malformed_map(tmp_path):
+    assert declared_map_sigma_m(tmp_path) is None                       # no hard_cases.json
+    (tmp_path / 'hard_cases.json').write_text(json.dumps({'samples': {}, 'map_displacement':
+                                                          {'shift_m': [0.0, 0.0], 'rotate_deg': 0.0}}))
+    assert declared_map_sigma_m(tmp_path) is None
+    (tmp_path / 'hard_cases.json').write_text(json.dumps({'samples': {}, 'map_displacement': {'shift_m': 'x'}}))
+    with pytest.raises(AnyVisLocFormatError, match='map_displacement'):
+        declared_map_sigma_m(tmp_path)
+    (tmp_path / 'hard_cases.json').write_text(json.dumps({'samples': {}, 'map_displacement': {'rotate_deg': 2.0}}))
+    with pytest.raises(AnyVisLocFormatError, match='reference.json'):
+        declared_map_sigma_m(tmp_path)                                   # a rotation needs the map size
+
+
 # -- the benchmark, end to end ----------------------------------------------------------------------
 
 @pytest.mark.models
@@ -198,6 +223,8 @@ def test_bench_integrity_end_to_end(tmp_path, capsys):
     assert fast['by_view_case']['shift']['n'] == 2
     per_run = json.loads((run / 'summary.json').read_text(), parse_constant=_no_nan)
     assert per_run['per_case']['shift']['fixes'] == s['fixes']
+    # the shifted map is localized with its declared accuracy as the covariance floor: 3 m / sqrt(2)
+    assert per_run['config']['localizer']['sigma_floor_m'] == pytest.approx(3.0 / math.sqrt(2.0), abs=1e-3)
     assert report['all_presets']['stats']['n'] == 2
     assert report['all_presets']['verdict']['false_fix_20m']['rate_met'] is (s['false_fix_20m']['per_view']['k'] == 0)
     md = (out / 'integrity.md').read_text()

@@ -18,7 +18,7 @@ import numpy as np
 from anyvisloc_ros.config import LocalizerConfig
 from anyvisloc_ros.core import gates, pnp, query, screen
 from anyvisloc_ros.core.camera import Camera
-from anyvisloc_ros.core.covariance import fix_covariance
+from anyvisloc_ros.core.covariance import fix_covariance, query_gsd_m
 from anyvisloc_ros.core.features import Extractor, Features, Matcher, validate_image
 from anyvisloc_ros.core.gallery import Gallery, read_tile
 from anyvisloc_ros.core.query import Hypothesis
@@ -131,8 +131,9 @@ class Localizer:
             return res
         view = hyps[best.hypothesis].view
         res.pose = best.pose
+        res.query_gsd_m = query_gsd_m(best.pose, frame.camera, best.inlier_xyz)
         res.covariance = fix_covariance(best.pose, frame.camera, best.inlier_uv, best.inlier_xyz, cfg, view.gsd,
-                                        self.refmap.dsm_cell_m)
+                                        self.refmap.dsm_cell_m, res.query_gsd_m)
         res.view_gsd_m = float(view.gsd)
         res.inliers_uv, res.inliers_xyz = best.inlier_uv, best.inlier_xyz
         verdict = gates.judge(self._gate_inputs(res, best, candidates, prior, frame.stamp, h))

@@ -126,6 +126,7 @@ class Result:
     retrieved: list[int] = field(default_factory=list)   # ranked tile ids (first hypothesis)
     level: int = -1
     view_gsd_m: float = float('nan')          # ground resolution of the matched query view
+    query_gsd_m: float = float('nan')         # one camera pixel's ground footprint at the inliers' depth
     timings_ms: dict[str, float] = field(default_factory=dict)
     gates: dict[str, float] = field(default_factory=dict)
     stamp: float = 0.0

@@ -26,12 +26,12 @@ from pathlib import Path
 from anyvisloc_ros.data.priors import PriorNoise
 from anyvisloc_ros.data.synthetic import cli as synth_cli
 from anyvisloc_ros.data.synthetic.hard_case_spec import CASES as HARD_CASES
-from anyvisloc_ros.tools.integrity import (CHI2_2DOF_3SIGMA, FALSE_FIX_M, OVERALL, annotate_run, group_stats,
-                                           outcomes_from_csv, per_case)
+from anyvisloc_ros.tools.integrity import (CHI2_2DOF_3SIGMA, FALSE_FIX_M, OVERALL, annotate_run,
+                                           declared_map_sigma_m, group_stats, outcomes_from_csv, per_case)
 from anyvisloc_ros.tools.report import json_text, write_report
 from anyvisloc_ros.tools.runner import collect_sample_paths, config_from_args, run_config
 
-__all__ = ['CASES', 'DEV_SEED', 'HELD_OUT_SEEDS', 'configure', 'run']
+__all__ = ['CASES', 'DEV_SEED', 'HELD_OUT_SEEDS', 'configure', 'run', 'scene_config']
 
 CONTROL = 'none'
 #: the control, then every hard case of ``anyvisloc synth`` at its default amount
@@ -156,11 +156,22 @@ def _ensure_run(run_dir: Path, preset: str, scene: Path, cap: int | None, quiet:
         return
     print(f"[integrity] {preset} on {scene.name}", flush=True)
     scenes = collect_sample_paths(scene, cap)
-    records, summary, bad, refmap = run_config(preset, config_from_args(preset, None, []), scenes, map_arg=None,
+    records, summary, bad, refmap = run_config(preset, scene_config(preset, scene), scenes, map_arg=None,
                                                mode='aerial', noise=PriorNoise(), progress=not quiet)
     annotate_run(records, scenes, bad, summary)
     write_report(run_dir, records, summary, refmap, bad, plots=False)
     (run_dir / DONE).touch()
+
+
+def scene_config(preset: str, scene: Path):
+    """The preset's config, with the map's declared georeferencing accuracy as the covariance floor
+    where the scene's map is shifted or rotated (what the README tells a user to set): without it
+    such a map gives fixes as wrong as the map and as confident as a good one."""
+    cfg = config_from_args(preset, None, [])
+    sigma = declared_map_sigma_m(scene)
+    if sigma is not None and sigma > cfg.localizer.sigma_floor_m:
+        cfg = config_from_args(preset, None, [f"localizer.sigma_floor_m={sigma:.3f}"])
+    return cfg
 
 
 def _report(out: Path, seeds, cases, presets, per_scene: int, args) -> dict:
@@ -241,13 +252,15 @@ HEADER = ("| case | views | FIX % (95 % lower) | > 20 m | > 20 m % of views (95 
 
 
 def _verdict_line(v: dict) -> str:
-    parts = []
-    for kind, label in (('false_fix_20m', '> 20 m'), ('false_fix_3sigma', '> 3σ')):
-        ff = ('NOT met' if not v[kind]['rate_met'] else 'met, and its 95 % bound is within it'
-              if v[kind]['bound_within_target'] else 'met, but its 95 % bound is above it')
-        parts.append(f"false fixes {label} <= {TARGET_FALSE_FIX_RATE * 100:g} % of views: {ff}")
+    # The rate target is on the > 20 m false fixes.  Beyond 3 sigma is reported beside it, but a
+    # consistent Gaussian covariance puts 1.1 % of fixes there, so 0.1 % is no target for it: what
+    # says whether the covariance is honest is the 2-sigma coverage.
+    kind = 'false_fix_20m'
+    ff = ('NOT met' if not v[kind]['rate_met'] else 'met, and its 95 % bound is within it'
+          if v[kind]['bound_within_target'] else 'met, but its 95 % bound is above it')
     cov = 'met in every case' if v['coverage_met'] else f"NOT met in {', '.join(v['coverage_short_in'])}"
-    return '; '.join(parts) + f"; 2σ coverage >= {TARGET_COVERAGE * 100:g} %: {cov}."
+    return (f"false fixes > 20 m <= {TARGET_FALSE_FIX_RATE * 100:g} % of views: {ff}; "
+            f"2σ coverage >= {TARGET_COVERAGE * 100:g} %: {cov}.")
 
 
 def _span(seeds) -> str:
@@ -262,7 +275,10 @@ def _markdown(r: dict) -> str:
                 else 'NOT held out: the dev seed is among them') + f"); machine: {r['machine']}.",
              f"A false fix is a FIX more than {r['false_fix_m']:g} m off, or more than 3σ off (Mahalanobis "
              "distance 3 in its horizontal covariance; a consistent covariance still has 1.1 % of fixes "
-             "beyond it).  Bounds are one-sided 95 % Clopper-Pearson.", '']
+             "beyond it, so the 0.1 % target is on the > 20 m rate).  Bounds are one-sided 95 % Clopper-Pearson.",
+             "The shifted and rotated maps are localized with their declared georeferencing accuracy as "
+             "`localizer.sigma_floor_m` (the RMS displacement per axis; README, Covariance), as a user is told "
+             "to set it: no single image can see a rigid displacement of the whole map.", '']
     if r['missing_runs']:
         lines += [f"Not run (left out of every figure below): {', '.join(r['missing_runs'])}.", '']
     for preset, p in r['presets'].items():

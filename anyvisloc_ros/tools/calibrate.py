@@ -1,7 +1,8 @@
 """``anyvisloc calibrate RUN_DIR``: refit one term of the covariance model on an evaluation run.
 
 The localizer's horizontal covariance is the PnP Jacobian term plus an isotropic variance
-``sigma_floor_m² + (sigma_gsd_px · view GSD)² + (sigma_dsm_fraction · DSM cell)²``
+``sigma_floor_m² + (sigma_gsd_px · view GSD)² + (sigma_dsm_fraction · DSM cell)²
++ (sigma_query_px · query GSD)²``
 (docs/benchmarks.md).  From a *dev* run's ``samples.csv`` (the covariance and the error of every
 FIX) this finds the smallest value of one term that puts a target share of the fixes' truths inside
 their 2σ ellipse, the other terms as the run had them.  Adding isotropic variance only shrinks
@@ -23,7 +24,7 @@ __all__ = ['TERMS', 'Fixes', 'configure', 'coverage', 'fit', 'load_fixes', 'run'
 
 #: term -> (config key under localizer, the per-fix quantity the value multiplies)
 TERMS = {'dsm': ('sigma_dsm_fraction', 'dsm_cell_m'), 'gsd': ('sigma_gsd_px', 'view_gsd_m'),
-         'floor': ('sigma_floor_m', None)}
+         'query': ('sigma_query_px', 'query_gsd_m'), 'floor': ('sigma_floor_m', None)}
 
 
 @dataclass(frozen=True)
@@ -87,25 +88,34 @@ def fit(f: Fixes, base: float, target: float, tol: float = 1e-3) -> float:
 
 
 def configure(p):
-    p.add_argument('run_dir', type=Path, help="an evaluation run folder (or one config's folder of a --compare run)")
+    p.add_argument('run_dir', type=Path, nargs='+',
+                   help="evaluation run folders (or one config's folder of a --compare run); with several, the "
+                        "value must bring every one of them to the target (one per hard case, say)")
     p.add_argument('--term', choices=sorted(TERMS), default='dsm', help="which term to refit (default: dsm)")
     p.add_argument('--target', type=float, default=0.95, help="share of fixes inside 2σ to reach (default: 0.95)")
 
 
 def run(args) -> int:
     key = TERMS[args.term][0]
-    try:
-        summary = json.loads((args.run_dir / 'summary.json').read_text())
-        base = float(summary['config']['localizer'][key])
-        f = load_fixes(args.run_dir, args.term)
-        value = fit(f, base, args.target)
-    except (OSError, KeyError, ValueError) as e:
-        print(f"anyvisloc calibrate: {args.run_dir}: {e!r}")
-        return 2
-    inside, nees = coverage(f, base, base)
-    print(f"{args.run_dir}: {len(f)} fixes; {key} = {base:g} (the run's): {inside * 100:.1f} % inside 2σ, NEES {nees:.2f}")
-    for v in sorted({0.5 * value, 0.75 * value, value, 1.25 * value, 1.5 * value}):
-        inside, nees = coverage(f, v, base)
-        print(f"  {key} = {v:.3f}: {inside * 100:.1f} % inside 2σ, NEES {nees:.2f}")
-    print(f"smallest {key} with >= {args.target * 100:.0f} % inside 2σ: {value:.3f}")
+    fitted = []
+    for run_dir in args.run_dir:
+        try:
+            summary = json.loads((run_dir / 'summary.json').read_text())
+            base = float(summary['config']['localizer'][key])
+            f = load_fixes(run_dir, args.term)
+            value = fit(f, base, args.target)
+        except (OSError, KeyError, ValueError) as e:
+            print(f"anyvisloc calibrate: {run_dir}: {e!r}")
+            return 2
+        fitted.append((run_dir, f, base, value))
+    value = max(v for *_, v in fitted)
+    for run_dir, f, base, own in fitted:
+        inside, nees = coverage(f, base, base)
+        print(f"{run_dir}: {len(f)} fixes; {key} = {base:g} (the run's): {inside * 100:.1f} % inside 2σ, "
+              f"NEES {nees:.2f}; this run alone needs {own:.3f}")
+        for v in sorted({0.5 * value, 0.75 * value, value, 1.25 * value, 1.5 * value}):
+            inside, nees = coverage(f, v, base)
+            print(f"  {key} = {v:.3f}: {inside * 100:.1f} % inside 2σ, NEES {nees:.2f}")
+    print(f"smallest {key} with >= {args.target * 100:.0f} % inside 2σ"
+          + (f" in each of {len(fitted)} runs" if len(fitted) > 1 else '') + f": {value:.3f}")
     return 0

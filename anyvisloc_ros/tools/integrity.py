@@ -25,8 +25,8 @@ from anyvisloc_ros.errors import AnyVisLocFormatError
 from anyvisloc_ros.tools.report import CHI2_2DOF_2SIGMA
 
 __all__ = ['CASE_SEPARATOR', 'CHI2_2DOF_3SIGMA', 'CONFIDENCE', 'FALSE_FIX_M', 'NO_CASE', 'OVERALL', 'Outcome',
-           'annotate_run', 'case_labels', 'clopper_pearson_lower', 'clopper_pearson_upper', 'group_stats',
-           'outcomes_from_csv', 'per_case', 'read_case_table']
+           'annotate_run', 'case_labels', 'clopper_pearson_lower', 'clopper_pearson_upper', 'declared_map_sigma_m',
+           'group_stats', 'outcomes_from_csv', 'per_case', 'read_case_table']
 
 NO_CASE = 'none'
 OVERALL = 'overall'
@@ -180,3 +180,39 @@ def annotate_run(records: Sequence, scenes, bad: Sequence[dict], summary: dict) 
         rec.hard_cases = CASE_SEPARATOR.join(cases)
     summary['per_case'] = per_case(records, labels)
     return True
+
+
+def declared_map_sigma_m(scene_dir: Path) -> float | None:
+    """The 1-sigma georeferencing accuracy per horizontal axis that an honest producer of a shifted or
+    rotated map (``map_displacement`` in the scene's ``hard_cases.json``) would state: the RMS of its
+    displacement over the map's area, split evenly over the two axes.  None for a scene whose map is
+    not displaced.
+
+    A rigid displacement of the whole reference cannot be seen from one image matched against that
+    reference (image, orthophoto and DSM agree with each other), so the covariance can carry it only
+    as the map's declared accuracy (``localizer.sigma_floor_m``; docs/design.md, Covariance)."""
+    path = Path(scene_dir) / HARD_CASES_FILE
+    if not path.is_file():
+        return None
+    try:
+        disp = json.loads(path.read_text()).get('map_displacement') or {}
+        dx, dy = (float(v) for v in disp.get('shift_m', (0.0, 0.0)))
+        theta = math.radians(float(disp.get('rotate_deg', 0.0)))
+    except (OSError, ValueError, TypeError, AttributeError) as e:
+        raise AnyVisLocFormatError(path, 'map_displacement', f"unreadable ({e})") from None
+    if dx == dy == theta == 0.0:
+        return None
+    side = _map_side_m(Path(scene_dir)) if theta else 0.0
+    # a square of side L turned about its centre: mean squared radius L^2 / 6
+    rms = math.sqrt(dx * dx + dy * dy + theta * theta * side * side / 6.0)
+    return rms / math.sqrt(2.0)
+
+
+def _map_side_m(scene_dir: Path) -> float:
+    for ref in sorted(scene_dir.glob('*_reference.json')):
+        try:
+            spec = json.loads(ref.read_text())['synthetic']['spec']
+            return float(spec['size_px']) * float(spec['gsd'])
+        except (OSError, ValueError, KeyError, TypeError) as e:
+            raise AnyVisLocFormatError(ref, 'synthetic.spec', f"no map size ({e})") from None
+    raise AnyVisLocFormatError(scene_dir, None, "a rotated map needs its *_reference.json for the map size")

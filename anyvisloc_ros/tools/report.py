@@ -119,6 +119,7 @@ class SampleRecord:
     cov_xy: float = float('nan')
     cov_yy: float = float('nan')
     dsm_cell_m: float = float('nan')
+    query_gsd_m: float = float('nan')   # one camera pixel's ground footprint at the inliers' depth
     hard_cases: str | None = None   # the view's hard cases, '+'-joined (tools/integrity.py); None: not known
     timings_ms: dict = field(default_factory=dict)
 
@@ -144,6 +145,7 @@ def score_sample(sample: Sample, res: Result, loc: Localizer, refmap: ReferenceM
         altitude_m=float(true[2] - (ground if math.isfinite(ground) else 0.0)), pitch_deg=90.0 - tilt, yaw_deg=yaw,
         n_inliers=res.n_inliers, n_matches=res.n_matches, reproj_rms=res.reproj_rms, sigma_xy_m=res.sigma_xy,
         mahalanobis2=m2, level=res.level, view_gsd_m=res.view_gsd_m, dsm_cell_m=refmap.dsm_cell_m,
+        query_gsd_m=res.query_gsd_m,
         timings_ms=dict(res.timings_ms))
     if res.covariance is not None:
         rec.cov_xx, rec.cov_xy, rec.cov_yy = (float(res.covariance[i, j]) for i, j in ((0, 0), (0, 1), (1, 1)))
