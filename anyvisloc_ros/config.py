@@ -106,8 +106,8 @@ class LocalizerConfig:
     sigma_dsm_fraction: float = _f(0.2, "Horizontal 1-sigma added per metre of DSM cell size (a coarse DSM "
                                           "misplaces roof and tree heights; calibrated on a 30 m satellite DSM).",
                                    lo=0.0)
-    sigma_query_px: float = _f(0.0, "Horizontal 1-sigma added in camera pixels at the inliers' median depth "
-                                    "(the image's own ground footprint; calibrated on dev seeds, docs).", lo=0.0)
+    sigma_query_px: float = _f(3.0, "Horizontal 1-sigma added in camera pixels at the inliers' median depth "
+                                    "(the image's own ground footprint; calibrated on dev seed 2001, docs).", lo=0.0)
     gates: GateConfig = field(default_factory=GateConfig)
 
 

@@ -176,6 +176,9 @@
     # Horizontal 1-sigma added per metre of DSM cell size (a coarse DSM misplaces roof and tree
     # heights; calibrated on a 30 m satellite DSM).
     localizer.sigma_dsm_fraction: 0.2
+    # Horizontal 1-sigma added in camera pixels at the inliers' median depth (the image's own
+    # ground footprint; calibrated on dev seed 2001, docs).
+    localizer.sigma_query_px: 3.0
     # Fewest PnP inliers for a FIX.
     localizer.gates.min_inliers: 35
     # Fewest inliers / matches for a FIX.

@@ -52,7 +52,7 @@ def test_query_gsd_is_the_pixel_footprint_at_the_inliers_median_depth():
 def test_the_query_term_adds_its_variance_on_x_and_y_only():
     rng = np.random.default_rng(5)
     uv, X = ground_points(200, 6.0, rng)
-    base = LocalizerConfig(sigma_floor_m=0.5, sigma_gsd_px=2.5, sigma_dsm_fraction=0.2)
+    base = LocalizerConfig(sigma_floor_m=0.5, sigma_gsd_px=2.5, sigma_dsm_fraction=0.2, sigma_query_px=0.0)
     cfg = LocalizerConfig(sigma_floor_m=0.5, sigma_gsd_px=2.5, sigma_dsm_fraction=0.2, sigma_query_px=2.0)
     a = fix_covariance(TRUE_POSE, CAMERA, uv, X, base, view_gsd_m=0.2, dsm_cell_m=0.5, query_gsd=0.4)
     b = fix_covariance(TRUE_POSE, CAMERA, uv, X, cfg, view_gsd_m=0.2, dsm_cell_m=0.5, query_gsd=0.4)
