@@ -66,6 +66,27 @@ class GateConfig:
                                 lo=0.0, hi=1.0)
     ambiguity_distance_m: float = _f(20.0, "Runner-ups closer than this to the best are not ambiguous.", lo=0.0)
     max_sigma_m: float = _f(15.0, "Largest 1-sigma horizontal uncertainty for a FIX.", lo=0.01)
+    heading_sigmas: float = _f(2.0, "Split attitude gate (heading_sigma_deg > 0): the heading may differ by "
+                               "max_attitude_error_deg plus this many sigmas of the prior's heading uncertainty.",
+                               lo=0.0, hi=5.0)
+
+
+@dataclass
+class TrackingConfig:
+    enabled: bool = _f(False, "Track the fixes: search near the predicted position (constant velocity, or the "
+                       "odometry prior), globally when the track is lost; estimate the heading bias.")
+    max_misses: int = _f(5, "NO_FIX frames in a row after which the track is lost (global search).", lo=1)
+    max_sigma_m: float = _f(100.0, "The track is lost when the predicted 1-sigma position error exceeds this.",
+                            lo=1.0)
+    confirm_fixes: int = _f(3, "Fixes in a row, the first from a global search, before a track is 'tracking'.",
+                            lo=1, hi=100)
+    speed_sigma_mps: float = _f(15.0, "1-sigma of the speed before a track has measured it.", lo=0.1)
+    accel_sigma_mps2: float = _f(2.0, "1-sigma of the acceleration the constant-velocity model allows.", lo=0.0)
+    estimate_heading_bias: bool = _f(True, "Estimate the attitude prior's heading bias from the fixes and "
+                                     "correct the heading with it.")
+    heading_noise_deg: float = _f(2.0, "1-sigma of one fix's heading-bias measurement (PnP yaw minus Imu yaw).",
+                                  lo=0.01, hi=90.0)
+    heading_drift_deg_s: float = _f(0.05, "1-sigma drift of the heading bias per second.", lo=0.0)
 
 
 @dataclass
@@ -106,7 +127,11 @@ class LocalizerConfig:
     sigma_dsm_fraction: float = _f(0.2, "Horizontal 1-sigma added per metre of DSM cell size (a coarse DSM "
                                           "misplaces roof and tree heights; calibrated on a 30 m satellite DSM).",
                                    lo=0.0)
+    heading_sigma_deg: float = _f(0.0, "Declared 1-sigma of the attitude prior's heading (e.g. a magnetometer "
+                                  "5-30 deg off); > 0 splits the attitude gate into a tilt check and a heading "
+                                  "check that allows for it (0 = one combined gate).", lo=0.0, hi=90.0)
     gates: GateConfig = field(default_factory=GateConfig)
+    tracking: TrackingConfig = field(default_factory=TrackingConfig)
 
 
 @dataclass

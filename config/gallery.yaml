@@ -131,6 +131,10 @@
     # Horizontal 1-sigma added per metre of DSM cell size (a coarse DSM misplaces roof and tree
     # heights; calibrated on a 30 m satellite DSM).
     localizer.sigma_dsm_fraction: 0.2
+    # Declared 1-sigma of the attitude prior's heading (e.g. a magnetometer 5-30 deg off); > 0 splits
+    # the attitude gate into a tilt check and a heading check that allows for it (0 = one combined
+    # gate).
+    localizer.heading_sigma_deg: 0.0
     # Fewest PnP inliers for a FIX.
     localizer.gates.min_inliers: 35
     # Fewest inliers / matches for a FIX.
@@ -149,3 +153,25 @@
     localizer.gates.ambiguity_distance_m: 20.0
     # Largest 1-sigma horizontal uncertainty for a FIX.
     localizer.gates.max_sigma_m: 15.0
+    # Split attitude gate (heading_sigma_deg > 0): the heading may differ by max_attitude_error_deg
+    # plus this many sigmas of the prior's heading uncertainty.
+    localizer.gates.heading_sigmas: 2.0
+    # Track the fixes: search near the predicted position (constant velocity, or the odometry prior),
+    # globally when the track is lost; estimate the heading bias.
+    localizer.tracking.enabled: false
+    # NO_FIX frames in a row after which the track is lost (global search).
+    localizer.tracking.max_misses: 5
+    # The track is lost when the predicted 1-sigma position error exceeds this.
+    localizer.tracking.max_sigma_m: 100.0
+    # Fixes in a row, the first from a global search, before a track is 'tracking'.
+    localizer.tracking.confirm_fixes: 3
+    # 1-sigma of the speed before a track has measured it.
+    localizer.tracking.speed_sigma_mps: 15.0
+    # 1-sigma of the acceleration the constant-velocity model allows.
+    localizer.tracking.accel_sigma_mps2: 2.0
+    # Estimate the attitude prior's heading bias from the fixes and correct the heading with it.
+    localizer.tracking.estimate_heading_bias: true
+    # 1-sigma of one fix's heading-bias measurement (PnP yaw minus Imu yaw).
+    localizer.tracking.heading_noise_deg: 2.0
+    # 1-sigma drift of the heading bias per second.
+    localizer.tracking.heading_drift_deg_s: 0.05

@@ -14,6 +14,7 @@ import numpy as np
 
 from anyvisloc_ros.config import GateConfig
 from anyvisloc_ros.core.camera import angle_between_rotations_deg, R_to_attitude
+from anyvisloc_ros.core.heading import split_attitude_error_deg
 from anyvisloc_ros.core.result import Candidate, Reason
 
 Outcome = tuple[Reason, str] | None
@@ -43,7 +44,9 @@ class GateInputs:
     height_agl_m: float                    # the prior's height above ground
     altitude_error_m: float                # |PnP height - prior height|
     sigma_xy_m: float                      # 1-sigma of the calibrated horizontal covariance
-    attitude_error_deg: float | None = None    # None: no attitude prior is used
+    attitude_error_deg: float | None = None    # None: no attitude prior is used; tilt only when split
+    heading_error_deg: float | None = None     # split attitude gate only (None: one combined gate)
+    heading_tolerance_deg: float = math.inf
     implied_speed_mps: float | None = None     # from the last fix (None: none, or not earlier)
     since_last_fix_s: float = math.inf
     jump_rejections: int = 0               # JUMPs in a row just before this frame
@@ -99,6 +102,15 @@ def attitude_gate(v: GateInputs) -> Outcome:
     return None
 
 
+def heading_gate(v: GateInputs) -> Outcome:
+    # The split gate's heading half: its tolerance grows with the prior's declared heading
+    # uncertainty, while the tilt (attitude_gate) stays tight (docs/design.md, Tracking and heading bias).
+    if v.heading_error_deg is not None and v.heading_error_deg > v.heading_tolerance_deg:
+        return Reason.ATTITUDE_MISMATCH, (f"PnP heading is {v.heading_error_deg:.1f} deg from the prior's "
+                                          f"(tolerance {v.heading_tolerance_deg:.1f} deg)")
+    return None
+
+
 def altitude_gate(v: GateInputs) -> Outcome:
     # Height priors (baro, rangefinder) err in proportion to the height: the tolerance grows with it.
     if v.altitude_error_m > v.limits.max_altitude_error_m + 0.1 * v.height_agl_m:
@@ -139,6 +151,7 @@ GATES: tuple[tuple[Callable[[GateInputs], Outcome], str | None], ...] = (
     (reprojection_gate, None),
     (map_gate, None),
     (attitude_gate, 'attitude_error_deg'),
+    (heading_gate, 'heading_error_deg'),
     (altitude_gate, 'altitude_error_m'),
     (jump_gate, 'implied_speed_mps'),
     (ambiguity_gate, 'runner_up_score'),
@@ -171,6 +184,17 @@ def attitude_error_deg(R_pnp: np.ndarray, R_prior: np.ndarray, mode: str) -> flo
     if mode == 'yp':
         return angle_between_rotations_deg(R_pnp, R_prior)
     return abs(R_to_attitude(R_pnp)[1] - R_to_attitude(R_prior)[1])
+
+
+def attitude_errors(R_pnp: np.ndarray, R_prior: np.ndarray, mode: str, heading_sigma_deg: float,
+                    limits: GateConfig) -> tuple[float, float | None, float]:
+    """(attitude error, heading error, heading tolerance) for the gates.  With a heading
+    uncertainty (> 0) and a yaw prior the gate is split: the first is the tilt error left after
+    the best heading turn, the second that turn.  Otherwise the combined error, None and inf."""
+    if mode == 'yp' and heading_sigma_deg > 0:
+        tilt, heading = split_attitude_error_deg(R_pnp, R_prior)
+        return tilt, heading, limits.max_attitude_error_deg + limits.heading_sigmas * heading_sigma_deg
+    return attitude_error_deg(R_pnp, R_prior, mode), None, math.inf
 
 
 def unsolved(best: Candidate, candidates: list[Candidate], min_agreement: int) -> tuple[Reason, str]:

@@ -301,9 +301,11 @@ class Localizer:
             alt_err = abs((C[2] - ground) - h)
         else:
             alt_err = abs(C[2] - prior.altitude)
-        att = None
+        att, heading, heading_tol = None, None, math.inf
         if prior.camera_R is not None and self.cfg.prior != 'unknown':
-            att = gates.attitude_error_deg(best.pose.R, prior.camera_R, self.cfg.prior)
+            sigma = self.cfg.heading_sigma_deg if prior.heading_sigma_deg is None else prior.heading_sigma_deg
+            att, heading, heading_tol = gates.attitude_errors(best.pose.R, prior.camera_R, self.cfg.prior, sigma,
+                                                              self.cfg.gates)
         speed, dt = None, float('inf')
         if self._last_fix is not None and stamp > self._last_fix[0]:
             dt = stamp - self._last_fix[0]
@@ -323,6 +325,7 @@ class Localizer:
         return gates.GateInputs(
             limits=self.cfg.gates, n_inliers=best.n_inliers, n_matches=best.n_matches, reproj_rms=best.reproj_rms,
             position=C, map_bounds=tuple(self.refmap.bounds), height_agl_m=h, altitude_error_m=alt_err,
-            sigma_xy_m=res.sigma_xy, attitude_error_deg=att, implied_speed_mps=speed, since_last_fix_s=dt,
+            sigma_xy_m=res.sigma_xy, attitude_error_deg=att, heading_error_deg=heading,
+            heading_tolerance_deg=heading_tol, implied_speed_mps=speed, since_last_fix_s=dt,
             jump_rejections=self._jump_rejections, best_score=best.primary_inliers or best.n_inliers,
             rivals=tuple(rivals))

@@ -11,6 +11,7 @@ import numpy as np
 
 from anyvisloc_ros.core import pnp
 from anyvisloc_ros.core.camera import Camera, Pose
+from anyvisloc_ros.core.tracking import TrackInfo
 
 
 class Status(str, Enum):
@@ -52,6 +53,8 @@ class Prior:
     ``attitude`` is the body attitude in the map frame (R_wb, e.g. IMU orientation corrected for
     grid convergence); ``mount`` the body -> camera-optical rotation.  ``altitude`` is the
     height above ground (``altitude_ref='agl'``) or above the map datum (``'datum'``).
+    ``heading_sigma_deg`` is the 1-sigma of the attitude's heading (None: the localizer's
+    ``heading_sigma_deg``), e.g. of a heading already corrected by an estimated bias.
     """
 
     attitude: np.ndarray | None
@@ -60,6 +63,7 @@ class Prior:
     mount: np.ndarray = field(default_factory=lambda: np.eye(3))
     position: np.ndarray | None = None       # map (x, y)
     position_cov: np.ndarray | None = None   # 2x2, m^2
+    heading_sigma_deg: float | None = None
 
     @property
     def camera_R(self) -> np.ndarray | None:
@@ -86,6 +90,8 @@ class Prior:
             P = np.asarray(self.position_cov, dtype=np.float64)
             if P.shape != (2, 2) or not np.all(np.isfinite(P)):
                 raise ValueError(f"position prior covariance must be a finite 2x2 matrix (m^2), got shape {P.shape}")
+        if self.heading_sigma_deg is not None and not 0.0 <= self.heading_sigma_deg < math.inf:
+            raise ValueError(f"heading sigma must be a finite number >= 0, got {self.heading_sigma_deg!r}")
 
 
 @dataclass
@@ -129,6 +135,7 @@ class Result:
     timings_ms: dict[str, float] = field(default_factory=dict)
     gates: dict[str, float] = field(default_factory=dict)
     stamp: float = 0.0
+    track: TrackInfo | None = None            # the track it was localized on (None: tracking is off)
 
     @property
     def ok(self) -> bool:

@@ -127,7 +127,7 @@ class LocalizerNode(Node):
             position_prior_max_age_s=self.p['position_prior_max_age_s'], map_frame=self.p['map_frame'],
             convergence_deg=convergence_deg, mount=self.mount, warn_hold_s=self.p['diagnostics_warn_hold_s'],
             frame_timeout_s=self.p['frame_timeout_s'], log_throttle_s=self.p['log_throttle_s'],
-            camera_info_topic=self.p['camera_info_topic'])
+            camera_info_topic=self.p['camera_info_topic'], tracking=self.cfg.localizer.tracking)
 
         def localizer_for(gallery):
             return Localizer(self.refmap, gallery, descriptor, extractor, matcher, self.cfg.localizer,

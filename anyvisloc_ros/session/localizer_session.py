@@ -18,12 +18,14 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from anyvisloc_ros import codec
+from anyvisloc_ros.config import TrackingConfig
 from anyvisloc_ros.core.localizer import Frame, Prior, Reason, Result
 from anyvisloc_ros.interfaces import AltitudeRef, default_mount, true_to_grid
 from anyvisloc_ros.session.diagnostics import Level, RateWindow, Status, counts_text
 from anyvisloc_ros.session.gallery import GalleryAcceptance
 from anyvisloc_ros.session.sync import AttitudeBuffer, LatestSlot, ScalarBuffer
 from anyvisloc_ros.session.throttle import ThrottledLog
+from anyvisloc_ros.session.tracking import FrameTracking
 
 log = logging.getLogger(__name__)
 
@@ -51,6 +53,7 @@ class SessionSettings:
     frame_timeout_s: float = 3.0                 # no image for this long: inputs STALE
     log_throttle_s: float = 2.0
     camera_info_topic: str = '/camera/camera_info'
+    tracking: TrackingConfig = field(default_factory=TrackingConfig)
 
 
 @dataclass(frozen=True)
@@ -107,6 +110,7 @@ class LocalizerSession:
         self.odometry: codec.PositionPrior | None = None
         self.localizer = None
         self._last_image_t: float | None = None
+        self.tracking = FrameTracking(settings.tracking) if settings.tracking.enabled else None
         self.gallery = GalleryAcceptance(descriptor, localizer_factory, use_cached_features, gallery_context,
                                          logger, clock=clock)
 
@@ -215,6 +219,8 @@ class LocalizerSession:
                 self._log.info(f"image clock jumped back {self._last_image_t - t:.1f} s: forgetting the last fix")
                 if self.localizer is not None:
                     self.localizer.reset()
+                if self.tracking is not None:
+                    self.tracking.reset()
             else:
                 # An older frame after a newer one would move an EKF back in time: drop it.
                 return self._dropped(stamp, 'image_out_of_order', f"image stamp {t:.6f} is not after the last "
@@ -236,7 +242,11 @@ class LocalizerSession:
         prior = self.prior_at(t)
         if isinstance(prior, tuple):
             return self._no_fix(stamp, *prior, bad=True, image=image)
-        res = localizer.localize(Frame(image=image, camera=camera, stamp=t), prior)
+        tracking = self.tracking
+        used = prior if tracking is None else tracking.prior(prior, t)
+        res = localizer.localize(Frame(image=image, camera=camera, stamp=t), used)
+        if tracking is not None:
+            tracking.record(t, prior, res)
         if not res.ok:
             reason = res.reason.value if res.reason else 'no_fix'
             return self._no_fix(stamp, reason, res.detail, bad=res.reason in BAD_INPUT_REASONS, image=image,
@@ -284,10 +294,13 @@ class LocalizerSession:
 
     # -- diagnostics ------------------------------------------------------------------------------
     def diagnostics(self, node: str, hardware_id: str = '') -> list[Status]:
-        """One status per concern: inputs and rate, gallery, fix quality."""
-        return [self.inputs_status(f"{node}: inputs", hardware_id),
-                self.gallery.status(f"{node}: gallery", hardware_id),
-                self.fix_status(f"{node}: fix quality", hardware_id)]
+        """One status per concern: inputs and rate, gallery, fix quality (and tracking, when on)."""
+        out = [self.inputs_status(f"{node}: inputs", hardware_id),
+               self.gallery.status(f"{node}: gallery", hardware_id),
+               self.fix_status(f"{node}: fix quality", hardware_id)]
+        if self.tracking is not None:
+            out.append(self.tracking.status(f"{node}: tracking", hardware_id))
+        return out
 
     def inputs_status(self, name: str, hardware_id: str = '') -> Status:
         now = self._clock()
