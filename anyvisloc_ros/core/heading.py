@@ -5,9 +5,10 @@ A magnetometer heading is often 5-30 degrees off, and the error is mostly a slow
 Each FIX measures it: the heading turn about the map's up axis that takes the prior's camera
 attitude to the PnP one.  :class:`HeadingBias` fuses those measurements in a scalar Kalman filter
 (a random-walk bias), on the circle: every difference is wrapped to [-180, 180), so a bias near
-+-180 degrees is estimated as well as one near 0.  A measurement far outside the estimate's
-uncertainty is not fused; a run of them means the bias itself has changed, and the estimate
-restarts from the newest.  Headings are clockwise from north, as :mod:`.camera`'s yaw.
++-180 degrees is estimated as well as one near 0.  It is robust: a measurement past
+:data:`HUBER_SIGMAS` of the expected spread weighs less (Huber), one past
+:data:`OUTLIER_SIGMAS` is not fused at all, and a run of those means the bias itself has changed,
+so the estimate restarts from the newest.  Headings are clockwise from north, as :mod:`.camera`'s yaw.
 """
 from __future__ import annotations
 
@@ -18,8 +19,10 @@ import numpy as np
 
 from anyvisloc_ros.core.camera import angle_between_rotations_deg
 
-#: Innovations beyond this many sigmas (estimate and measurement together) are not fused.
-OUTLIER_SIGMAS = 3.0
+#: Innovations past this many sigmas (estimate and measurement together) are down-weighted ...
+HUBER_SIGMAS = 2.0
+#: ... and past this many not fused.
+OUTLIER_SIGMAS = 4.0
 #: Outliers in a row after which the estimate restarts from the newest measurement.
 MAX_OUTLIERS = 3
 
@@ -109,12 +112,15 @@ class HeadingBias:
             return True
         var = self._var_at(t)
         innovation = wrap_deg(offset_deg - self._bias)
-        if abs(innovation) > OUTLIER_SIGMAS * math.sqrt(var + r):
+        spread = math.sqrt(var + r)
+        if abs(innovation) > OUTLIER_SIGMAS * spread:
             self._outliers += 1
             if self._outliers >= MAX_OUTLIERS:
                 self.restarts += 1
                 self._start(offset_deg, t)
             return False
+        # Huber: past HUBER_SIGMAS the measurement's variance grows so its pull stays bounded.
+        r /= min(1.0, HUBER_SIGMAS * spread / max(abs(innovation), 1e-12))
         gain = var / (var + r)
         self._bias = wrap_deg(self._bias + gain * innovation)
         self._var = (1.0 - gain) * var
