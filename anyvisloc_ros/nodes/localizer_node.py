@@ -21,7 +21,7 @@ Outputs (conventions in :mod:`anyvisloc_ros.codec`):
 * ``~/pose`` geometry_msgs/PoseWithCovarianceStamped in ``map``, on a FIX only.
 * ``/diagnostics`` diagnostic_msgs/DiagnosticArray every ``diagnostics_period_s``: three statuses,
   "<node>: inputs" (input rate and bad inputs; STALE when images stop), "<node>: gallery" and
-  "<node>: fix quality".
+  "<node>: fix quality"; a fourth, "<node>: tracking", with ``localizer.tracking.enabled``.
 * ``~/debug_image`` sensor_msgs/Image with the PnP inliers drawn, when ``debug_image`` is true.
 """
 from __future__ import annotations
