@@ -2,21 +2,31 @@
 fix / no-fix sequences, the constant-velocity predictor's covariance, the prior the session glue
 gives the localizer, and, on the rendered scene of localizer_scene.py, a flight with a 15 degree
 heading bias that today's defaults reject and tracking with bias estimation localizes, its
-search restricted to the prediction's tiles and global again once the track is lost."""
+search restricted to the prediction's tiles and global again once the track is lost.  Last, a
+real localizer node (over DDS) with tracking on publishes its tracking status."""
 from __future__ import annotations
 
+import json
 import logging
 import math
+import os
+import subprocess
+import sys
+import time
 
 import numpy as np
 import pytest
+import rclpy
+from diagnostic_msgs.msg import DiagnosticArray
 from localizer_scene import Scene, shared_scene
 
 from anyvisloc_ros.config import TrackingConfig, build_config
 from anyvisloc_ros.core.camera import Pose, attitude_to_R
 from anyvisloc_ros.core.heading import heading_offset_deg, wrap_deg
 from anyvisloc_ros.core.localizer import Prior, Reason, Result, Status
+from anyvisloc_ros.core.pipeline import make_descriptor
 from anyvisloc_ros.core.tracking import ConstantVelocity, Prediction, Source, Track, TrackState
+from anyvisloc_ros.data.synthetic.town import TownSpec, generate_town
 from anyvisloc_ros.session import LocalizerSession, SessionSettings
 from anyvisloc_ros.session.diagnostics import Level
 from anyvisloc_ros.session.tracking import FrameTracking
@@ -254,3 +264,55 @@ def test_a_biased_heading_is_learned_and_the_search_follows_the_track(scene):
     assert res.ok and res.track.state is TrackState.LOST and res.track.prediction is None
     assert set(res.retrieved) == set(np.flatnonzero(g.level_of == res.level).tolist())
     assert res.gates['heading_error_deg'] < 2.0 and ft.info.state is TrackState.RELOCALIZING
+
+
+# -- the node ------------------------------------------------------------------------------------
+
+@pytest.mark.ros
+def test_localizer_node_reports_its_track(tmp_path):
+    """A real localizer process started with ``localizer.tracking.enabled: true`` publishes the
+    fourth diagnostics status; before any gallery there is no track yet."""
+    try:
+        make_descriptor(build_config())
+    except Exception as e:  # noqa: BLE001 - any failure means: not available here
+        pytest.skip(f"the default global descriptor model is not available ({e}); run `anyvisloc export-models`")
+    scene = generate_town(TownSpec(seed=3, size_px=256, gsd=0.5, dsm_gsd=1.0), tmp_path / 'scene')
+    params = tmp_path / 'localizer.yaml'
+    params.write_text(json.dumps({'localizer': {'ros__parameters': {
+        'map_path': str(scene), 'diagnostics_period_s': 0.2, 'localizer.tracking.enabled': True,
+        'localizer.extractor': 'sift', 'localizer.matcher': 'ratio'}}}))
+    env = dict(os.environ)
+    env.pop('ROS_LOCALHOST_ONLY', None)
+    env.update({'ROS_DOMAIN_ID': str(200 + os.getpid() % 30), 'ROS_AUTOMATIC_DISCOVERY_RANGE': 'LOCALHOST'})
+    saved = {k: os.environ.get(k) for k in ('ROS_DOMAIN_ID', 'ROS_AUTOMATIC_DISCOVERY_RANGE')}
+    os.environ.update({k: env[k] for k in saved})
+    log = open(tmp_path / 'localizer.log', 'w')
+    proc = subprocess.Popen([sys.executable, '-m', 'anyvisloc_ros.nodes.localizer_node', '--ros-args',
+                             '--params-file', str(params)], env=env, stdout=log, stderr=subprocess.STDOUT)
+    ctx = rclpy.Context()
+    rclpy.init(context=ctx)
+    seen = []
+    try:
+        node = rclpy.create_node('tracking_diag_reader', context=ctx)
+        node.create_subscription(DiagnosticArray, '/diagnostics', lambda m: seen.extend(m.status), 10)
+        executor = rclpy.executors.SingleThreadedExecutor(context=ctx)
+        executor.add_node(node)
+        deadline = time.monotonic() + 60
+        while not any(s.name == 'localizer: tracking' for s in seen):
+            assert time.monotonic() < deadline and proc.poll() is None, (tmp_path / 'localizer.log').read_text()
+            executor.spin_once(timeout_sec=0.2)
+        st = next(s for s in seen if s.name == 'localizer: tracking')
+        values = {kv.key: kv.value for kv in st.values}
+        assert st.message == 'no track yet: searching globally' and values['state'] == 'lost'
+        assert values['track_losses'] == '0' and values['heading_bias_deg'] == 'n/a'
+        assert {s.name for s in seen} >= {'localizer: inputs', 'localizer: gallery', 'localizer: fix quality'}
+    finally:
+        proc.terminate()
+        proc.wait(20)
+        log.close()
+        rclpy.shutdown(context=ctx)
+        for k, v in saved.items():
+            if v is None:
+                os.environ.pop(k, None)
+            else:
+                os.environ[k] = v
