@@ -162,3 +162,10 @@ def test_default_config_keeps_the_combined_gate():
         for mode in ('yp', 'p'):
             assert gates.attitude_errors(Ra, Rb, mode, cfg.heading_sigma_deg, cfg.gates) == \
                 (gates.attitude_error_deg(Ra, Rb, mode), None, math.inf)
+
+
+@pytest.mark.parametrize('bad', [float('nan'), float('inf'), -1.0])
+def test_a_bad_heading_sigma_is_a_bad_prior(bad):
+    with pytest.raises(ValueError, match='heading sigma'):
+        Prior(attitude=np.eye(3), altitude=100.0, heading_sigma_deg=bad).validate()
+    Prior(attitude=np.eye(3), altitude=100.0, heading_sigma_deg=0.0).validate()

@@ -3,6 +3,7 @@ localizer's stages.  ``localize(frame, prior) -> Result`` is :class:`localizer.L
 its stages are the modules below, each handing the next a typed record."""
 
 __all__ = [
-    'camera', 'covariance', 'features', 'gallery', 'gallery_file', 'gates', 'geo', 'localizer', 'metrics', 'npz',
-    'onnx_models', 'pipeline', 'pnp', 'query', 'rectify', 'refmap', 'result', 'retrieval', 'screen',
+    'camera', 'covariance', 'features', 'gallery', 'gallery_file', 'gates', 'geo', 'heading', 'localizer', 'metrics',
+    'npz', 'onnx_models', 'pipeline', 'pnp', 'query', 'rectify', 'refmap', 'result', 'retrieval', 'screen',
+    'tracking',
 ]

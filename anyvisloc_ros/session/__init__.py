@@ -7,9 +7,10 @@ from anyvisloc_ros.session.localizer_session import (BAD_INPUT_REASONS, DROPPED,
                                                      LocalizerSession, Outcome, SessionSettings, Stats)
 from anyvisloc_ros.session.sync import AttitudeBuffer, LatestSlot, Push, ScalarBuffer, StampBuffer
 from anyvisloc_ros.session.throttle import ThrottledLog
+from anyvisloc_ros.session.tracking import FrameTracking
 
 __all__ = [
-    'BAD_INPUT_REASONS', 'DROPPED', 'FIX', 'NO_FIX', 'NO_GALLERY', 'AttitudeBuffer', 'GalleryAcceptance',
-    'GalleryBuild', 'LatestSlot', 'Level', 'LocalizerSession', 'Outcome', 'Push', 'RateWindow', 'ScalarBuffer',
-    'SessionSettings', 'StampBuffer', 'Stats', 'Status', 'ThrottledLog', 'counts_text', 'resolve_path',
+    'BAD_INPUT_REASONS', 'DROPPED', 'FIX', 'NO_FIX', 'NO_GALLERY', 'AttitudeBuffer', 'FrameTracking',
+    'GalleryAcceptance', 'GalleryBuild', 'LatestSlot', 'Level', 'LocalizerSession', 'Outcome', 'Push', 'RateWindow',
+    'ScalarBuffer', 'SessionSettings', 'StampBuffer', 'Stats', 'Status', 'ThrottledLog', 'counts_text', 'resolve_path',
 ]

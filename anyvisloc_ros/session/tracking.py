@@ -14,7 +14,7 @@ from __future__ import annotations
 import dataclasses
 
 from anyvisloc_ros.config import TrackingConfig
-from anyvisloc_ros.core.heading import HeadingBias, heading_offset_deg, turn_heading
+from anyvisloc_ros.core.heading import BiasEstimate, HeadingBias, heading_offset_deg, turn_heading
 from anyvisloc_ros.core.result import Prior, Result
 from anyvisloc_ros.core.tracking import Prediction, Source, Track, TrackInfo, TrackState
 from anyvisloc_ros.session.diagnostics import Level, Status
@@ -70,7 +70,7 @@ class FrameTracking:
                 self.bias.reset()
         self.info = self._snapshot(self._frame_info.prediction, self.bias.at(t))
 
-    def _snapshot(self, pred: Prediction | None, est=None) -> TrackInfo:
+    def _snapshot(self, pred: Prediction | None, est: BiasEstimate | None = None) -> TrackInfo:
         tr = self.track
         return TrackInfo(tr.state, pred, tr.misses, tr.fixes, tr.losses,
                          None if est is None else est.bias_deg, None if est is None else est.sigma_deg)
