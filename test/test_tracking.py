@@ -18,15 +18,19 @@ import numpy as np
 import pytest
 import rclpy
 from diagnostic_msgs.msg import DiagnosticArray
+from geometry_msgs.msg import PointStamped
 from localizer_scene import Scene, shared_scene
+from nav_msgs.msg import Odometry
+from std_msgs.msg import Header
 
 from anyvisloc_ros.config import TrackingConfig, build_config
-from anyvisloc_ros.core.camera import Pose, attitude_to_R
+from anyvisloc_ros.core.camera import Camera, Pose, attitude_to_R
 from anyvisloc_ros.core.heading import heading_offset_deg, wrap_deg
 from anyvisloc_ros.core.localizer import Prior, Reason, Result, Status
 from anyvisloc_ros.core.pipeline import make_descriptor
 from anyvisloc_ros.core.tracking import ConstantVelocity, Prediction, Source, Track, TrackState
 from anyvisloc_ros.data.synthetic.town import TownSpec, generate_town
+from anyvisloc_ros.nodes import messages
 from anyvisloc_ros.session import LocalizerSession, SessionSettings
 from anyvisloc_ros.session.diagnostics import Level
 from anyvisloc_ros.session.tracking import FrameTracking
@@ -192,6 +196,65 @@ def test_session_default_has_no_tracking_and_on_adds_a_status():
     statuses = on.diagnostics('loc')
     assert [s.name for s in statuses][-1] == 'loc: tracking' and len(statuses) == 4
     assert statuses[-1].message == 'no track yet: searching globally'
+
+
+class _Answering:
+    """Stands in for the core localizer in the session: records the priors it is given and
+    answers a FIX with the true attitude (the Imu's turned 15 deg), or a NO_FIX."""
+
+    def __init__(self):
+        self.priors: list[Prior] = []
+        self.ok = True
+
+    def localize(self, frame, prior):
+        self.priors.append(prior)
+        if not self.ok:
+            return Result(Status.NO_FIX, Reason.FEW_INLIERS, 'x')
+        res = _fix((3.0 * frame.stamp, 0.0), attitude_to_R(0.0, 30.0, 115.0))
+        res.stamp = frame.stamp
+        return res
+
+
+def _session_frame(s: LocalizerSession, t: float):
+    s.on_camera_info(messages.camera_info(Camera.from_fov(64, 48, 60.0), messages.stamp(t), 'cam'))
+    for dt in (-0.01, 0.01):
+        s.on_imu(messages.imu(attitude_to_R(0.0, 30.0, 100.0) @ np.linalg.inv(s.s.mount), messages.stamp(t + dt),
+                              'base_link'))
+        p = PointStamped(header=Header(stamp=messages.stamp(t + dt), frame_id='x'))
+        p.point.z = 150.0
+        s.on_altitude(p)
+    odom = Odometry(header=Header(stamp=messages.stamp(t), frame_id='map'))
+    odom.pose.pose.position.x, odom.pose.pose.position.y = 3.0 * t + 1.0, 0.5
+    odom.pose.covariance[0] = odom.pose.covariance[7] = 9.0
+    s.on_odometry(odom)
+    s.on_image(messages.compressed_image(np.full((48, 64, 3), 90, np.uint8), messages.stamp(t), 'cam'))
+    return s.process(*s.slot.take(timeout=0))
+
+
+def test_session_hook_gives_the_localizer_the_tracked_prior():
+    tracking = build_config({'localizer': {'tracking': {'enabled': True, 'max_misses': 2}}}).localizer.tracking
+    s = LocalizerSession(SessionSettings(tracking=tracking), None, None, logger=logging.getLogger('test_tracking'))
+    loc = s.localizer = _Answering()
+    out = _session_frame(s, 10.0)
+    first = loc.priors[-1]
+    # lost at start: searched globally although the odometry is fresh, Imu heading as given
+    assert out.kind == 'fix' and out.result.track.state is TrackState.LOST
+    assert first.position is None and first.heading_sigma_deg is None
+    assert heading_offset_deg(attitude_to_R(0.0, 30.0, 100.0), first.camera_R) == pytest.approx(0.0, abs=1e-6)
+    out = _session_frame(s, 11.0)
+    second = loc.priors[-1]
+    np.testing.assert_allclose(second.position, (34.0, 0.5))          # the odometry, now that there is a track
+    assert out.result.track.prediction.source is Source.ODOMETRY
+    assert heading_offset_deg(attitude_to_R(0.0, 30.0, 115.0), second.camera_R) == pytest.approx(0.0, abs=1e-6)
+    assert second.heading_sigma_deg == pytest.approx(2.0, abs=0.01)
+    loc.ok = False
+    for t in (12.0, 13.0):
+        assert _session_frame(s, t).kind == 'no_fix'
+    assert s.tracking.info.state is TrackState.LOST and s.tracking.info.heading_bias_deg is None
+    status = s.diagnostics('loc')[-1]
+    assert status.name == 'loc: tracking' and status.level is Level.WARN and status.values['state'] == 'lost'
+    _session_frame(s, 14.0)
+    assert loc.priors[-1].position is None
 
 
 # -- end to end on the rendered scene ----------------------------------------------------------
