@@ -78,10 +78,6 @@ class ConstantVelocity:
         self.x = np.zeros(4)
         self.P = np.eye(4)
 
-    @property
-    def started(self) -> bool:
-        return self.t is not None
-
     def start(self, t: float, xy, cov):
         """A new track at fix ``xy`` (covariance ``cov``, 2x2) with an unknown velocity."""
         self.t = float(t)
