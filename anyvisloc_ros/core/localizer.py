@@ -27,6 +27,7 @@ from anyvisloc_ros.core.refmap import ReferenceMap
 from anyvisloc_ros.core.result import Candidate, Frame, Prior, Reason, Result, Status
 from anyvisloc_ros.core.retrieval import search
 from anyvisloc_ros.core.screen import Correspondences
+from anyvisloc_ros.core.tilt_prior import refit_with_tilt_prior
 
 __all__ = ['Candidate', 'Frame', 'Localizer', 'Prior', 'Reason', 'Result', 'Status']
 
@@ -130,6 +131,9 @@ class Localizer:
             res.reason, res.detail = gates.unsolved(best, candidates, screen.min_agreement(cfg))
             return res
         view = hyps[best.hypothesis].view
+        if cfg.tilt_prior_sigma_deg > 0 and prior.camera_R is not None and cfg.prior != 'unknown':
+            self._refit_tilt(best, frame.camera, prior.camera_R)
+            res.reproj_rms = best.reproj_rms
         res.pose = best.pose
         res.query_gsd_m = query_gsd_m(best.pose, frame.camera, best.inlier_xyz)
         res.covariance = fix_covariance(best.pose, frame.camera, best.inlier_uv, best.inlier_xyz, cfg, view.gsd,
@@ -279,6 +283,14 @@ class Localizer:
         cand.reproj_rms = sol.reproj_rms
         cand.inlier_uv = corr.uv[sol.inliers]
         cand.inlier_xyz = corr.xyz[sol.inliers]
+
+    def _refit_tilt(self, best: Candidate, camera: Camera, R_prior: np.ndarray) -> None:
+        fit = refit_with_tilt_prior(best.pose, camera, best.inlier_uv, best.inlier_xyz, R_prior,
+                                    self.cfg.tilt_prior_sigma_deg, self.cfg.tilt_prior_n_eff)
+        if fit.applied:
+            best.pose = fit.pose
+            err = pnp.reprojection_errors(fit.pose, camera, best.inlier_uv, best.inlier_xyz)
+            best.reproj_rms = float(np.sqrt(np.mean(err ** 2)))
 
     def _refine(self, cands: list[Candidate], hyps: list[Hypothesis], camera: Camera):
         for cand in cands:
