@@ -46,7 +46,8 @@ def configure(parser: argparse.ArgumentParser) -> None:
                         help="datum: PointStamped z above the map datum (default); "
                              "agl: Range, height above the DSM")
     parser.add_argument('--map-mode', default='aerial', help="map mode whose DSM --altitude agl uses (default aerial)")
-    parser.add_argument('--rate', type=float, default=2.0, help='samples per second of bag time (default 2)')
+    parser.add_argument('--rate', type=float, default=2.0,
+                        help="samples per second of bag time (default 2); a flight scene keeps its own frame times")
     parser.add_argument('--start-time', type=_start_time, default=DEFAULT_START_TIME_NS, metavar='SECONDS',
                         help='stamp of the first sample, seconds since the epoch (default 1700000000)')
     parser.add_argument('--noise-yaw', type=float, default=0.0, metavar='DEG', help='yaw prior noise sigma (deg)')

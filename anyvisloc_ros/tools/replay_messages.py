@@ -16,6 +16,7 @@ from anyvisloc_ros import interfaces as itf
 from anyvisloc_ros.core.camera import Camera, Pose, perturb_attitude
 from anyvisloc_ros.core.geo import GeoAnchor
 from anyvisloc_ros.data.anyvisloc import Sample
+from anyvisloc_ros.data.synthetic.flight_record import FlightFrame, SensorModel, apply_attitude_error
 from anyvisloc_ros.interfaces import AltitudeRef
 from anyvisloc_ros.tools.replay_options import PriorNoise
 
@@ -50,16 +51,27 @@ class SampleState:
 
 def sample_state(sample: Sample, stamp_ns: int, anchor: GeoAnchor, mount: np.ndarray, noise: PriorNoise,
                  rng: np.random.Generator, altitude_ref: AltitudeRef = AltitudeRef.DATUM,
-                 refmap=None) -> SampleState:
+                 refmap=None, flight: tuple[FlightFrame, SensorModel] | None = None) -> SampleState:
     """Compute the message contents of ``sample``.  Three normal deviates are drawn per sample
-    whatever the sigmas, so the noise of sample k does not depend on which sigmas are zero."""
+    whatever the sigmas, so the noise of sample k does not depend on which sigmas are zero.
+
+    ``flight``: the sample's frame of a flight and the flight's sensor model; the frame's attitude
+    and barometric errors go into the IMU and altitude (before the prior noise, if any), and the
+    orientation covariance claims the model's noise (not its heading bias, which the IMU does not
+    know)."""
     pose = sample.pose
     dy, dp, da = rng.standard_normal(3)
-    R_noisy = perturb_attitude(pose.R, dy * noise.yaw_deg, dp * noise.pitch_deg)
+    R_meas, level_sigma, heading_sigma, baro_error, baro_sigma = pose.R, 0.0, 0.0, 0.0, 0.0
+    if flight is not None:
+        frame, sensor = flight
+        R_meas = apply_attitude_error(pose.R, frame.level_error_deg, frame.heading_error_deg)
+        level_sigma, heading_sigma = sensor.level_sigma_deg, sensor.heading_sigma_deg
+        baro_error, baro_sigma = frame.baro_error_m, sensor.baro_sigma_m
+    R_noisy = perturb_attitude(R_meas, dy * noise.yaw_deg, dp * noise.pitch_deg)
     conv = float(anchor.grid_convergence_deg(pose.C[:2]))
     imu_R = itf.camera_R_to_imu(R_noisy, mount, conv)
-    s_tilt = math.radians(max(noise.pitch_deg, ORIENTATION_SIGMA_FLOOR_DEG))
-    s_yaw = math.radians(max(noise.yaw_deg, ORIENTATION_SIGMA_FLOOR_DEG))
+    s_tilt = math.radians(max(math.hypot(noise.pitch_deg, level_sigma), ORIENTATION_SIGMA_FLOOR_DEG))
+    s_yaw = math.radians(max(math.hypot(noise.yaw_deg, heading_sigma), ORIENTATION_SIGMA_FLOOR_DEG))
     # The tilt error is about a horizontal axis whose direction follows the heading; the
     # covariance is about the fixed ENU axes, so both horizontal axes get the tilt variance.
     cov = np.diag([s_tilt ** 2, s_tilt ** 2, s_yaw ** 2])
@@ -68,10 +80,10 @@ def sample_state(sample: Sample, stamp_ns: int, anchor: GeoAnchor, mount: np.nda
         alt = float(pose.C[2]) - ground
     else:
         alt = float(pose.C[2])
-    alt += da * noise.altitude_m
+    alt += baro_error + da * noise.altitude_m
     fix = anchor.map_to_wgs84(pose.C)
     return SampleState(stamp_ns=stamp_ns, pose=pose, imu_R=imu_R, orientation_cov=cov, altitude=alt,
-                       altitude_var=noise.altitude_m ** 2, fix_lla=np.asarray(fix, dtype=np.float64),
+                       altitude_var=noise.altitude_m ** 2 + baro_sigma ** 2, fix_lla=np.asarray(fix, dtype=np.float64),
                        convergence_deg=conv)
 
 

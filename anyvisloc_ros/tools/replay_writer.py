@@ -25,6 +25,12 @@ messages in :mod:`~anyvisloc_ros.tools.replay_messages`; this module writes the 
 :mod:`~anyvisloc_ros.tools.replay` is the ``anyvisloc replay`` command over it (the demo and the
 tests call :func:`replay` from here, so that no command module is another's library).
 
+A flight scene (``anyvisloc synth --flight``: a ``flight.json`` beside the samples) is written at
+the flight's own frame times instead of ``--rate``, with the flight's sensor errors in
+``/imu/data`` and ``/altitude``; its camera-loss frames have no sample, so the bag has no message
+at those times, and the info topic's ``flight`` block holds the rate, the segments and the sensor
+model (docs/design.md, Flights).  A flight replays alone (no other scene in the same bag).
+
 Prior noise (``--noise-yaw/--noise-pitch/--noise-alt``) goes into ``/imu/data`` and ``/altitude``
 only; ground truth stays exact.  Samples are streamed (read one, write it, drop it), so memory stays
 flat on scenes of any size; a bad sample is logged, listed in the info topic and skipped.
@@ -48,6 +54,7 @@ from anyvisloc_ros import interfaces as itf
 from anyvisloc_ros.core.geo import GeoAnchor
 from anyvisloc_ros.data.anyvisloc import AnyVisLocFormatError, Sample, Scene, find_scenes, iter_samples, open_scene
 from anyvisloc_ros.data.maps import open_anyvisloc
+from anyvisloc_ros.data.synthetic.flight_record import FLIGHT_FILE, FlightRecord, read_flight_json
 from anyvisloc_ros.interfaces import AltitudeRef
 from anyvisloc_ros.tools.bagio import TOPIC_REPLAY_INFO
 from anyvisloc_ros.tools.replay_messages import (MSG_CAMERA_INFO, MSG_COMPRESSED, MSG_FIX, MSG_IMAGE, MSG_IMU,
@@ -112,6 +119,19 @@ def _stamp(start_ns: int, index: int, rate_hz: float) -> int:
     return int(start_ns) + int(round(index * 1e9 / rate_hz))
 
 
+def _flight_of(scenes) -> FlightRecord | None:
+    """The flight record of a flight scene (which must be the only scene), else None."""
+    found = [(s, s.folder / FLIGHT_FILE) for s in scenes if (s.folder / FLIGHT_FILE).is_file()]
+    if not found:
+        return None
+    if len(scenes) > 1:
+        raise ReplayError(f"{found[0][1]}: a flight replays alone, not with {len(scenes) - 1} other scene(s)")
+    try:
+        return read_flight_json(found[0][1])
+    except AnyVisLocFormatError as e:
+        raise ReplayError(str(e)) from None
+
+
 def _topics(options: ReplayOptions) -> list[tuple[str, str, bool]]:
     image = (itf.TOPIC_IMAGE_RAW, MSG_IMAGE) if options.raw else (itf.TOPIC_IMAGE_COMPRESSED, MSG_COMPRESSED)
     alt = MSG_RANGE if options.altitude is AltitudeRef.AGL else MSG_POINT
@@ -140,6 +160,10 @@ def replay(sources: Sequence[Path | str] | Path | str, out: Path | str,
         sources = [sources]
     scenes = resolve_scenes(sources)
     scene_dirs = [s.folder for s in scenes]
+    flight = _flight_of(scenes)
+    frames = flight.by_sample() if flight is not None else {}
+    if flight is not None:
+        log.info("flight scene: frames at the flight's own times (%g Hz); --rate is not used", flight.rate_hz)
 
     out = Path(out)
     if out.exists():
@@ -209,11 +233,17 @@ def replay(sources: Sequence[Path | str] | Path | str, out: Path | str,
                     _skip(report, path, str(item))
                     continue
                 sample: Sample = item
-                stamp = _stamp(options.start_time_ns, len(report.written), options.rate_hz)
+                frame = frames.get(sample.sample_id)
+                if flight is not None and frame is None:
+                    _skip(report, path, f"sample {sample.sample_id} is not a frame of {FLIGHT_FILE}")
+                    continue
+                stamp = (_stamp(options.start_time_ns, len(report.written), options.rate_hz) if frame is None
+                         else int(options.start_time_ns) + int(round(frame.t * 1e9)))
                 anchor, _ = anchors[scene.folder]
                 try:
                     st = sample_state(sample, stamp, anchor, mount, options.noise, rng, options.altitude,
-                                      range_maps.get(scene.folder))
+                                      range_maps.get(scene.folder),
+                                      None if frame is None else (frame, flight.sensor))
                     # Build every message before writing any, so a bad sample leaves no half frame.
                     msgs = [
                         (itf.TOPIC_IMAGE_RAW, make.image(stamp, sample.image)) if options.raw else
@@ -242,7 +272,7 @@ def replay(sources: Sequence[Path | str] | Path | str, out: Path | str,
         if not report.written:
             raise ReplayError("no sample could be written; skipped: "
                               + '; '.join(f"{s.path}: {s.reason}" for s in report.skipped[:5]))
-        info = replay_info(report, options)
+        info = replay_info(report, options, flight)
         put(TOPIC_REPLAY_INFO, report.written[0].stamp_ns, make.string(json.dumps(info, sort_keys=True)))
         compact = {k: v for k, v in info.items() if k != 'samples'}
         writer.set_custom_data(METADATA_KEY, json.dumps(compact, sort_keys=True))
@@ -258,10 +288,11 @@ def replay(sources: Sequence[Path | str] | Path | str, out: Path | str,
     return report
 
 
-def replay_info(report: ReplayReport, options: ReplayOptions) -> dict:
-    """The JSON of the info topic."""
+def replay_info(report: ReplayReport, options: ReplayOptions, flight: FlightRecord | None = None) -> dict:
+    """The JSON of the info topic (with a ``flight`` block for a flight scene: its times are
+    seconds after ``start_time_ns``)."""
     placeholders = [s for s in report.scenes if s.anchor_is_placeholder]
-    return {
+    info = {
         'format': INFO_FORMAT,
         'tool': 'anyvisloc replay',
         'scenes': [asdict(s) for s in report.scenes],
@@ -278,6 +309,9 @@ def replay_info(report: ReplayReport, options: ReplayOptions) -> dict:
         'written': len(report.written),
         'skipped': [asdict(s) for s in report.skipped],
     }
+    if flight is not None:
+        info['flight'] = {**flight.summary(), 'start_time_ns': int(options.start_time_ns)}
+    return info
 
 
 def _skip(report: ReplayReport, path: Path, reason: str):
