@@ -1,12 +1,18 @@
 """``anyvisloc evaluate --bag BAG``: a replayer bag through the real gallery and localizer nodes over
-DDS (:mod:`anyvisloc_ros.tools.dds_eval`), reported like the offline evaluation."""
+DDS (:mod:`anyvisloc_ros.tools.dds_eval`), reported like the offline evaluation.  A flight bag
+(``anyvisloc synth --flight`` replayed) also gets the flight metrics and plots
+(:mod:`~anyvisloc_ros.tools.flight_metrics`, :mod:`~anyvisloc_ros.tools.flight_report`)."""
 from __future__ import annotations
 
 import sys
 import time
 from pathlib import Path
 
+from anyvisloc_ros.errors import BagReadError
+from anyvisloc_ros.tools.bagio import read_replay_info
 from anyvisloc_ros.tools.dds_eval import evaluate_bag, map_from_bag
+from anyvisloc_ros.tools.flight_metrics import flight_metrics
+from anyvisloc_ros.tools.flight_report import flight_frames, flight_lines, flight_segments, write_flight_report
 from anyvisloc_ros.tools.report import compare_table, print_summary
 from anyvisloc_ros.tools.runner import config_from_args
 
@@ -37,12 +43,17 @@ def run(args) -> int:
             print(f"anyvisloc evaluate --bag: {b} names no reference scene; pass --map", file=sys.stderr)
             return 2
         sub = out / name if len(runs) > 1 else out
-        s = evaluate_bag(b, c, sub, map_path=map_path, mode=args.mode, rate=args.rate, progress=not args.no_progress)
+        stamped = []
+        s = evaluate_bag(b, c, sub, map_path=map_path, mode=args.mode, rate=args.rate, progress=not args.no_progress,
+                         stamped_records=stamped)
         s['name'] = name
         print_summary(s)
         if s.get('latency_dds_ms'):
             print(f"  latency over DDS (image published -> NavSatFix received): p50 {s['latency_dds_ms']['p50']:.0f} "
                   f"ms, p95 {s['latency_dds_ms']['p95']:.0f} ms")
+        flight = _flight_info(b)
+        if flight is not None:
+            s['flight'] = _flight_report(sub, flight, stamped, map_path, args.mode)
         summaries.append(s)
     if len(summaries) == 2:
         table = compare_table(*summaries)
@@ -50,3 +61,27 @@ def run(args) -> int:
         print(table)
     print(f"report: {out}  (node outputs recorded in outputs/ beside each report)")
     return 0
+
+
+def _flight_info(bag: Path) -> dict | None:
+    try:
+        return read_replay_info(bag).get('flight')
+    except BagReadError:
+        return None
+
+
+def _flight_report(out: Path, flight: dict, stamped: list, map_path, mode: str) -> dict:
+    """The flight metrics of one evaluated bag: printed, and written beside its report."""
+    from anyvisloc_ros.data.maps import open_map
+    frames = flight_frames(stamped, int(flight['start_time_ns']))
+    segments = flight_segments(flight)
+    m = flight_metrics(frames, float(flight['duration_s']), segments)
+    for line in flight_lines(m):
+        print(line)
+    refmap = None
+    try:
+        refmap = open_map(Path(map_path), mode=mode)
+    except Exception:  # noqa: BLE001 -- the plot backdrop is optional
+        pass
+    write_flight_report(out, m, frames, segments, refmap)
+    return m.to_json()

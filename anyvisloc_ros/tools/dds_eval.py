@@ -127,7 +127,9 @@ def bag_anchor(bag: Path, refmap):
 
 def evaluate_bag(bag: Path, cfg: Config, out: Path, *, map_path: str, mode: str = 'aerial', rate: str = 'max',
                  answer_timeout_s: float = 60.0, startup_timeout_s: float = 600.0, progress: bool = True,
-                 independent_samples: bool | None = None) -> dict:
+                 independent_samples: bool | None = None, stamped_records: list | None = None) -> dict:
+    """``stamped_records``, if given, receives ``(header stamp ns, SampleRecord)`` per frame (the
+    flight metrics need the times)."""
     import rclpy
     from rclpy.node import Node
     from rclpy.qos import QoSProfile, ReliabilityPolicy
@@ -264,6 +266,8 @@ def evaluate_bag(bag: Path, cfg: Config, out: Path, *, map_path: str, mode: str 
             yaw_deg=yaw, n_inliers=0, n_matches=0, reproj_rms=float('nan'),
             sigma_xy_m=float(math.sqrt(max(np.linalg.eigvalsh(cov).max(), 0))) if cov is not None else float('nan'),
             mahalanobis2=m2, level=-1, timings_ms={'total': latency}))
+    if stamped_records is not None:
+        stamped_records.extend(zip([s.stamp_ns for s in samples], records))
     summary = summarize(records, cfg, {'name': 'bag', 'bag': str(bag), 'transport': 'DDS (real nodes)',
                                        'rate': rate, 'map': str(map_path), 'map_mode': mode})
     summary['latency_dds_ms'] = ({'p50': float(np.percentile(lat, 50)), 'p95': float(np.percentile(lat, 95))}
@@ -280,9 +284,11 @@ def evaluate_bag(bag: Path, cfg: Config, out: Path, *, map_path: str, mode: str 
 
 
 def is_dataset_replay(bag: Path) -> bool:
-    """Bags written by ``anyvisloc replay`` hold independent AnyVisLoc samples, not a trajectory."""
+    """Bags written by ``anyvisloc replay`` hold independent AnyVisLoc samples, not a trajectory
+    (but for a flight scene's, docs/design.md, Flights)."""
     try:
-        return read_replay_info(bag).get('tool') == 'anyvisloc replay'
+        info = read_replay_info(bag)
+        return info.get('tool') == 'anyvisloc replay' and 'flight' not in info
     except Exception:
         return False
 
