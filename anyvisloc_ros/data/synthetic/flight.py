@@ -356,7 +356,7 @@ def find_water(ground: Callable[[np.ndarray], np.ndarray], bounds, margin_frac: 
     flat = np.zeros_like(low)
     flat[1:-1, 1:-1] = np.nanmax(np.abs(np.stack([h[1:-1, 1:-1] - h[:-2, 1:-1], h[1:-1, 1:-1] - h[2:, 1:-1],
                                                    h[1:-1, 1:-1] - h[1:-1, :-2], h[1:-1, 1:-1] - h[1:-1, 2:]])),
-                                 axis=0) < 0.2
+                                 axis=0) < 0.05
     ok = low & flat
     if not ok.any():
         return None

@@ -154,9 +154,9 @@ def read_flight_json(path: Path) -> FlightRecord:
     try:
         body = json.loads(path.read_text())
     except (OSError, UnicodeDecodeError, ValueError) as e:
-        raise AnyVisLocFormatError(f"{path}: not a readable JSON file: {e}") from None
+        raise AnyVisLocFormatError(path, None, f"not a readable JSON file: {e}") from None
     if not isinstance(body, dict) or body.get('format') != FLIGHT_FORMAT:
-        raise AnyVisLocFormatError(f"{path}: format must be {FLIGHT_FORMAT!r}")
+        raise AnyVisLocFormatError(path, 'format', f"must be {FLIGHT_FORMAT!r}")
     field_name = 'rate_hz'
     try:
         rate, duration = float(body['rate_hz']), float(body['duration_s'])
@@ -175,7 +175,7 @@ def read_flight_json(path: Path) -> FlightRecord:
             raise ValueError("frame times must increase")
         spec = dict(body.get('spec') or {})
     except (KeyError, TypeError, ValueError, IndexError) as e:
-        raise AnyVisLocFormatError(f"{path}: field {field_name!r}: {type(e).__name__}: {e}") from None
+        raise AnyVisLocFormatError(path, field_name, f"{type(e).__name__}: {e}") from None
     return FlightRecord(rate_hz=rate, duration_s=duration, frames=frames, segments=segs, sensor=sensor, spec=spec)
 
 
