@@ -342,8 +342,9 @@ def _kidnap_point(rng: np.random.Generator, box, p: np.ndarray) -> np.ndarray:
 def find_water(ground: Callable[[np.ndarray], np.ndarray], bounds, margin_frac: float = 0.15,
                n: int = 160) -> tuple[float, float] | None:
     """A water point for a ``water`` segment: on an ``n`` x ``n`` grid of the surface heights, the
-    flat cells within 0.5 m of the lowest (water lies flat and below its banks), the one nearest the
-    centre of the box the drone flies in; None if there is none there."""
+    flat cells (under a 1 % slope to every neighbour) within 0.5 m of the lowest (water lies flat
+    and below its banks), the one nearest the centre of the box the drone flies in; None if there
+    is none there."""
     xmin, ymin, xmax, ymax = (float(v) for v in bounds)
     m = margin_frac * min(xmax - xmin, ymax - ymin)
     xs = np.linspace(xmin + m, xmax - m, n)
@@ -356,7 +357,7 @@ def find_water(ground: Callable[[np.ndarray], np.ndarray], bounds, margin_frac: 
     flat = np.zeros_like(low)
     flat[1:-1, 1:-1] = np.nanmax(np.abs(np.stack([h[1:-1, 1:-1] - h[:-2, 1:-1], h[1:-1, 1:-1] - h[2:, 1:-1],
                                                    h[1:-1, 1:-1] - h[1:-1, :-2], h[1:-1, 1:-1] - h[1:-1, 2:]])),
-                                 axis=0) < 0.05
+                                 axis=0) < 0.01 * min(xs[1] - xs[0], ys[1] - ys[0])   # a 1 % slope at most
     ok = low & flat
     if not ok.any():
         return None
