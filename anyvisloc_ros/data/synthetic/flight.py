@@ -23,6 +23,8 @@ DEFAULT_SEGMENT_S = 5.0
 _STEP_HZ = 50.0                 # integration steps per second (a whole multiple of the camera rate)
 _CAPTURE_M = 25.0               # a waypoint counts as reached this close
 _WATER_CIRCLE_M = 30.0          # radius of the circle flown over a water point
+_HEADING_GAIN = 1.0             # turn rate command per radian of heading error, 1/s
+_TURN_LAG_S = 1.0               # time constant of the turn rate (and so of the bank angle)
 
 
 @dataclass(frozen=True)
@@ -285,6 +287,8 @@ def fly(spec: FlightSpec, bounds, ground: Callable[[np.ndarray], np.ndarray],
             _, due = targets[key]
             if t >= due:
                 targets[key] = (rng.uniform(*rng_vals), t + rng.uniform(lo, hi))
+        # the state at t, then one step on
+        rows[i] = (p[0], p[1], v, math.degrees(psi), pitch, h, math.degrees(math.atan2(v * omega, 9.81)))
         active = {s.kind for s in spec.segments if s.t0 <= t < s.t1}
         if 'water' in active:
             goal = (water if np.linalg.norm(water - p) > 2 * _WATER_CIRCLE_M
@@ -294,9 +298,9 @@ def fly(spec: FlightSpec, bounds, ground: Callable[[np.ndarray], np.ndarray],
         d = goal - p
         bearing = math.atan2(d[0], d[1])
         w_max = math.radians(spec.max_turn_rate_dps)
-        # proportional heading command, then a 1 s lag on the turn rate (no step in the bank angle)
-        w_cmd = float(np.clip(1.0 * _wrap_pi(bearing - psi), -w_max, w_max))
-        omega += (w_cmd - omega) * min(1.0, dt / 1.0)
+        # a proportional heading command, then a lag on the turn rate (no step in the bank angle)
+        w_cmd = float(np.clip(_HEADING_GAIN * _wrap_pi(bearing - psi), -w_max, w_max))
+        omega += (w_cmd - omega) * min(1.0, dt / _TURN_LAG_S)
         psi = (psi + omega * dt) % (2 * math.pi)
         a = float(np.clip((targets['v'][0] - v) / 2.0, -spec.max_accel_mps2, spec.max_accel_mps2))
         v += a * dt
@@ -305,7 +309,6 @@ def fly(spec: FlightSpec, bounds, ground: Callable[[np.ndarray], np.ndarray],
         want_pitch = spec.horizon_pitch_deg if 'horizon' in active else targets['pitch'][0]
         pitch += float(np.clip((want_pitch - pitch) / 1.0, -spec.max_pitch_rate_dps, spec.max_pitch_rate_dps)) * dt
         p = p + v * dt * np.array([math.sin(psi), math.cos(psi)])
-        rows[i] = (p[0], p[1], v, math.degrees(psi), pitch, h, math.degrees(math.atan2(v * omega, 9.81)))
 
     idx = np.arange(spec.n_frames) * steps_per_frame
     xy = rows[:, 0:2]
