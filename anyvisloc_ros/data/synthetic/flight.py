@@ -113,6 +113,10 @@ class FlightSpec:
         object.__setattr__(self, 'speed_range', _pair('speed_range', self.speed_range, 0.5, 60.0))
         object.__setattr__(self, 'altitude_range', _pair('altitude_range', self.altitude_range, 5.0, 1e4))
         object.__setattr__(self, 'pitch_range', _pair('pitch_range', self.pitch_range, 1.0, 90.0))
+        if not -30.0 <= self.horizon_pitch_deg <= 90.0:
+            raise ValueError(f"FlightSpec.horizon_pitch_deg must be in [-30, 90], got {self.horizon_pitch_deg!r}")
+        if not (math.isfinite(self.ground_smoothing_s) and self.ground_smoothing_s >= 0):
+            raise ValueError(f"FlightSpec.ground_smoothing_s must be >= 0, got {self.ground_smoothing_s!r}")
         if not 0.0 <= self.margin_frac < 0.5:
             raise ValueError(f"FlightSpec.margin_frac must be in [0, 0.5), got {self.margin_frac!r}")
         segs = tuple(self.segments)

@@ -40,13 +40,9 @@ class SensorModel:
     def __post_init__(self):
         for f in fields(self):
             v = getattr(self, f.name)
-            if f.name in ('heading_bias_deg', 'baro_bias_m', 'seed'):
-                ok = math.isfinite(v)
-            else:
-                ok = math.isfinite(v) and v >= 0
-            if not ok:
-                raise ValueError(f"SensorModel.{f.name} must be a finite number{'' if 'bias' in f.name else ' >= 0'}, "
-                                 f"got {v!r}")
+            signed = f.name in ('heading_bias_deg', 'baro_bias_m', 'seed')
+            if not (isinstance(v, (int, float)) and math.isfinite(v) and (signed or v >= 0)):
+                raise ValueError(f"SensorModel.{f.name} must be a finite number{'' if signed else ' >= 0'}, got {v!r}")
 
     def draw(self, t: np.ndarray) -> SensorErrors:
         """The errors at the frame times ``t`` (s, increasing); deterministic for ``seed``."""
