@@ -11,6 +11,7 @@ import csv
 import math
 import os
 
+import numpy as np
 import pytest
 
 pytestmark = pytest.mark.ros
@@ -49,11 +50,14 @@ def test_soak_counters_stay_bounded(soak_run):
     assert len({r.fds for r in after}) == 1, [r.fds for r in after]
     assert len({r.threads for r in after}) == 1, [r.threads for r in after]
     # RSS: positive, and after the warm-up it grows by at most 10 % (the full soak holds 5 %
-    # from minute 5; a one-minute run has less time to settle). A leak is growth; RSS falling
-    # after the warm-up (glibc giving arenas back, CI failed on a 12 % drop once) is not one.
+    # from minute 5; a one-minute run has less time to settle). A leak is sustained growth, so
+    # the medians of the first and the last three samples are compared: RSS falling after the
+    # warm-up (glibc giving arenas back; CI once failed on a 12 % drop) or one transient peak
+    # on a loaded machine (+40 MiB seen) is not one.
     assert all(r.rss_mib > 50 and 0 < r.anon_mib < r.rss_mib for r in rows)
-    assert after[-1].rss_mib <= 1.10 * after[0].rss_mib, [round(r.rss_mib) for r in after]
-    assert max(r.rss_mib for r in after) <= 1.15 * after[0].rss_mib, [round(r.rss_mib) for r in after]
+    head = float(np.median([r.rss_mib for r in after[:3]]))
+    tail = float(np.median([r.rss_mib for r in after[-3:]]))
+    assert tail <= 1.10 * head, [round(r.rss_mib) for r in after]
     # Closed loop: every window got answers, nothing was dropped or stale, and the counters
     # of /diagnostics moved with the answers.
     assert all(r.answers > 0 and math.isfinite(r.latency_p50_ms) and r.latency_p95_ms >= r.latency_p50_ms
