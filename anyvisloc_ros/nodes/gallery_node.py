@@ -13,6 +13,13 @@ Topics (reliable, transient local, depth 1: a localizer started later still gets
 Service ``~/rebuild`` (std_srvs/Trigger): re-open the map and rebuild the gallery from scratch in
 a worker thread, then republish.  The build runs off the executor thread so the node keeps
 answering while a large map is tiled.
+
+Files changed on disk (docs/design.md, Faults): the map files and the cache file are stat'ed on
+every diagnostics tick.  A changed map is re-opened and the gallery rebuilt (new content hash);
+a changed or removed cache file is re-validated (loaded when its key matches, else refused and
+rebuilt from the map).  Meanwhile the last published gallery stays latched: it still describes
+the map it was built from, which the localizers check.  Each publication carries its number in
+the manifest (``publication``).
 """
 from __future__ import annotations
 
@@ -38,7 +45,8 @@ from anyvisloc_ros.core.gallery import default_cache_path
 from anyvisloc_ros.core.pipeline import make_descriptor, make_extractor, make_gallery
 from anyvisloc_ros.nodes import messages
 from anyvisloc_ros.nodes.params import MAP_PARAMS, NodeParam, declare_all, open_reference_map, read_all
-from anyvisloc_ros.session import GalleryBuild, resolve_path
+from anyvisloc_ros.session import FileWatch, GalleryBuild, resolve_path
+from anyvisloc_ros.session.gallery_build import BUILDING
 
 #: Latched: reliable + transient local, one message kept for late joiners.
 LATCHED_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1, reliability=ReliabilityPolicy.RELIABLE,
@@ -97,6 +105,8 @@ class GalleryNode(Node):
         self.build_state = GalleryBuild()
         self.gallery = None
         self.cache_file: Path | None = None
+        self._map_files = FileWatch()
+        self._cache_files = FileWatch()
         self.create_timer(self.p['diagnostics_period_s'], self._publish_diagnostics)
         self._start_build(force=False)
 
@@ -123,6 +133,27 @@ class GalleryNode(Node):
         threading.Thread(target=self._build, args=(force,), name='gallery-build', daemon=True).start()
         return True
 
+    def _watch_files(self):
+        """What the current gallery was built from, and its cache file, as they are now."""
+        self._map_files.snapshot([self.refmap.ortho_path, self.refmap.dsm_path])
+        self._cache_files.snapshot([self.cache_file])
+
+    def _check_files(self):
+        if self.build_state.state == BUILDING:
+            return   # the build itself writes the cache; it takes new snapshots when done
+        changed = self._map_files.changes()
+        if changed:
+            self.get_logger().warning(f"map files changed on disk: {'; '.join(changed)}; re-opening the map and "
+                                      "rebuilding the gallery (the published one stays latched until then)")
+            self._start_build(force=True)
+            return
+        changed = self._cache_files.changes()
+        if changed:
+            self.get_logger().warning(f"gallery cache changed on disk: {'; '.join(changed)}; re-validating it "
+                                      "(a corrupt or stale one is rebuilt from the map; the published gallery "
+                                      "stays latched until then)")
+            self._start_build(force=False)
+
     def _build(self, force: bool):
         log = self.get_logger()
         t0 = time.monotonic()
@@ -142,18 +173,21 @@ class GalleryNode(Node):
             self.cache_file = cache or default_cache_path(self.refmap, self.cfg.gallery, g.key)
             self.gallery = g
             self.build_state.done(len(g), len(g.levels), self.cache_file)
+            self._watch_files()
             log.info(f"gallery: {len(g)} tiles in {len(g.levels)} levels, descriptor dim "
                      f"{g.descriptors.shape[1]}, cache {self.cache_file} ({time.monotonic() - t0:.1f} s)")
             self.publish()
         except Exception as e:  # noqa: BLE001 - a failed build must be reported, not kill the node
             error = f"{type(e).__name__}: {e}"
             self.build_state.failed(error)
+            self._watch_files()   # retried when the files change again, or on ~/rebuild
             log.error(f"gallery build failed: {error}")
 
     def publish(self):
         g = self.gallery
         stamp = self.get_clock().now().to_msg()
         manifest = codec.gallery_manifest(g, self.refmap, self.cache_file, self.p['frame_id'])
+        manifest['publication'] = self.build_state.publications + 1
         # Manifest first: a subscriber that sees the cloud can check it against the manifest at once.
         self.pub_manifest.publish(String(data=json.dumps(manifest)))
         self.pub_cloud.publish(messages.gallery_cloud(g, stamp, self.p['frame_id']))
@@ -162,6 +196,7 @@ class GalleryNode(Node):
                                f"on {self.p['manifest_topic']}")
 
     def _publish_diagnostics(self):
+        self._check_files()
         status = self.build_state.status(f"{self.get_name()}: gallery", f"{self.refmap.name}/{self.refmap.mode}")
         self.pub_diag.publish(messages.diagnostic_array([status], self.get_clock().now().to_msg()))
 

@@ -39,15 +39,15 @@ from std_msgs.msg import String
 
 from anyvisloc_ros import codec
 from anyvisloc_ros import interfaces as itf
-from anyvisloc_ros.config import ConfigError
 from anyvisloc_ros.core import memory
 from anyvisloc_ros.core.localizer import Localizer
-from anyvisloc_ros.core.pipeline import make_descriptor, make_extractor, make_matcher, make_refine_matcher
 from anyvisloc_ros.interfaces import AltitudeRef
 from anyvisloc_ros.nodes import messages
+from anyvisloc_ros.nodes.clock_watch import on_back_jump, session_clock, uses_sim_time
 from anyvisloc_ros.nodes.gallery_node import LATCHED_QOS, bridge_core_logging, run
 from anyvisloc_ros.nodes.params import MAP_PARAMS, NodeParam, declare_all, open_reference_map, read_all
-from anyvisloc_ros.session import FIX, NO_FIX, LocalizerSession, SessionSettings
+from anyvisloc_ros.session import (FIX, NO_FIX, ClockJumps, FileWatch, LocalizerSession, MapGuard, ModelLoader,
+                                   SessionSettings, load_localizer_models)
 
 LOCALIZER_PARAMS = MAP_PARAMS + [
     NodeParam('image_transport', 'compressed', "Camera input: CompressedImage (jpeg/png) or raw Image.",
@@ -109,17 +109,10 @@ class LocalizerNode(Node):
         else:
             log.warning("the map has no geo anchor: publishing only ~/pose (no NavSatFix); set anchor.crs and "
                         "anchor.origin_* to add one.  Imu yaw is taken as grid yaw.")
-        try:
-            descriptor = make_descriptor(self.cfg)
-        except Exception as e:  # noqa: BLE001 - missing model files etc.
-            raise ConfigError(f"parameter 'gallery.descriptor': cannot load {self.cfg.gallery.descriptor!r}: {e}") \
-                from None
-        try:
-            extractor, matcher = make_extractor(self.cfg), make_matcher(self.cfg)
-            refine_matcher = make_refine_matcher(self.cfg)
-        except Exception as e:  # noqa: BLE001
-            raise ConfigError(f"parameter 'localizer.extractor': cannot load {self.cfg.localizer.extractor!r} / "
-                              f"{self.cfg.localizer.matcher!r}: {e}") from None
+        # A missing or corrupt model file does not stop the node: NO_FIX model_unavailable and
+        # retries (docs/design.md, Faults); a config mistake still exits non-zero here.
+        self.models = ModelLoader(lambda: load_localizer_models(self.cfg), logger=log)
+        models = self.models.poll()
         altitude_ref = AltitudeRef(self.p['altitude_type'])
         settings = SessionSettings(
             altitude_ref=altitude_ref, sync_tolerance_s=self.p['sync_tolerance_s'],
@@ -130,13 +123,26 @@ class LocalizerNode(Node):
             camera_info_topic=self.p['camera_info_topic'])
 
         def localizer_for(gallery):
-            return Localizer(self.refmap, gallery, descriptor, extractor, matcher, self.cfg.localizer,
-                             refine_matcher=refine_matcher)
+            m = self.models.models
+            return Localizer(self.refmap, gallery, m.descriptor, m.extractor, m.matcher, self.cfg.localizer,
+                             refine_matcher=m.refine_matcher)
 
+        clock = session_clock(self)
         self.session = LocalizerSession(
-            settings, descriptor, localizer_for, use_cached_features=self.p['use_cached_features'],
+            settings, models.descriptor if models else None, localizer_for,
+            use_cached_features=self.p['use_cached_features'],
             gallery_context=f"map_path {self.p['map_path']!r}, gallery.descriptor {self.cfg.gallery.descriptor!r}",
-            logger=log)
+            logger=log, clock=clock)
+        self.session.guards += [self.models, MapGuard(FileWatch([self.refmap.ortho_path, self.refmap.dsm_path]),
+                                                      logger=log)]
+        if uses_sim_time(self):
+            jumps = ClockJumps('/clock', hold_s=self.p['diagnostics_warn_hold_s'], logger=log, clock=clock)
+            self.session.guards.append(jumps)
+
+            def jumped(delta_s: float):
+                self.session.reset_timeline()
+                jumps.jumped(delta_s)
+            self._jump_handle = on_back_jump(self, jumped)
         self._said_no_anchor = False
 
         # -- outputs
@@ -181,6 +187,8 @@ class LocalizerNode(Node):
         except Exception as e:  # noqa: BLE001
             s.gallery.fail(f"cannot hash the map: {e}")
         while not self._stop.is_set():
+            if self.models.poll() is not None:
+                s.gallery.descriptor = self.models.models.descriptor
             if s.gallery.dirty:
                 s.update_gallery()
             item = s.slot.take(timeout=0.2)

@@ -9,6 +9,7 @@ from __future__ import annotations
 from collections import deque
 from dataclasses import dataclass, field
 from enum import IntEnum
+from typing import Protocol
 
 
 class Level(IntEnum):
@@ -27,6 +28,17 @@ class Status:
     message: str
     hardware_id: str = ''
     values: dict[str, str] = field(default_factory=dict)
+
+
+class Guard(Protocol):
+    """A fault a node watches for (docs/design.md, Faults): its own diagnostics status, and while
+    it holds, the NO_FIX ``(reason, detail)`` every frame gets before it reaches the localizer."""
+
+    concern: str    # the status is named "<node>: <concern>"
+
+    def blocked(self) -> tuple[str, str] | None: ...
+
+    def status(self, name: str, hardware_id: str = '') -> Status: ...
 
 
 class RateWindow:

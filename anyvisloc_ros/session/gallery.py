@@ -47,7 +47,8 @@ class GalleryAcceptance:
 
     ``own_map_hash`` is this node's map content hash (None: it could not be computed, so nothing
     is accepted); ``descriptor`` the node's global descriptor (its ``model_id`` must match, and a
-    VLAD codebook is taken from the manifest); ``use`` turns an accepted gallery into the thing the
+    VLAD codebook is taken from the manifest; None while the models are not loaded: nothing is
+    checked until it is set); ``use`` turns an accepted gallery into the thing the
     session localizes with (a :class:`~anyvisloc_ros.core.localizer.Localizer`)."""
 
     def __init__(self, descriptor, use: Callable[[Gallery], object], use_cached_features: bool = True,
@@ -99,8 +100,8 @@ class GalleryAcceptance:
         pair was refused, and None when nothing changed (or one of the pair is still missing)."""
         with self._lock:
             text, cloud = self._manifest_text, self._cloud
-            if text is None or cloud is None:
-                return None
+            if text is None or cloud is None or self.descriptor is None:
+                return None   # the pair is incomplete, or the models are not loaded yet
             self._dirty = False
         try:
             m = parse_manifest(text)

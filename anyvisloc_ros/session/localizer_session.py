@@ -20,7 +20,7 @@ import numpy as np
 from anyvisloc_ros import codec
 from anyvisloc_ros.core.localizer import Frame, Prior, Reason, Result
 from anyvisloc_ros.interfaces import AltitudeRef, default_mount, true_to_grid
-from anyvisloc_ros.session.diagnostics import Level, RateWindow, Status, counts_text
+from anyvisloc_ros.session.diagnostics import Guard, Level, RateWindow, Status, counts_text
 from anyvisloc_ros.session.gallery import GalleryAcceptance
 from anyvisloc_ros.session.sync import AttitudeBuffer, LatestSlot, ScalarBuffer
 from anyvisloc_ros.session.throttle import ThrottledLog
@@ -109,6 +109,10 @@ class LocalizerSession:
         self._last_image_t: float | None = None
         self.gallery = GalleryAcceptance(descriptor, localizer_factory, use_cached_features, gallery_context,
                                          logger, clock=clock)
+        #: Faults the node watches (docs/design.md, Faults): each has a status, and while one is
+        #: blocked() every frame is its NO_FIX.
+        self.guards: list[Guard] = []
+        self._new_timeline = False
 
     # -- logging / counting ---------------------------------------------------------------------
     def warn(self, key: str, text: str):
@@ -167,6 +171,17 @@ class LocalizerSession:
                                                f"{self.s.map_frame!r}: not used as a position prior")
         self.odometry = odom
 
+    def reset_timeline(self):
+        """The node's clock jumped back: forget what was stamped on the old timeline.  Callable from
+        any thread; the image-side state is reset by the worker before its next frame."""
+        self.attitudes.clear()
+        self.altitudes.clear()
+        self.odometry = None
+        with self._lock:
+            self.stats.received, self.stats.done = RateWindow(), RateWindow()
+            self.stats.last_bad_time = -1e18
+            self._new_timeline = True
+
     # -- the worker ------------------------------------------------------------------------------
     def update_gallery(self):
         made = self.gallery.update()
@@ -206,6 +221,12 @@ class LocalizerSession:
         """Admit, pair and localize one image (``arrival`` on this session's clock)."""
         stamp = msg.header.stamp
         t = codec.stamp_to_sec(stamp)
+        with self._lock:
+            new_timeline, self._new_timeline = self._new_timeline, False
+        if new_timeline:
+            self._last_image_t = None
+            if self.localizer is not None:
+                self.localizer.reset()
         waited = self._clock() - arrival
         if waited > self.s.max_latency_s:
             return self._dropped(stamp, 'stale_frame', f"frame waited {waited:.2f} s > max_latency_s; dropped",
@@ -220,6 +241,10 @@ class LocalizerSession:
                 return self._dropped(stamp, 'image_out_of_order', f"image stamp {t:.6f} is not after the last "
                                                                   f"{self._last_image_t:.6f}; dropped", 'out_of_order')
         self._last_image_t = t
+        for guard in self.guards:
+            blocked = guard.blocked()
+            if blocked is not None:
+                return self._no_fix(stamp, *blocked, bad=False)
         localizer = self.localizer
         if localizer is None:
             return self._no_fix(stamp, NO_GALLERY, f"no usable gallery: {self.gallery.state} "
@@ -287,7 +312,8 @@ class LocalizerSession:
         """One status per concern: inputs and rate, gallery, fix quality."""
         return [self.inputs_status(f"{node}: inputs", hardware_id),
                 self.gallery.status(f"{node}: gallery", hardware_id),
-                self.fix_status(f"{node}: fix quality", hardware_id)]
+                self.fix_status(f"{node}: fix quality", hardware_id)] + \
+            [g.status(f"{node}: {g.concern}", hardware_id) for g in self.guards]
 
     def inputs_status(self, name: str, hardware_id: str = '') -> Status:
         now = self._clock()
