@@ -90,6 +90,12 @@ class GalleryAcceptance:
                 self._publisher_gone_since = now
             self._publishers = int(count)
 
+    def restart_liveness(self):
+        """The clock jumped back: a publisher absence timed on the old timeline counts again from
+        the next :meth:`publishers_seen`."""
+        with self._lock:
+            self._publisher_gone_since = None
+
     @property
     def dirty(self) -> bool:
         return self._dirty

@@ -177,6 +177,7 @@ class LocalizerSession:
         self.attitudes.clear()
         self.altitudes.clear()
         self.odometry = None
+        self.gallery.restart_liveness()
         with self._lock:
             self.stats.received, self.stats.done = RateWindow(), RateWindow()
             self.stats.last_bad_time = -1e18
