@@ -12,6 +12,9 @@ recovery without a restart where one is possible:
 
 Needs the global descriptor model (ONNX, ``anyvisloc export-models``); skipped with the reason
 otherwise.  Local features are SIFT + ratio test, so no other model is needed.
+
+Over 400 lines on purpose: the town, the gallery node and the player node are started once per
+module and shared by every case; splitting the file would start them twice.
 """
 from __future__ import annotations
 
@@ -250,9 +253,9 @@ def rig(tmp_path_factory):
             shutil.copytree(tmp, os.environ['ANYVISLOC_KEEP_DDS_LOGS'], dirs_exist_ok=True)
 
 
-def start_gallery(rig) -> Proc:
+def start_gallery(rig, log_name: str = 'gallery') -> Proc:
     params = params_yaml(rig['tmp'] / 'gallery.yaml', 'gallery', rig['scene'], rig['cache'])
-    p = Proc('gallery', 'gallery', params, rig['env'], rig['tmp'])
+    p = Proc(log_name, 'gallery', params, rig['env'], rig['tmp'])
     rig['procs'].append(p)
     return p
 
@@ -361,7 +364,7 @@ def test_sim_time_clock_and_a_jump_back(rig):
     warn = player.wait(lambda: player.diag(f'{node}: clock', lambda s: s.level == DiagnosticStatus.WARN, since),
                        30, 'the clock WARN after the jump back', procs)
     assert 'jumped back' in warn.message and values(warn)['jumps_back'] == '1'
-    assert '/clock clock jumped back' in loc.log()
+    assert 'clock (/clock) jumped back' in loc.log()
     fly(rig, node, 0.0, procs, stamps=player.sim_now)
     inputs = player.diag(f'{node}: inputs')
     assert values(inputs)['out_of_order_frames'] == '0' and 'out_of_order' not in values(inputs)['bad_inputs_by_reason']
@@ -387,7 +390,7 @@ def test_gallery_restarted_mid_flight(rig, loc_main):
     rig['gallery'].stop()
     player.wait(lambda: player.diag(f'{node}: gallery', lambda s: s.level == DiagnosticStatus.WARN, since), 30,
                 'the gallery WARN while the gallery node is gone', procs)
-    rig['gallery'] = gal = start_gallery(rig)
+    rig['gallery'] = gal = start_gallery(rig, 'gallery_restarted')
     since = player.mark()
     s = gallery_ok(rig, node, [gal, loc_main], accepted=2, since=since)
     assert s.level == DiagnosticStatus.OK and values(s)['publishers'] == '1'

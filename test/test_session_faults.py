@@ -250,7 +250,7 @@ def test_clock_jump_back_resets_the_timeline_and_warns_for_a_while(caplog):
     with caplog.at_level(logging.WARNING, logger=LOG.name):
         s.reset_timeline()
         jumps.jumped(-901.0)
-    assert '/clock clock jumped back 901.0 s' in caplog.text
+    assert 'clock (/clock) jumped back 901.0 s' in caplog.text
     assert len(s.attitudes) == 0 and len(s.altitudes) == 0 and s.stats.received.last is None
     st = s.diagnostics('loc')[-1]
     assert st.name == 'loc: clock' and st.level is Level.WARN and st.values['jumps_back'] == '1'

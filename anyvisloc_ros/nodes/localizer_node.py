@@ -13,15 +13,21 @@ match (diagnostics ERROR "gallery mismatch", no output); a frame before any usab
 NO_FIX ``no_gallery``.  The manifest publisher's presence is polled, so a gallery node that died
 shows as WARN (STALE before any gallery) in the gallery status.
 
+Faults (docs/design.md, Faults).  A model file missing or corrupt at start leaves the node up:
+NO_FIX ``model_unavailable`` and ERROR "<node>: models" until a retry loads it.  The map files
+are stat'ed before every frame: once one changed, NO_FIX ``map_changed`` and ERROR "<node>: map"
+until a restart.  Under ``use_sim_time`` liveness runs on /clock, and a jump back of it resets the
+sync buffers and the last fix, with a WARN "<node>: clock" for ``diagnostics_warn_hold_s``.
+
 Outputs (conventions in :mod:`anyvisloc_ros.codec`):
 
 * ``~/fix`` sensor_msgs/NavSatFix, stamped with the image stamp.  Published on a FIX; on a NO_FIX
   as status -1 with NaN lat/lon/alt when ``publish_no_fix`` is true, else not at all.  Without a
   geo anchor it is not published (said once in the log).
 * ``~/pose`` geometry_msgs/PoseWithCovarianceStamped in ``map``, on a FIX only.
-* ``/diagnostics`` diagnostic_msgs/DiagnosticArray every ``diagnostics_period_s``: three statuses,
-  "<node>: inputs" (input rate and bad inputs; STALE when images stop), "<node>: gallery" and
-  "<node>: fix quality".
+* ``/diagnostics`` diagnostic_msgs/DiagnosticArray every ``diagnostics_period_s``: "<node>: inputs"
+  (input rate and bad inputs; STALE when images stop), "<node>: gallery", "<node>: fix quality",
+  and the faults' "<node>: models", "<node>: map" (and "<node>: clock" under ``use_sim_time``).
 * ``~/debug_image`` sensor_msgs/Image with the PnP inliers drawn, when ``debug_image`` is true.
 """
 from __future__ import annotations

@@ -41,7 +41,7 @@ class ClockJumps:
             self.jumps += 1
             self.last_jump_s = float(delta_s)
             self._at = self._clock()
-        self._log.warning(f"{self.source} clock jumped back {-delta_s:.1f} s (a bag looped or a simulator "
+        self._log.warning(f"clock ({self.source}) jumped back {-delta_s:.1f} s (a bag looped or a simulator "
                           f"reset): sync buffers, liveness and the last fix reset; localizing on the new timeline")
 
     def blocked(self) -> tuple[str, str] | None:
@@ -54,6 +54,6 @@ class ClockJumps:
         values = {'clock': self.source, 'jumps_back': str(jumps),
                   'last_jump_s': f"{delta:.3f}" if jumps else 'n/a'}
         if at is not None and now - at <= self.hold_s:
-            return Status(name, Level.WARN, f"{self.source} clock jumped back {-delta:.1f} s "
+            return Status(name, Level.WARN, f"clock ({self.source}) jumped back {-delta:.1f} s "
                                             f"{max(now - at, 0.0):.0f} s ago", hardware_id, values)
-        return Status(name, Level.OK, f"{self.source} clock steady", hardware_id, values)
+        return Status(name, Level.OK, f"clock ({self.source}) steady", hardware_id, values)

@@ -310,7 +310,7 @@ class LocalizerSession:
 
     # -- diagnostics ------------------------------------------------------------------------------
     def diagnostics(self, node: str, hardware_id: str = '') -> list[Status]:
-        """One status per concern: inputs and rate, gallery, fix quality."""
+        """One status per concern: inputs and rate, gallery, fix quality, then each guard's."""
         return [self.inputs_status(f"{node}: inputs", hardware_id),
                 self.gallery.status(f"{node}: gallery", hardware_id),
                 self.fix_status(f"{node}: fix quality", hardware_id)] + \
