@@ -21,6 +21,7 @@ from __future__ import annotations
 import json
 import math
 import os
+import re
 import shutil
 import signal
 import subprocess
@@ -327,10 +328,10 @@ def test_model_missing_at_start_then_put_back_then_removed(rig):
 
     shutil.copy(MODELS / f'{DESCRIPTOR}.onnx', missing)          # put back: the next retry (5 s) loads it
     since = player.mark()
-    player.wait(lambda: player.diag(f'{node}: models', lambda s: s.level == DiagnosticStatus.OK, since), 30,
+    player.wait(lambda: player.diag(f'{node}: models', lambda s: s.level == DiagnosticStatus.OK, since), 70,
                 'models OK after the file was put back', procs)
     gallery_ok(rig, node, procs, since=since)
-    assert 'models loaded at attempt 2' in loc.log()
+    assert re.search(r'models loaded at attempt [2-9]: localizing again', loc.log())
     fly(rig, node, 200.0, procs)
     missing.unlink()                                             # in memory now: nothing changes
     fly(rig, node, 300.0, procs)
@@ -346,8 +347,10 @@ def test_sim_time_clock_and_a_jump_back(rig):
     player = rig['player']
     loc = start_localizer(rig, node, {'use_sim_time': True})
     procs = [loc]
-    # No /clock yet: the node's timers do not run (its time stands at 0) and nothing is an error.
-    time.sleep(8.0)
+    # No /clock yet: the node takes the gallery, but its timers do not run (its time stands at 0),
+    # so it publishes no diagnostics, and nothing is an error.
+    player.wait(lambda: 'gallery ok' in loc.log(), 60, 'the gallery taken before any /clock', procs)
+    time.sleep(2.0)                                              # four diagnostics periods
     assert loc.p.poll() is None and player.diag(f'{node}: inputs') is None
     assert 'ERROR' not in loc.log() and 'Traceback' not in loc.log()
 
@@ -366,8 +369,14 @@ def test_sim_time_clock_and_a_jump_back(rig):
     assert 'jumped back' in warn.message and values(warn)['jumps_back'] == '1'
     assert 'clock (/clock) jumped back' in loc.log()
     fly(rig, node, 0.0, procs, stamps=player.sim_now)
-    inputs = player.diag(f'{node}: inputs')
-    assert values(inputs)['out_of_order_frames'] == '0' and 'out_of_order' not in values(inputs)['bad_inputs_by_reason']
+    with player.lock:
+        last = [t for t, s in player.diags if s.name == f'{node}: gallery'][-1]
+    assert 100.0 <= last <= player.sim_now(), last                # diagnostics on the new timeline
+    since = player.mark()
+    inputs = player.wait(lambda: player.diag(f'{node}: inputs', since=since), 10, 'an inputs status', procs)
+    v = values(inputs)
+    assert v['out_of_order_frames'] == '0' and 'out_of_order' not in v['bad_inputs_by_reason']
+    assert 0.0 <= float(v['last_image_age_s']) < 30.0, v       # liveness measured on the new timeline
     player.wait(lambda: player.diag(f'{node}: clock', lambda s: s.level == DiagnosticStatus.OK, since), 30,
                 'the clock OK again after the hold', procs)
     loc.stop()

@@ -56,28 +56,32 @@ class ModelLoader(Generic[T]):
         return self.models is not None
 
     def poll(self) -> T | None:
-        """Try to load when a try is due; the models on the call that loaded them, else None."""
+        """Try to load when a try is due; the models on the call that loaded them, else None.
+        Called by one thread (the worker); the load runs outside the lock, so the diagnostics
+        never wait for it."""
         with self._lock:
             now = self._clock()
             if self.models is not None or now < self._next_try:
                 return None
             self.attempts += 1
-            try:
-                models = self._load()
-            except Exception as e:  # noqa: BLE001 - any failure of a retry keeps the node up
-                if self.attempts == 1 and not isinstance(e, self._retryable):
-                    raise
+            attempt = self.attempts
+        try:
+            models = self._load()
+        except Exception as e:  # noqa: BLE001 - any failure of a retry keeps the node up
+            if attempt == 1 and not isinstance(e, self._retryable):
+                raise
+            with self._lock:
                 self._delay = self.retry_s if self._delay == 0.0 else min(2.0 * self._delay, self.max_retry_s)
                 self._next_try = now + self._delay
                 self.error = str(e)
-                self._log.error(f"models unavailable: {e}; every frame NO_FIX {MODEL_UNAVAILABLE}, "
-                                f"retrying in {self._delay:.0f} s")
-                return None
-            self.models = models
-            if self.attempts > 1:
-                self._log.info(f"models loaded at attempt {self.attempts}: localizing again")
-            self.error = ''
-            return models
+            self._log.error(f"models unavailable: {e}; every frame NO_FIX {MODEL_UNAVAILABLE}, "
+                            f"retrying in {self._delay:.0f} s")
+            return None
+        with self._lock:
+            self.models, self.error = models, ''
+        if attempt > 1:
+            self._log.info(f"models loaded at attempt {attempt}: localizing again")
+        return models
 
     def blocked(self) -> tuple[str, str] | None:
         return None if self.models is not None else (MODEL_UNAVAILABLE, f"models unavailable: {self.error}")
