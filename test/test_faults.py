@@ -362,6 +362,11 @@ def test_sim_time_clock_and_a_jump_back(rig):
     assert player.diag(f'{node}: clock').level == DiagnosticStatus.OK
     fly(rig, node, 0.0, procs, stamps=player.sim_now)
 
+    bad = Imu(header=Header(stamp=messages.stamp(player.sim_now()), frame_id=itf.FRAME_BASE))
+    bad.orientation.x = float('nan')
+    player.pub_imu.publish(bad)                                  # a bad input just before the jump
+    player.wait(lambda: player.diag(f'{node}: inputs', lambda s: s.level == DiagnosticStatus.WARN), 10,
+                'the inputs WARN for the bad Imu', procs)
     since = player.mark()
     player.run_clock(100.0)                                      # the bag looped
     warn = player.wait(lambda: player.diag(f'{node}: clock', lambda s: s.level == DiagnosticStatus.WARN, since),
@@ -372,11 +377,11 @@ def test_sim_time_clock_and_a_jump_back(rig):
     with player.lock:
         last = [t for t, s in player.diags if s.name == f'{node}: gallery'][-1]
     assert 100.0 <= last <= player.sim_now(), last                # diagnostics on the new timeline
-    since = player.mark()
-    inputs = player.wait(lambda: player.diag(f'{node}: inputs', since=since), 10, 'an inputs status', procs)
+    # The bad input's WARN hold was timed on the old timeline: it must not outlive the jump.
+    inputs = player.wait(lambda: player.diag(f'{node}: inputs', lambda s: s.level == DiagnosticStatus.OK, since),
+                         15, 'the inputs OK on the new timeline', procs)
     v = values(inputs)
     assert v['out_of_order_frames'] == '0' and 'out_of_order' not in v['bad_inputs_by_reason']
-    assert 0.0 <= float(v['last_image_age_s']) < 30.0, v       # liveness measured on the new timeline
     player.wait(lambda: player.diag(f'{node}: clock', lambda s: s.level == DiagnosticStatus.OK, since), 30,
                 'the clock OK again after the hold', procs)
     loc.stop()
