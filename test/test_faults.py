@@ -404,6 +404,11 @@ def test_gallery_restarted_mid_flight(rig, loc_main):
     rig['gallery'].stop()
     player.wait(lambda: player.diag(f'{node}: gallery', lambda s: s.level == DiagnosticStatus.WARN, since), 30,
                 'the gallery WARN while the gallery node is gone', procs)
+    assert 'gallery node gone: no publisher of the gallery manifest' in loc_main.log()
+    # No frames meanwhile either: the camera counts as stalled (inputs STALE, logged once).
+    player.wait(lambda: player.diag(f'{node}: inputs', lambda s: s.level == DiagnosticStatus.STALE, since), 30,
+                'the inputs STALE with the camera stalled', procs)
+    assert loc_main.log().count('camera stalled: no image for') == 1
     rig['gallery'] = gal = start_gallery(rig, 'gallery_restarted')
     since = player.mark()
     s = gallery_ok(rig, node, [gal, loc_main], accepted=2, since=since)
@@ -412,6 +417,9 @@ def test_gallery_restarted_mid_flight(rig, loc_main):
                      'the restarted gallery node ready', [gal])
     assert values(gs)['cache_state'] == 'loaded'          # from its cache, not rebuilt
     fly(rig, node, 1100.0, [gal, loc_main])
+    player.wait(lambda: 'camera back: images arrive again' in loc_main.log(), 10, 'the camera back in the log',
+                [loc_main])
+    assert 'gallery node back' in loc_main.log()
 
 
 def test_gallery_cache_corrupted_while_running(rig, loc_main):

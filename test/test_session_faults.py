@@ -263,3 +263,43 @@ def test_clock_jump_back_resets_the_timeline_and_warns_for_a_while(caplog):
     assert s.inputs_status('i').level is Level.OK and s.stats.out_of_order == 0
     clock.t = 103.1
     assert jumps.status('loc: clock').level is Level.OK       # the hold is over
+
+
+# -- liveness, logged once per change ---------------------------------------------------------
+
+def test_gallery_node_loss_and_return_are_logged_once_each(caplog):
+    clock = Clock(100.0)
+    s = _session(clock)
+    _publish_gallery(s)
+    with caplog.at_level(logging.INFO, logger=LOG.name):
+        caplog.clear()
+        for t in (100.0, 101.0, 102.5, 103.0, 110.0):
+            clock.t = t
+            s.gallery.publishers_seen(0)
+        gone = [r.getMessage() for r in caplog.records if 'gallery node gone' in r.getMessage()]
+        assert gone == ['gallery node gone: no publisher of the gallery manifest for 2 s; localizing on the '
+                        'last gallery']
+        s.gallery.publishers_seen(1)
+        s.gallery.publishers_seen(1)
+        back = [r for r in caplog.records if 'gallery node back' in r.getMessage()]
+        assert len(back) == 1 and back[0].levelno == logging.INFO
+
+
+def test_camera_stall_and_its_end_are_logged_once_each(caplog):
+    clock = Clock(100.0)
+    s = _session(clock)
+    _publish_gallery(s)
+    with caplog.at_level(logging.INFO, logger=LOG.name):
+        s.inputs_status('i')                                   # no image yet: not a stall
+        assert _feed(s, 100.0).kind == FIX
+        for t in (101.0, 104.0, 105.0):
+            clock.t = t
+            s.inputs_status('i')
+        stalls = [r for r in caplog.records if 'camera stalled' in r.getMessage()]
+        assert [r.getMessage() for r in stalls] == ['camera stalled: no image for 4.0 s']
+        assert stalls[0].levelno == logging.WARNING
+        assert _feed(s, 105.0).kind == FIX
+        s.inputs_status('i')
+        s.inputs_status('i')
+        assert [r.getMessage() for r in caplog.records if 'camera back' in r.getMessage()] == \
+            ['camera back: images arrive again']

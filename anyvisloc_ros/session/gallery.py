@@ -70,6 +70,7 @@ class GalleryAcceptance:
         self._dirty = False
         self._publishers: int | None = None   # None: never counted
         self._publisher_gone_since: float | None = None
+        self._said_lost = False
 
     # -- stores (callbacks) ---------------------------------------------------------------------
     def on_manifest(self, text: str):
@@ -81,20 +82,30 @@ class GalleryAcceptance:
             self._cloud, self._dirty = cloud, True
 
     def publishers_seen(self, count: int):
-        """The number of publishers of the manifest topic now (from the node's graph)."""
+        """The number of publishers of the manifest topic now (from the node's graph); the loss
+        (after ``lost_after_s``) and the return of the publisher are logged once each."""
         now = self._clock()
         with self._lock:
+            back = count > 0 and self._said_lost
             if count > 0:
-                self._publisher_gone_since = None
+                self._publisher_gone_since, self._said_lost = None, False
             elif self._publisher_gone_since is None:
                 self._publisher_gone_since = now
+            gone = self._publisher_gone_since
+            lost = not self._said_lost and gone is not None and now - gone >= self.lost_after_s
+            self._said_lost |= lost
             self._publishers = int(count)
+        if lost:
+            self._log.warning(f"gallery node gone: no publisher of the gallery manifest for {now - gone:.0f} s; "
+                              + ('localizing on the last gallery' if self.state == OK else 'no gallery to use'))
+        elif back:
+            self._log.info('gallery node back: its next publication is checked as any other')
 
     def restart_liveness(self):
         """The clock jumped back: a publisher absence timed on the old timeline counts again from
         the next :meth:`publishers_seen`."""
         with self._lock:
-            self._publisher_gone_since = None
+            self._publisher_gone_since, self._said_lost = None, False
 
     @property
     def dirty(self) -> bool:

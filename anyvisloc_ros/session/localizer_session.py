@@ -113,6 +113,7 @@ class LocalizerSession:
         #: blocked() every frame is its NO_FIX.
         self.guards: list[Guard] = []
         self._new_timeline = False
+        self._said_stalled = False
 
     # -- logging / counting ---------------------------------------------------------------------
     def warn(self, key: str, text: str):
@@ -340,7 +341,17 @@ class LocalizerSession:
             level, msg = Level.WARN, f"bad input: {failure}"
         else:
             level, msg = Level.OK, f"{values['rate_in_hz']} Hz"
+        self._note_stall(last is not None and level is Level.STALE, msg)
         return Status(name, level, msg, hardware_id, values)
+
+    def _note_stall(self, stalled: bool, msg: str):
+        # Logged once when the camera stalls and once when it is back (docs/design.md, Faults).
+        if stalled != self._said_stalled:
+            self._said_stalled = stalled
+            if stalled:
+                self._log.warning(f"camera stalled: {msg}")
+            else:
+                self._log.info('camera back: images arrive again')
 
     def fix_status(self, name: str, hardware_id: str = '') -> Status:
         now = self._clock()
