@@ -4,6 +4,7 @@ Each case is injected the way it happens in the field and checked on what the no
 log line, the /diagnostics status, the NavSatFix (never a 3D fix while the fault holds) and the
 recovery without a restart where one is possible:
 
+* frames before any gallery;
 * a model file missing at start, put back, removed again after loading;
 * ``use_sim_time`` with a /clock publisher, which then jumps back (a looped bag);
 * the gallery node restarted mid-flight;
@@ -305,6 +306,23 @@ def gallery_ok(rig, node: str, procs, accepted: int = 1, since: int = 0):
 
 
 # -- the cases --------------------------------------------------------------------------------
+
+def test_frames_before_any_gallery(rig):
+    """A localizer whose gallery topics carry nothing yet: each frame a NO_FIX no_gallery, counted,
+    logged, and the gallery status WARN."""
+    node = 'loc_early'
+    loc = start_localizer(rig, node, {'gallery_topic': '/no_gallery_yet', 'manifest_topic': '/no_manifest_yet'})
+    player, procs = rig['player'], [loc]
+    player.wait(lambda: player.diag(f'{node}: gallery'), 60, 'the first diagnostics', procs)
+    no_fixes(rig, node, 50.0, 2, procs)
+    fq = player.wait(lambda: player.diag(f'{node}: fix quality', lambda s: values(s)['no_fix_by_reason']
+                                         == 'no_gallery=2'), 10, 'the NO_FIXes counted as no_gallery', procs)
+    assert fq.level == DiagnosticStatus.WARN
+    g = player.diag(f'{node}: gallery')
+    assert g.level == DiagnosticStatus.WARN and g.message == 'waiting for the gallery'
+    assert 'no_gallery: no usable gallery: waiting (no gallery received yet)' in loc.log()
+    loc.stop()
+
 
 def test_model_missing_at_start_then_put_back_then_removed(rig):
     """No traceback, a log line naming the file, ERROR and NO_FIX model_unavailable; the file put

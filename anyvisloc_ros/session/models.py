@@ -84,7 +84,7 @@ class ModelLoader(Generic[T]):
         return models
 
     def blocked(self) -> tuple[str, str] | None:
-        return None if self.models is not None else (MODEL_UNAVAILABLE, f"models unavailable: {self.error}")
+        return None if self.ready else (MODEL_UNAVAILABLE, f"models unavailable: {self.error}")
 
     def status(self, name: str, hardware_id: str = '') -> Status:
         with self._lock:
