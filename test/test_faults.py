@@ -423,7 +423,9 @@ def test_gallery_restarted_mid_flight(rig, loc_main):
     rig['gallery'].stop()
     player.wait(lambda: player.diag(f'{node}: gallery', lambda s: s.level == DiagnosticStatus.WARN, since), 30,
                 'the gallery WARN while the gallery node is gone', procs)
-    assert 'gallery node gone: no publisher of the gallery manifest' in loc_main.log()
+    # Logged on the publisher poll of a diagnostics tick: at most one tick after the WARN.
+    player.wait(lambda: 'gallery node gone: no publisher of the gallery manifest' in loc_main.log(), 5,
+                'the gallery node gone in the log', procs)
     # No frames meanwhile either: the camera counts as stalled (inputs STALE, logged once).
     player.wait(lambda: player.diag(f'{node}: inputs', lambda s: s.level == DiagnosticStatus.STALE, since), 30,
                 'the inputs STALE with the camera stalled', procs)
@@ -488,6 +490,10 @@ def test_map_rewritten_under_the_nodes(rig, loc_main):
     os.replace(tmp, dsm)
     player.wait(lambda: player.manifests[-1]['map_hash'] not in hashes, 120, 'the gallery of the new map', procs)
     assert player.diag(f'{node}: map').level == DiagnosticStatus.ERROR       # still asks for the restart
+    # The old localizer holds the old map: the new map's gallery is refused, naming why.
+    refused = player.wait(lambda: player.diag(f'{node}: gallery', lambda s: s.level == DiagnosticStatus.ERROR), 30,
+                          'the new gallery refused by the localizer on the old map', procs)
+    assert 'map content hash' in refused.message
     loc_main.stop()
     loc = start_localizer(rig, 'loc_main', log_name='loc_main_restarted')
     since = player.mark()

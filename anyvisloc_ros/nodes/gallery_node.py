@@ -179,9 +179,9 @@ class GalleryNode(Node):
             self.publish()
         except Exception as e:  # noqa: BLE001 - a failed build must be reported, not kill the node
             error = f"{type(e).__name__}: {e}"
-            self.build_state.failed(error)
+            log.error(f"gallery build failed: {error}")   # before the state: the log comes first
             self._watch_files()   # retried when the files change again, or on ~/rebuild
-            log.error(f"gallery build failed: {error}")
+            self.build_state.failed(error)
 
     def publish(self):
         g = self.gallery

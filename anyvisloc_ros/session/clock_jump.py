@@ -37,12 +37,12 @@ class ClockJumps:
 
     def jumped(self, delta_s: float):
         """The clock moved by ``delta_s`` (< 0: back); call after the new time is in effect."""
+        self._log.warning(f"clock ({self.source}) jumped back {-delta_s:.1f} s (a bag looped or a simulator "
+                          f"reset): sync buffers, liveness and the last fix reset; localizing on the new timeline")
         with self._lock:
             self.jumps += 1
             self.last_jump_s = float(delta_s)
             self._at = self._clock()
-        self._log.warning(f"clock ({self.source}) jumped back {-delta_s:.1f} s (a bag looped or a simulator "
-                          f"reset): sync buffers, liveness and the last fix reset; localizing on the new timeline")
 
     def blocked(self) -> tuple[str, str] | None:
         return None
