@@ -1,5 +1,6 @@
 """The nodes' logic without ROS: frame admission and sync, gallery acceptance, prior assembly,
-statistics and the diagnostics model.  Nodes only wire parameters, topics and timers to it."""
+statistics, the diagnostics model and the watched faults (file watches, model retries, clock
+jumps).  Nodes only wire parameters, topics and timers to it."""
 from anyvisloc_ros.session.clock_jump import BACK_JUMP_S, ClockJumps
 from anyvisloc_ros.session.diagnostics import Guard, Level, RateWindow, Status, counts_text
 from anyvisloc_ros.session.file_watch import FileSignature, FileWatch
