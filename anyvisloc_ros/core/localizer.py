@@ -18,7 +18,7 @@ import numpy as np
 from anyvisloc_ros.config import LocalizerConfig
 from anyvisloc_ros.core import gates, pnp, query, screen
 from anyvisloc_ros.core.camera import Camera
-from anyvisloc_ros.core.covariance import fix_covariance
+from anyvisloc_ros.core.covariance import fix_covariance, query_gsd_m
 from anyvisloc_ros.core.features import Extractor, Features, Matcher, validate_image
 from anyvisloc_ros.core.gallery import Gallery, read_tile
 from anyvisloc_ros.core.query import Hypothesis
@@ -27,6 +27,7 @@ from anyvisloc_ros.core.refmap import ReferenceMap
 from anyvisloc_ros.core.result import Candidate, Frame, Prior, Reason, Result, Status
 from anyvisloc_ros.core.retrieval import search
 from anyvisloc_ros.core.screen import Correspondences
+from anyvisloc_ros.core.tilt_prior import refit_with_tilt_prior
 
 __all__ = ['Candidate', 'Frame', 'Localizer', 'Prior', 'Reason', 'Result', 'Status']
 
@@ -130,9 +131,13 @@ class Localizer:
             res.reason, res.detail = gates.unsolved(best, candidates, screen.min_agreement(cfg))
             return res
         view = hyps[best.hypothesis].view
+        if cfg.tilt_prior_sigma_deg > 0 and prior.camera_R is not None and cfg.prior != 'unknown':
+            self._refit_tilt(best, frame.camera, prior.camera_R)
+            res.reproj_rms = best.reproj_rms
         res.pose = best.pose
+        res.query_gsd_m = query_gsd_m(best.pose, frame.camera, best.inlier_xyz)
         res.covariance = fix_covariance(best.pose, frame.camera, best.inlier_uv, best.inlier_xyz, cfg, view.gsd,
-                                        self.refmap.dsm_cell_m)
+                                        self.refmap.dsm_cell_m, res.query_gsd_m)
         res.view_gsd_m = float(view.gsd)
         res.inliers_uv, res.inliers_xyz = best.inlier_uv, best.inlier_xyz
         verdict = gates.judge(self._gate_inputs(res, best, candidates, prior, frame.stamp, h))
@@ -279,6 +284,14 @@ class Localizer:
         cand.inlier_uv = corr.uv[sol.inliers]
         cand.inlier_xyz = corr.xyz[sol.inliers]
 
+    def _refit_tilt(self, best: Candidate, camera: Camera, R_prior: np.ndarray) -> None:
+        fit = refit_with_tilt_prior(best.pose, camera, best.inlier_uv, best.inlier_xyz, R_prior,
+                                    self.cfg.tilt_prior_sigma_deg, self.cfg.tilt_prior_n_eff)
+        if fit.applied:
+            best.pose = fit.pose
+            err = pnp.reprojection_errors(fit.pose, camera, best.inlier_uv, best.inlier_xyz)
+            best.reproj_rms = float(np.sqrt(np.mean(err ** 2)))
+
     def _refine(self, cands: list[Candidate], hyps: list[Hypothesis], camera: Camera):
         for cand in cands:
             hy = hyps[cand.hypothesis]
@@ -301,9 +314,11 @@ class Localizer:
             alt_err = abs((C[2] - ground) - h)
         else:
             alt_err = abs(C[2] - prior.altitude)
-        att = None
+        att, heading, heading_tol = None, None, math.inf
         if prior.camera_R is not None and self.cfg.prior != 'unknown':
-            att = gates.attitude_error_deg(best.pose.R, prior.camera_R, self.cfg.prior)
+            sigma = self.cfg.heading_sigma_deg if prior.heading_sigma_deg is None else prior.heading_sigma_deg
+            att, heading, heading_tol = gates.attitude_errors(best.pose.R, prior.camera_R, self.cfg.prior, sigma,
+                                                              self.cfg.gates)
         speed, dt = None, float('inf')
         if self._last_fix is not None and stamp > self._last_fix[0]:
             dt = stamp - self._last_fix[0]
@@ -323,6 +338,7 @@ class Localizer:
         return gates.GateInputs(
             limits=self.cfg.gates, n_inliers=best.n_inliers, n_matches=best.n_matches, reproj_rms=best.reproj_rms,
             position=C, map_bounds=tuple(self.refmap.bounds), height_agl_m=h, altitude_error_m=alt_err,
-            sigma_xy_m=res.sigma_xy, attitude_error_deg=att, implied_speed_mps=speed, since_last_fix_s=dt,
+            sigma_xy_m=res.sigma_xy, attitude_error_deg=att, heading_error_deg=heading,
+            heading_tolerance_deg=heading_tol, implied_speed_mps=speed, since_last_fix_s=dt,
             jump_rejections=self._jump_rejections, best_score=best.primary_inliers or best.n_inliers,
             rivals=tuple(rivals))

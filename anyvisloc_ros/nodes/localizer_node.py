@@ -27,7 +27,8 @@ Outputs (conventions in :mod:`anyvisloc_ros.codec`):
 * ``~/pose`` geometry_msgs/PoseWithCovarianceStamped in ``map``, on a FIX only.
 * ``/diagnostics`` diagnostic_msgs/DiagnosticArray every ``diagnostics_period_s``: "<node>: inputs"
   (input rate and bad inputs; STALE when images stop), "<node>: gallery", "<node>: fix quality",
-  and the faults' "<node>: models", "<node>: map" (and "<node>: clock" under ``use_sim_time``).
+  "<node>: tracking" with ``localizer.tracking.enabled``, and the faults' "<node>: models",
+  "<node>: map" (and "<node>: clock" under ``use_sim_time``).
 * ``~/debug_image`` sensor_msgs/Image with the PnP inliers drawn, when ``debug_image`` is true.
 """
 from __future__ import annotations
@@ -126,7 +127,7 @@ class LocalizerNode(Node):
             position_prior_max_age_s=self.p['position_prior_max_age_s'], map_frame=self.p['map_frame'],
             convergence_deg=convergence_deg, mount=self.mount, warn_hold_s=self.p['diagnostics_warn_hold_s'],
             frame_timeout_s=self.p['frame_timeout_s'], log_throttle_s=self.p['log_throttle_s'],
-            camera_info_topic=self.p['camera_info_topic'])
+            camera_info_topic=self.p['camera_info_topic'], tracking=self.cfg.localizer.tracking)
 
         def localizer_for(gallery):
             m = self.models.models

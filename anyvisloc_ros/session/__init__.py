@@ -12,11 +12,12 @@ from anyvisloc_ros.session.map_guard import MAP_CHANGED, MapGuard
 from anyvisloc_ros.session.models import MODEL_UNAVAILABLE, LocalizerModels, ModelLoader, load_localizer_models
 from anyvisloc_ros.session.sync import AttitudeBuffer, LatestSlot, Push, ScalarBuffer, StampBuffer
 from anyvisloc_ros.session.throttle import ThrottledLog
+from anyvisloc_ros.session.tracking import FrameTracking
 
 __all__ = [
     'BACK_JUMP_S', 'BAD_INPUT_REASONS', 'DROPPED', 'FIX', 'MAP_CHANGED', 'MODEL_UNAVAILABLE', 'NO_FIX', 'NO_GALLERY',
-    'AttitudeBuffer', 'ClockJumps', 'FileSignature', 'FileWatch', 'GalleryAcceptance', 'GalleryBuild', 'Guard',
-    'LatestSlot', 'Level', 'LocalizerModels', 'LocalizerSession', 'MapGuard', 'ModelLoader', 'Outcome', 'Push',
-    'RateWindow', 'ScalarBuffer', 'SessionSettings', 'StampBuffer', 'Stats', 'Status', 'ThrottledLog',
+    'AttitudeBuffer', 'ClockJumps', 'FileSignature', 'FileWatch', 'FrameTracking', 'GalleryAcceptance', 'GalleryBuild',
+    'Guard', 'LatestSlot', 'Level', 'LocalizerModels', 'LocalizerSession', 'MapGuard', 'ModelLoader', 'Outcome',
+    'Push', 'RateWindow', 'ScalarBuffer', 'SessionSettings', 'StampBuffer', 'Stats', 'Status', 'ThrottledLog',
     'counts_text', 'load_localizer_models', 'resolve_path',
 ]
