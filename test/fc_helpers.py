@@ -1,22 +1,25 @@
-"""Shared by the bridge's end-to-end tests (not a test module): node processes, a pymavlink
-receiver thread, the nadir camera mount, and a scene declaring its vertical datum."""
+"""Shared by the bridge's end-to-end tests (not a test module): node processes given their
+parameters, a pymavlink receiver thread, the nadir camera mount, and a scene declaring its
+vertical datum; ``ros_env`` and ``wait_for`` come from ros_helpers."""
 from __future__ import annotations
 
 import json
 import math
-import os
-import signal
 import socket
-import subprocess
 import sys
 import threading
 import time
 from pathlib import Path
 
 import numpy as np
+import ros_helpers
+from ros_helpers import ros_env, wait_for
 
 from anyvisloc_ros import interfaces as itf
 from anyvisloc_ros.core.vertical import find_grid
+
+__all__ = ['FALLBACK_N', 'NADIR_MOUNT_RPY_DEG', 'MavReceiver', 'NodeProc', 'camera_to_attitude', 'chi2_2dof',
+           'declare_vertical_datum', 'free_udp_port', 'horizontal_error_m', 'ros_env', 'wait_for']
 
 #: A camera looking straight down from a level body, image top towards the nose.
 NADIR_MOUNT_RPY_DEG = (180.0, 0.0, -90.0)
@@ -37,47 +40,20 @@ def declare_vertical_datum(scene: Path) -> dict:
     return data['geo']
 
 
-def ros_env(base: int) -> dict:
-    env = dict(os.environ)
-    env.pop('ROS_LOCALHOST_ONLY', None)
-    env.update({'ROS_DOMAIN_ID': str(base + os.getpid() % 20), 'ROS_AUTOMATIC_DISCOVERY_RANGE': 'LOCALHOST',
-                'PYTHONUNBUFFERED': '1', 'RCUTILS_LOGGING_BUFFERED_STREAM': '0'})
-    return env
-
-
 def free_udp_port() -> int:
     with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
         s.bind(('127.0.0.1', 0))
         return s.getsockname()[1]
 
 
-class NodeProc:
-    """A node as a real process (``python -m anyvisloc_ros.nodes.<module>``) with its log."""
+class NodeProc(ros_helpers.NodeProc):
+    """A node as ``python -m anyvisloc_ros.nodes.<module>``, its parameters written for
+    ``/**/<node>`` to ``<workdir>/<node>_params.yaml``."""
 
     def __init__(self, module: str, params: dict, node: str, env: dict, workdir: Path, prefix=()):
-        self.name = node
         pfile = workdir / f'{node}_params.yaml'
         pfile.write_text(json.dumps({f'/**/{node}': {'ros__parameters': params}}))   # JSON is YAML
-        self.log_path = workdir / f'{node}.log'
-        self._log = open(self.log_path, 'w')
-        cmd = [*prefix, sys.executable, '-m', f'anyvisloc_ros.nodes.{module}', '--ros-args', '--params-file',
-               str(pfile)]
-        self.p = subprocess.Popen(cmd, env=env, cwd=str(workdir), stdout=self._log, stderr=subprocess.STDOUT)
-
-    def log(self) -> str:
-        if not self._log.closed:
-            self._log.flush()
-        return self.log_path.read_text(errors='replace')
-
-    def stop(self):
-        if self.p.poll() is None:
-            self.p.send_signal(signal.SIGINT)
-            try:
-                self.p.wait(10)
-            except subprocess.TimeoutExpired:
-                self.p.kill()
-                self.p.wait(5)
-        self._log.close()
+        super().__init__(node, [*prefix, sys.executable, '-m', f'anyvisloc_ros.nodes.{module}'], pfile, env, workdir)
 
 
 class MavReceiver:
@@ -107,17 +83,6 @@ class MavReceiver:
         self._stop.set()
         self._thread.join(2)
         self.conn.close()
-
-
-def wait_for(pred, timeout: float, what: str, procs=()):
-    end = time.monotonic() + timeout
-    while time.monotonic() < end:
-        v = pred()
-        if v:
-            return v
-        time.sleep(0.05)
-    logs = '\n'.join(f"----- {p.name} -----\n{p.log()[-3000:]}" for p in procs)
-    raise AssertionError(f"timed out after {timeout} s waiting for {what}\n{logs}")
 
 
 def camera_to_attitude(R_wc: np.ndarray, convergence_deg: float) -> tuple[float, float, float]:

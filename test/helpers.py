@@ -8,6 +8,22 @@ import numpy as np
 import pytest
 
 
+class ManualClock:
+    """A clock for the session that stands at ``t`` until the test moves it."""
+
+    def __init__(self, t=100.0):
+        self.t = t
+
+    def __call__(self):
+        return self.t
+
+
+class StubDescriptor:
+    """A global descriptor of which the session reads only the model id (to match a gallery's)."""
+
+    model_id = 'effnet:1234'
+
+
 class ThumbnailDescriptor:
     """Global descriptor for tests: the image in grey, area-resized to side x side, zero-mean, L2-normalized."""
 
@@ -32,20 +48,26 @@ class ThumbnailDescriptor:
         return np.stack([self.describe(im) for im in images])
 
 
-def town_bag(root):
-    """A small generated town, 4 rendered views of it and their replayed bag under ``root``
-    -> (root, scene, bag, views).  Skips when the global descriptor model is not exported."""
+def require_global_descriptor():
+    """Skip the test unless the exported global descriptor model (effnet_lite0_gem) is in the manifest."""
     from anyvisloc_ros.core.onnx_models import ModelError, load_manifest
-    from anyvisloc_ros.data.maps import open_anyvisloc
-    from anyvisloc_ros.data.synthetic.town import TownSpec, generate_town
-    from anyvisloc_ros.data.synthetic.views import ViewSamplingConfig, render_views, sample_views
-    from anyvisloc_ros.tools.replay_writer import ReplayOptions, replay
 
     try:
         if 'effnet_lite0_gem' not in load_manifest():
             raise ModelError('no effnet_lite0_gem in the manifest')
     except ModelError as e:
         pytest.skip(f"the global descriptor model is missing ({e}); run `anyvisloc export-models`")
+
+
+def town_bag(root):
+    """A small generated town, 4 rendered views of it and their replayed bag under ``root``
+    -> (root, scene, bag, views).  Skips when the global descriptor model is not exported."""
+    from anyvisloc_ros.data.maps import open_anyvisloc
+    from anyvisloc_ros.data.synthetic.town import TownSpec, generate_town
+    from anyvisloc_ros.data.synthetic.views import ViewSamplingConfig, render_views, sample_views
+    from anyvisloc_ros.tools.replay_writer import ReplayOptions, replay
+
+    require_global_descriptor()
     scene = generate_town(TownSpec(seed=4, size_px=800, gsd=0.5, dsm_gsd=1.0), root / 'scene')
     refmap = open_anyvisloc(scene, 'aerial')
     views = sample_views(refmap, ViewSamplingConfig(n=4, seed=3, altitude_range=(100.0, 140.0),

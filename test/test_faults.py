@@ -24,9 +24,6 @@ import math
 import os
 import re
 import shutil
-import signal
-import subprocess
-import sys
 import threading
 import time
 from pathlib import Path
@@ -36,13 +33,10 @@ import pytest
 
 pytestmark = pytest.mark.ros
 
-import rclpy
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
-from geometry_msgs.msg import PointStamped
-from rclpy.executors import SingleThreadedExecutor
-from rclpy.qos import qos_profile_sensor_data
+from ros_helpers import NodeProc, Player, keep_logs, node_command, ros_context, ros_env
 from rosgraph_msgs.msg import Clock
-from sensor_msgs.msg import CameraInfo, CompressedImage, Imu, NavSatFix, NavSatStatus
+from sensor_msgs.msg import Imu, NavSatFix, NavSatStatus
 from std_msgs.msg import Header, String
 
 from anyvisloc_ros import codec
@@ -52,66 +46,27 @@ from anyvisloc_ros.data.synthetic.town import TownSpec, generate_town
 from anyvisloc_ros.nodes import messages
 from anyvisloc_ros.nodes.gallery_node import LATCHED_QOS
 
-BIN = Path(sys.executable).parent
 CAMERA = Camera.from_fov(320, 240, 60.0)
 DESCRIPTOR = 'effnet_lite0_gem'
 MODELS = Path(os.environ.get('ANYVISLOC_MODELS', Path(__file__).resolve().parents[1] / 'models'))
 
 
-class Proc:
-    """A node as a real process, its output in ``<log_dir>/<name>.log``."""
-
-    def __init__(self, name: str, exe: str, params: Path, env: dict, log_dir: Path, ros_args=()):
-        self.name = name
-        self.log_path = log_dir / f"{name}.log"
-        self._log = open(self.log_path, 'w')
-        self.p = subprocess.Popen([str(BIN / exe), '--ros-args', '--params-file', str(params), *ros_args],
-                                  env=env, stdout=self._log, stderr=subprocess.STDOUT, cwd=str(log_dir))
-
-    def log(self) -> str:
-        self._log.flush()
-        return self.log_path.read_text(errors='replace')
-
-    def stop(self):
-        if self.p.poll() is None:
-            self.p.send_signal(signal.SIGINT)
-            try:
-                self.p.wait(10)
-            except subprocess.TimeoutExpired:
-                self.p.kill()
-                self.p.wait(5)
-        self._log.close()
-
-
-class Player:
-    """The in-process test node: sensor and /clock publishers, collectors of what the nodes say."""
+class FaultPlayer(Player):
+    """The player with a /clock publisher, collecting the fixes of each localizer, the
+    diagnostics with their array stamps and the gallery manifests."""
 
     def __init__(self, ctx):
-        self.node = n = rclpy.create_node('avl_fault_player', context=ctx)
-        sd = qos_profile_sensor_data
-        self.pub_img = n.create_publisher(CompressedImage, itf.TOPIC_IMAGE_COMPRESSED, sd)
-        self.pub_info = n.create_publisher(CameraInfo, itf.TOPIC_CAMERA_INFO, sd)
-        self.pub_imu = n.create_publisher(Imu, itf.TOPIC_IMU, sd)
-        self.pub_alt = n.create_publisher(PointStamped, itf.TOPIC_ALTITUDE, sd)
-        self.pub_clock = n.create_publisher(Clock, '/clock', 10)
-        self.lock = threading.Lock()
+        super().__init__(ctx, 'avl_fault_player', CAMERA)
+        self.pub_clock = self.node.create_publisher(Clock, '/clock', 10)
         self.fixes: dict[str, list[NavSatFix]] = {}
         self.diags: list[tuple[float, DiagnosticStatus]] = []    # (array stamp, status)
         self.manifests: list[dict] = []
-        n.create_subscription(DiagnosticArray, '/diagnostics', self._on_diag, 50)
-        n.create_subscription(String, itf.TOPIC_GALLERY_MANIFEST,
-                              lambda m: self._add(self.manifests, json.loads(m.data)), LATCHED_QOS)
-        self.executor = SingleThreadedExecutor(context=ctx)
-        self.executor.add_node(n)
-        self._thread = threading.Thread(target=self.executor.spin, daemon=True)
-        self._thread.start()
+        self.node.create_subscription(DiagnosticArray, '/diagnostics', self._on_diag, 50)
+        self.node.create_subscription(String, itf.TOPIC_GALLERY_MANIFEST,
+                                      lambda m: self.collect(self.manifests, json.loads(m.data)), LATCHED_QOS)
         self._clock_stop = threading.Event()
         self._clock_thread: threading.Thread | None = None
         self._clock_base = (0.0, 0.0)
-
-    def _add(self, lst, m):
-        with self.lock:
-            lst.append(m)
 
     def _on_diag(self, m):
         t = codec.stamp_to_sec(m.header.stamp)
@@ -121,12 +76,11 @@ class Player:
     def listen(self, node: str):
         """Collect ``/<node>/fix``."""
         self.fixes[node] = []
-        self.node.create_subscription(NavSatFix, f'/{node}/fix', lambda m: self._add(self.fixes[node], m), 50)
+        self.node.create_subscription(NavSatFix, f'/{node}/fix', lambda m: self.collect(self.fixes[node], m), 50)
 
     def close(self):
         self.stop_clock()
-        self.executor.shutdown()
-        self.node.destroy_node()
+        super().close()
 
     # -- /clock ----------------------------------------------------------------------------------
     def run_clock(self, start: float):
@@ -146,30 +100,6 @@ class Player:
 
     def stop_clock(self):
         self._clock_stop.set()
-
-    # -- frames ----------------------------------------------------------------------------------
-    def send(self, t: float, image_msg, R_imu, alt: float):
-        self.pub_info.publish(messages.camera_info(CAMERA, messages.stamp(t), itf.FRAME_CAMERA))
-        for dt in (-0.01, 0.01):
-            st = messages.stamp(t + dt)
-            self.pub_imu.publish(messages.imu(R_imu, st, itf.FRAME_BASE))
-            p = PointStamped(header=Header(stamp=st, frame_id=itf.FRAME_MAP))
-            p.point.z = float(alt)
-            self.pub_alt.publish(p)
-        time.sleep(0.1)
-        image_msg.header = Header(stamp=messages.stamp(t), frame_id=itf.FRAME_CAMERA)
-        self.pub_img.publish(image_msg)
-
-    def wait(self, pred, timeout: float, what: str, procs=()):
-        deadline = time.monotonic() + timeout
-        while time.monotonic() < deadline:
-            with self.lock:
-                v = pred()
-            if v:
-                return v
-            time.sleep(0.05)
-        logs = '\n'.join(f"----- {p.name} -----\n{p.log()[-4000:]}" for p in procs)
-        raise AssertionError(f"timed out after {timeout} s waiting for {what}\n{logs}")
 
     def fix_at(self, node: str, t: float):
         return next((m for m in self.fixes[node] if abs(codec.stamp_to_sec(m.header.stamp) - t) < 1e-6), None)
@@ -224,48 +154,37 @@ def rig(tmp_path_factory):
     convergence = float(anchor.grid_convergence_deg([(xmin + xmax) / 2, (ymin + ymax) / 2]))
     frames = [(render_view(refmap, CAMERA, p).image, itf.camera_R_to_imu(p.R, itf.default_mount(), convergence),
                float(p.C[2])) for p in poses]
-    env = dict(os.environ)
-    env.pop('ROS_LOCALHOST_ONLY', None)
     # A domain of its own, apart from test_nodes_dds' 100..199 when both run in one process.
-    env.update({'ROS_DOMAIN_ID': str(200 + os.getpid() % 30), 'ROS_AUTOMATIC_DISCOVERY_RANGE': 'LOCALHOST',
-                'PYTHONUNBUFFERED': '1', 'RCUTILS_LOGGING_BUFFERED_STREAM': '0'})
-    saved = {k: os.environ.get(k) for k in ('ROS_DOMAIN_ID', 'ROS_LOCALHOST_ONLY', 'ROS_AUTOMATIC_DISCOVERY_RANGE')}
-    os.environ.pop('ROS_LOCALHOST_ONLY', None)
-    os.environ.update({k: env[k] for k in saved if k in env})
-    ctx = rclpy.Context()
-    rclpy.init(context=ctx)
-    player = Player(ctx)
-    rig = {'tmp': tmp, 'scene': scene, 'refmap': refmap, 'env': env, 'player': player, 'frames': frames,
-           'cache': tmp / 'cache', 'procs': []}
-    rig['gallery'] = start_gallery(rig)
+    env = ros_env(200, 30)
     try:
-        player.wait(lambda: player.manifests, 120, 'the gallery manifest', rig['procs'])
-        yield rig
+        with ros_context(env) as ctx:
+            player = FaultPlayer(ctx)
+            rig = {'tmp': tmp, 'scene': scene, 'refmap': refmap, 'env': env, 'player': player, 'frames': frames,
+                   'cache': tmp / 'cache', 'procs': []}
+            try:
+                rig['gallery'] = start_gallery(rig)
+                player.wait(lambda: player.manifests, 120, 'the gallery manifest', rig['procs'])
+                yield rig
+            finally:
+                for p in rig['procs']:
+                    p.stop()
+                player.close()
     finally:
-        for p in rig['procs']:
-            p.stop()
-        player.close()
-        rclpy.shutdown(context=ctx)
-        for k, v in saved.items():
-            if v is None:
-                os.environ.pop(k, None)
-            else:
-                os.environ[k] = v
-        if os.environ.get('ANYVISLOC_KEEP_DDS_LOGS'):
-            shutil.copytree(tmp, os.environ['ANYVISLOC_KEEP_DDS_LOGS'], dirs_exist_ok=True)
+        keep_logs(tmp)
 
 
-def start_gallery(rig, log_name: str = 'gallery') -> Proc:
+def start_gallery(rig, log_name: str = 'gallery') -> NodeProc:
     params = params_yaml(rig['tmp'] / 'gallery.yaml', 'gallery', rig['scene'], rig['cache'])
-    p = Proc(log_name, 'gallery', params, rig['env'], rig['tmp'])
+    p = NodeProc(log_name, node_command('gallery'), params, rig['env'], rig['tmp'])
     rig['procs'].append(p)
     return p
 
 
-def start_localizer(rig, name: str, extra: dict | None = None, log_name: str | None = None) -> Proc:
+def start_localizer(rig, name: str, extra: dict | None = None, log_name: str | None = None) -> NodeProc:
     params = params_yaml(rig['tmp'] / f'{name}.yaml', name, rig['scene'], rig['cache'], extra)
     rig['player'].listen(name)
-    p = Proc(log_name or name, 'localizer', params, rig['env'], rig['tmp'], ros_args=('-r', f'__node:={name}'))
+    p = NodeProc(log_name or name, node_command('localizer'), params, rig['env'], rig['tmp'],
+                 ros_args=('-r', f'__node:={name}'))
     rig['procs'].append(p)
     return p
 

@@ -10,6 +10,7 @@ import json
 import os
 
 import pytest
+from helpers import require_global_descriptor
 
 pytestmark = pytest.mark.ros
 
@@ -18,14 +19,9 @@ rclpy = pytest.importorskip('rclpy', reason='rclpy (ros-jazzy-rclpy) is not inst
 
 def test_flight_bag_through_the_nodes(tmp_path, monkeypatch, capsys):
     from anyvisloc_ros import cli
-    from anyvisloc_ros.core.onnx_models import ModelError, load_manifest
     from anyvisloc_ros.data.synthetic.town import TownSpec, generate_town
 
-    try:
-        if 'effnet_lite0_gem' not in load_manifest():
-            raise ModelError('no effnet_lite0_gem in the manifest')
-    except ModelError as e:
-        pytest.skip(f"the global descriptor model is missing ({e}); run `anyvisloc export-models`")
+    require_global_descriptor()
     scene = generate_town(TownSpec(seed=4, size_px=800, gsd=0.5, dsm_gsd=1.0), tmp_path / 'scene')
     views, bag, out = tmp_path / 'views', tmp_path / 'bag', tmp_path / 'report'
     assert cli.main(['synth', '-o', str(views), '--from-scene', str(scene), '--flight', 'survey', '--rate', '2',

@@ -12,7 +12,6 @@ from __future__ import annotations
 
 import json
 import math
-import os
 import threading
 import time
 
@@ -25,7 +24,8 @@ from anyvisloc_ros.core.onnx_models import ModelError, load_manifest
 from anyvisloc_ros.core.vertical import MslModel
 from anyvisloc_ros.fc import gps_week_ms
 from fc_helpers import (NADIR_MOUNT_RPY_DEG, MavReceiver, NodeProc, camera_to_attitude, chi2_2dof,
-                             declare_vertical_datum, free_udp_port, horizontal_error_m, ros_env, wait_for)
+                        declare_vertical_datum, free_udp_port, horizontal_error_m, ros_env, wait_for)
+from ros_helpers import ros_context
 
 pytestmark = pytest.mark.ros
 
@@ -192,45 +192,38 @@ def test_localizes_from_autopilot_telemetry(town):
                                          'sync_tolerance_s': 0.1, 'max_latency_s': 30.0,
                                          'localizer.gates.max_speed_mps': 1e6}, 'localizer', env, root),
              _bridge(env, root, port, anchor, publish_telemetry=True, stream_rate_hz=20.0)]
-    saved = {k: os.environ.get(k) for k in ('ROS_DOMAIN_ID', 'ROS_AUTOMATIC_DISCOVERY_RANGE')}
-    os.environ.update({k: env[k] for k in saved})
-    ctx = rclpy.Context()
-    rclpy.init(context=ctx)
     poses: dict = {}
-    ex = SingleThreadedExecutor(context=ctx)
     try:
-        node = rclpy.create_node('telemetry_test_camera', context=ctx)
-        pub_img = node.create_publisher(CompressedImage, itf.TOPIC_IMAGE_COMPRESSED, qos_profile_sensor_data)
-        pub_info = node.create_publisher(CameraInfo, itf.TOPIC_CAMERA_INFO, qos_profile_sensor_data)
-        node.create_subscription(PoseWithCovarianceStamped, '/localizer/pose',
-                                 lambda m: poses.__setitem__(codec.stamp_to_sec(m.header.stamp), m), 20)
-        ex.add_node(node)
-        threading.Thread(target=ex.spin, daemon=True).start()
-        # The bridge asked for the streams (MAV_CMD_SET_MESSAGE_INTERVAL) once it saw the autopilot.
-        wait_for(lambda: len(ap.rx.of('COMMAND_LONG')) >= 2, 60, 'the stream requests', procs)
-        wait_for(lambda: 'gallery ok' in procs[1].log(), 240, 'the localizer gallery', procs)
-        errors = []
-        for f in frames:
-            ap.pose = f.gt_pose
-            time.sleep(0.6)                      # telemetry at this pose reaches the localizer first
-            stamp = node.get_clock().now().to_msg()
-            t = codec.stamp_to_sec(stamp)
-            pub_info.publish(messages.camera_info(f.camera, stamp, itf.FRAME_CAMERA))
-            pub_img.publish(messages.compressed_image(f.image, stamp, itf.FRAME_CAMERA))
+        with ros_context(env) as ctx:
+            ex = SingleThreadedExecutor(context=ctx)
             try:
-                pose = wait_for(lambda: poses.get(t), 30, 'a pose', procs)
-            except AssertionError:
-                continue
-            p = pose.pose.pose.position
-            errors.append(math.hypot(p.x - f.gt_pose.C[0], p.y - f.gt_pose.C[1]))
+                node = rclpy.create_node('telemetry_test_camera', context=ctx)
+                pub_img = node.create_publisher(CompressedImage, itf.TOPIC_IMAGE_COMPRESSED, qos_profile_sensor_data)
+                pub_info = node.create_publisher(CameraInfo, itf.TOPIC_CAMERA_INFO, qos_profile_sensor_data)
+                node.create_subscription(PoseWithCovarianceStamped, '/localizer/pose',
+                                         lambda m: poses.__setitem__(codec.stamp_to_sec(m.header.stamp), m), 20)
+                ex.add_node(node)
+                threading.Thread(target=ex.spin, daemon=True).start()
+                # The bridge asked for the streams (MAV_CMD_SET_MESSAGE_INTERVAL) once it saw the autopilot.
+                wait_for(lambda: len(ap.rx.of('COMMAND_LONG')) >= 2, 60, 'the stream requests', procs)
+                wait_for(lambda: 'gallery ok' in procs[1].log(), 240, 'the localizer gallery', procs)
+                errors = []
+                for f in frames:
+                    ap.pose = f.gt_pose
+                    time.sleep(0.6)                      # telemetry at this pose reaches the localizer first
+                    stamp = node.get_clock().now().to_msg()
+                    t = codec.stamp_to_sec(stamp)
+                    pub_info.publish(messages.camera_info(f.camera, stamp, itf.FRAME_CAMERA))
+                    pub_img.publish(messages.compressed_image(f.image, stamp, itf.FRAME_CAMERA))
+                    try:
+                        pose = wait_for(lambda: poses.get(t), 30, 'a pose', procs)
+                    except AssertionError:
+                        continue
+                    p = pose.pose.pose.position
+                    errors.append(math.hypot(p.x - f.gt_pose.C[0], p.y - f.gt_pose.C[1]))
+            finally:
+                ex.shutdown()
     finally:
-        ex.shutdown()
-        rclpy.shutdown(context=ctx)
-        for k, v in saved.items():
-            if v is None:
-                os.environ.pop(k, None)
-            else:
-                os.environ[k] = v
         ap.close()
         for p in procs:
             p.stop()

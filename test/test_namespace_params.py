@@ -7,7 +7,6 @@ file with only ``map_path`` changed, and must fail on exactly that path (so the 
 """
 from __future__ import annotations
 
-import os
 import socket
 import subprocess
 import sys
@@ -17,25 +16,13 @@ from pathlib import Path
 import pytest
 import rclpy
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
+from fc_helpers import free_udp_port
 from rcl_interfaces.srv import GetParameters
+from ros_helpers import ros_context, ros_env
 
 pytestmark = pytest.mark.ros
 
 ROOT = Path(__file__).resolve().parents[1]
-
-
-def _env():
-    env = dict(os.environ)
-    env.pop('ROS_LOCALHOST_ONLY', None)
-    env.update({'ROS_DOMAIN_ID': str(150 + os.getpid() % 50), 'ROS_AUTOMATIC_DISCOVERY_RANGE': 'LOCALHOST',
-                'PYTHONUNBUFFERED': '1'})
-    return env
-
-
-def _free_port() -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
-        s.bind(('127.0.0.1', 0))
-        return s.getsockname()[1]
 
 
 def _cmd(module: str, params: Path):
@@ -50,8 +37,8 @@ def test_shipped_yaml_applies_under_a_namespace(tmp_path, name):
     marker = f'/nonexistent/{name}_uav1_map'
     params = tmp_path / f'{name}.yaml'
     params.write_text(text.replace("map_path: 'demo/scene'", f"map_path: '{marker}'"))
-    r = subprocess.run(_cmd(f'{name}_node', params), env=_env(), cwd=tmp_path, capture_output=True, text=True,
-                       timeout=120)
+    r = subprocess.run(_cmd(f'{name}_node', params), env=ros_env(150, 50), cwd=tmp_path, capture_output=True,
+                       text=True, timeout=120)
     assert r.returncode == 2, r.stdout + r.stderr
     assert marker in r.stdout + r.stderr and "parameter 'map_path'" in r.stdout + r.stderr
 
@@ -60,55 +47,46 @@ def test_bridge_parameter_read_back_under_a_namespace(tmp_path):
     text = (ROOT / 'config' / 'gps_input.yaml').read_text()
     assert "\n/**/gps_input:\n" in text
     params = tmp_path / 'gps_input.yaml'
-    port = _free_port()
+    port = free_udp_port()
     params.write_text(text.replace('satellites_visible: 10', 'satellites_visible: 17')
                       .replace("connection: 'udpout:127.0.0.1:14550'", f"connection: 'udpin:127.0.0.1:{port}'"))
-    env = _env()
+    env = ros_env(150, 50)
     proc = subprocess.Popen(_cmd('gps_input_node', params), env=env, cwd=tmp_path, stdout=subprocess.PIPE,
                             stderr=subprocess.STDOUT, text=True)
-    saved = {k: os.environ.get(k) for k in ('ROS_DOMAIN_ID', 'ROS_AUTOMATIC_DISCOVERY_RANGE')}
-    os.environ.update({k: env[k] for k in saved})
-    ctx = rclpy.Context()
-    rclpy.init(context=ctx)
     try:
-        node = rclpy.create_node('ns_param_reader', context=ctx)
-        cli = node.create_client(GetParameters, '/uav1/gps_input/get_parameters')
-        executor = rclpy.executors.SingleThreadedExecutor(context=ctx)
-        executor.add_node(node)
-        deadline = time.monotonic() + 60
-        while not cli.wait_for_service(timeout_sec=0.5):
-            assert time.monotonic() < deadline and proc.poll() is None, "no /uav1/gps_input parameter service"
-        fut = cli.call_async(GetParameters.Request(names=['satellites_visible', 'no_fix']))
-        executor.spin_until_future_complete(fut, timeout_sec=20)
-        values = fut.result().values
-        assert values[0].integer_value == 17 and values[1].string_value == 'send'
-        # Garbage on its MAVLink port: counted in /diagnostics, the node keeps running and waiting.
-        diags = []
-        node.create_subscription(DiagnosticArray, '/diagnostics', lambda m: diags.extend(m.status), 10)
-        with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
-            for _ in range(5):
-                s.sendto(b'\xfd\x20not mavlink at all' * 8, ('127.0.0.1', port))
-                time.sleep(0.2)
+        with ros_context(env) as ctx:
+            node = rclpy.create_node('ns_param_reader', context=ctx)
+            cli = node.create_client(GetParameters, '/uav1/gps_input/get_parameters')
+            executor = rclpy.executors.SingleThreadedExecutor(context=ctx)
+            executor.add_node(node)
+            deadline = time.monotonic() + 60
+            while not cli.wait_for_service(timeout_sec=0.5):
+                assert time.monotonic() < deadline and proc.poll() is None, "no /uav1/gps_input parameter service"
+            fut = cli.call_async(GetParameters.Request(names=['satellites_visible', 'no_fix']))
+            executor.spin_until_future_complete(fut, timeout_sec=20)
+            values = fut.result().values
+            assert values[0].integer_value == 17 and values[1].string_value == 'send'
+            # Garbage on its MAVLink port: counted in /diagnostics, the node keeps running and waiting.
+            diags = []
+            node.create_subscription(DiagnosticArray, '/diagnostics', lambda m: diags.extend(m.status), 10)
+            with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+                for _ in range(5):
+                    s.sendto(b'\xfd\x20not mavlink at all' * 8, ('127.0.0.1', port))
+                    time.sleep(0.2)
 
-        def link_status():
-            for st in reversed(diags):
-                v = {kv.key: kv.value for kv in st.values}
-                if st.name == 'gps_input: MAVLink link' and int(v['bad_data']) >= 1:
-                    return st, v
-            return None
-        deadline = time.monotonic() + 20
-        while link_status() is None and time.monotonic() < deadline:
-            executor.spin_once(timeout_sec=0.2)
-        st, v = link_status()
-        assert st.level == DiagnosticStatus.WARN and v['state'] == 'waiting' and proc.poll() is None
-        node.destroy_node()
+            def link_status():
+                for st in reversed(diags):
+                    v = {kv.key: kv.value for kv in st.values}
+                    if st.name == 'gps_input: MAVLink link' and int(v['bad_data']) >= 1:
+                        return st, v
+                return None
+            deadline = time.monotonic() + 20
+            while link_status() is None and time.monotonic() < deadline:
+                executor.spin_once(timeout_sec=0.2)
+            st, v = link_status()
+            assert st.level == DiagnosticStatus.WARN and v['state'] == 'waiting' and proc.poll() is None
+            node.destroy_node()
     finally:
-        rclpy.shutdown(context=ctx)
-        for k, v in saved.items():
-            if v is None:
-                os.environ.pop(k, None)
-            else:
-                os.environ[k] = v
         proc.terminate()
         out = proc.communicate(timeout=10)[0]
     assert 'gps_input:' in out

@@ -16,13 +16,7 @@ from __future__ import annotations
 
 import json
 import math
-import os
-import shutil
-import signal
 import subprocess
-import sys
-import threading
-import time
 from pathlib import Path
 
 import numpy as np
@@ -30,15 +24,13 @@ import pytest
 
 pytestmark = pytest.mark.ros
 
-import rclpy
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
-from geometry_msgs.msg import PointStamped, PoseWithCovarianceStamped
+from geometry_msgs.msg import PoseWithCovarianceStamped
 from rcl_interfaces.srv import SetParameters
-from rclpy.executors import SingleThreadedExecutor
 from rclpy.parameter import Parameter
-from rclpy.qos import qos_profile_sensor_data
-from sensor_msgs.msg import CameraInfo, CompressedImage, Imu, NavSatFix, NavSatStatus
-from std_msgs.msg import Header, String
+from ros_helpers import NodeProc, Player, keep_logs, node_command, ros_context, ros_env
+from sensor_msgs.msg import CompressedImage, Imu, NavSatFix, NavSatStatus
+from std_msgs.msg import String
 
 from anyvisloc_ros import codec
 from anyvisloc_ros import interfaces as itf
@@ -49,7 +41,6 @@ from anyvisloc_ros.data.synthetic.town import TownSpec, generate_town
 from anyvisloc_ros.nodes import messages
 from anyvisloc_ros.nodes.gallery_node import LATCHED_QOS
 
-BIN = Path(sys.executable).parent
 ALTITUDE_AGL = 100.0
 CAMERA = Camera.from_fov(320, 240, 60.0)
 GEOID_N = 45.0
@@ -82,99 +73,26 @@ def _params_yaml(path: Path, node: str, scene: Path, cache_dir: Path, descriptor
     return path
 
 
-class _Proc:
-    def __init__(self, name: str, exe: str, params: Path, env: dict, log_dir: Path, ros_args=()):
-        self.name = name
-        self.log_path = log_dir / f"{name}.log"
-        self._log = open(self.log_path, 'w')
-        cmd = [str(BIN / exe)] if (BIN / exe).exists() else [sys.executable, '-m', f'anyvisloc_ros.nodes.{exe}_node']
-        self.p = subprocess.Popen(cmd + ['--ros-args', '--params-file', str(params), *ros_args],
-                                  env=env, stdout=self._log, stderr=subprocess.STDOUT, cwd=str(log_dir))
-
-    def log(self) -> str:
-        self._log.flush()
-        return self.log_path.read_text(errors='replace')
-
-    def stop(self):
-        if self.p.poll() is None:
-            self.p.send_signal(signal.SIGINT)
-            try:
-                self.p.wait(10)
-            except subprocess.TimeoutExpired:
-                self.p.kill()
-                self.p.wait(5)
-        self._log.close()
-
-
-class _Tester:
-    """The in-process test node: publishers of the sensor topics, collectors of the outputs."""
+class _Tester(Player):
+    """The player collecting the localizer's fixes and poses, the diagnostics and the gallery manifest."""
 
     def __init__(self, ctx):
-        self.node = rclpy.create_node('avl_test_player', context=ctx)
+        super().__init__(ctx, 'avl_test_player', CAMERA)
         n = self.node
-        sd = qos_profile_sensor_data
-        self.pub_img = n.create_publisher(CompressedImage, itf.TOPIC_IMAGE_COMPRESSED, sd)
-        self.pub_info = n.create_publisher(CameraInfo, itf.TOPIC_CAMERA_INFO, sd)
-        self.pub_imu = n.create_publisher(Imu, itf.TOPIC_IMU, sd)
-        self.pub_alt = n.create_publisher(PointStamped, itf.TOPIC_ALTITUDE, sd)
-        self.lock = threading.Lock()
         self.fixes: list[NavSatFix] = []
         self.poses: list[PoseWithCovarianceStamped] = []
         self.diags: list[DiagnosticStatus] = []
         self.manifest: dict | None = None
         self.manifests_received = 0
-        n.create_subscription(NavSatFix, '/localizer/fix', lambda m: self._add(self.fixes, m), 50)
-        n.create_subscription(PoseWithCovarianceStamped, '/localizer/pose', lambda m: self._add(self.poses, m), 50)
+        n.create_subscription(NavSatFix, '/localizer/fix', lambda m: self.collect(self.fixes, m), 50)
+        n.create_subscription(PoseWithCovarianceStamped, '/localizer/pose', lambda m: self.collect(self.poses, m), 50)
         n.create_subscription(DiagnosticArray, '/diagnostics',
-                              lambda m: [self._add(self.diags, s) for s in m.status], 50)
+                              lambda m: [self.collect(self.diags, s) for s in m.status], 50)
         n.create_subscription(String, itf.TOPIC_GALLERY_MANIFEST, self._on_manifest, LATCHED_QOS)
-        self.executor = SingleThreadedExecutor(context=ctx)
-        self.executor.add_node(n)
-        self._thread = threading.Thread(target=self.executor.spin, daemon=True)
-        self._thread.start()
-
-    def _add(self, lst, m):
-        with self.lock:
-            lst.append(m)
 
     def _on_manifest(self, m):
         self.manifest = json.loads(m.data)
         self.manifests_received += 1
-
-    def close(self):
-        self.executor.shutdown()
-        self.node.destroy_node()
-
-    def send(self, t: float, image_msg=None, R_imu=None, alt=None, camera_info=True, imu_msgs=None):
-        stamp = messages.stamp(t)
-        if camera_info:
-            self.pub_info.publish(messages.camera_info(CAMERA, stamp, itf.FRAME_CAMERA))
-        for dt in (-0.01, 0.01):
-            st = messages.stamp(t + dt)
-            if imu_msgs is None and R_imu is not None:
-                self.pub_imu.publish(messages.imu(R_imu, st, itf.FRAME_BASE))
-            if alt is not None:
-                p = PointStamped(header=Header(stamp=st, frame_id=itf.FRAME_MAP))
-                p.point.z = float(alt)
-                self.pub_alt.publish(p)
-        for m in imu_msgs or ():
-            m.header = Header(stamp=stamp, frame_id=itf.FRAME_BASE)
-            self.pub_imu.publish(m)
-        time.sleep(0.1)
-        if image_msg is not None:
-            image_msg.header = Header(stamp=stamp, frame_id=itf.FRAME_CAMERA)
-            self.pub_img.publish(image_msg)
-
-    def wait(self, pred, timeout: float, what: str, procs=()):
-        deadline = time.monotonic() + timeout
-        while time.monotonic() < deadline:
-            with self.lock:
-                v = pred()
-            if v:
-                return v
-            time.sleep(0.05)
-        logs = '\n'.join(f"----- {p.name} -----\n{p.log()[-4000:]}" for p in procs)
-        raise AssertionError(f"timed out after {timeout} s waiting for {what}\n{logs}")
 
     def fix_at(self, t: float):
         for m in self.fixes:
@@ -216,35 +134,21 @@ def system(tmp_path_factory):
     # Another town: its views are "outside the map" for the localizer.
     other_map = open_map(generate_town(TownSpec(seed=9, size_px=640, gsd=0.5, dsm_gsd=1.0), tmp / 'other'), 'aerial')
     anchor = GeoAnchor.from_geo_block(read_reference(scene).geo)
-    env = dict(os.environ)
-    domain = str(100 + os.getpid() % 100)
-    env.pop('ROS_LOCALHOST_ONLY', None)   # deprecated in Jazzy; it would override the discovery range
-    env.update({'ROS_DOMAIN_ID': domain, 'ROS_AUTOMATIC_DISCOVERY_RANGE': 'LOCALHOST',
-                'PYTHONUNBUFFERED': '1', 'RCUTILS_LOGGING_BUFFERED_STREAM': '0'})
-    saved = {k: os.environ.get(k) for k in ('ROS_DOMAIN_ID', 'ROS_LOCALHOST_ONLY', 'ROS_AUTOMATIC_DISCOVERY_RANGE')}
-    os.environ.pop('ROS_LOCALHOST_ONLY', None)
-    os.environ.update({k: env[k] for k in saved if k in env})
-    ctx = rclpy.Context()
-    rclpy.init(context=ctx)
-    tester = _Tester(ctx)
-    procs: list[_Proc] = []
-    sys_ = {'tmp': tmp, 'scene': scene, 'refmap': refmap, 'other_map': other_map, 'anchor': anchor, 'env': env,
-            'tester': tester,
-            'procs': procs, 'descriptor': descriptor, 'cache': tmp / 'cache'}
+    env = ros_env(100, 100)
     try:
-        yield sys_
+        with ros_context(env) as ctx:
+            tester = _Tester(ctx)
+            procs: list[NodeProc] = []
+            sys_ = {'tmp': tmp, 'scene': scene, 'refmap': refmap, 'other_map': other_map, 'anchor': anchor,
+                    'env': env, 'tester': tester, 'procs': procs, 'descriptor': descriptor, 'cache': tmp / 'cache'}
+            try:
+                yield sys_
+            finally:
+                for p in procs:
+                    p.stop()
+                tester.close()
     finally:
-        for p in procs:
-            p.stop()
-        tester.close()
-        rclpy.shutdown(context=ctx)
-        for k, v in saved.items():
-            if v is None:
-                os.environ.pop(k, None)
-            else:
-                os.environ[k] = v
-        if os.environ.get('ANYVISLOC_KEEP_DDS_LOGS'):
-            shutil.copytree(tmp, os.environ['ANYVISLOC_KEEP_DDS_LOGS'], dirs_exist_ok=True)
+        keep_logs(tmp)
 
 
 def _water(h: int, w: int) -> np.ndarray:
@@ -279,8 +183,8 @@ def test_localization_over_dds(system):
     imu_R = [itf.camera_R_to_imu(p.R, mount, convergence) for p in poses]
 
     # 1. The gallery node builds and latches the gallery.
-    gal = _Proc('gallery', 'gallery', _params_yaml(tmp / 'gallery.yaml', 'gallery', system['scene'],
-                                                   system['cache'], system['descriptor']), env, tmp)
+    gal = NodeProc('gallery', node_command('gallery'), _params_yaml(tmp / 'gallery.yaml', 'gallery', system['scene'],
+                                                                     system['cache'], system['descriptor']), env, tmp)
     procs.append(gal)
     t.wait(lambda: t.manifest, 120, 'the gallery manifest', procs)
     m = t.manifest
@@ -288,8 +192,9 @@ def test_localization_over_dds(system):
     assert m['anchor']['crs'] == anchor.crs and Path(m['cache_path']).exists()
 
     # 2. Late joiner: the localizer starts after the gallery was published and still gets it.
-    loc = _Proc('localizer', 'localizer', _params_yaml(tmp / 'localizer.yaml', 'localizer', system['scene'],
-                                                       system['cache'], system['descriptor']), env, tmp)
+    loc = NodeProc('localizer', node_command('localizer'),
+                   _params_yaml(tmp / 'localizer.yaml', 'localizer', system['scene'], system['cache'],
+                                system['descriptor']), env, tmp)
     procs.append(loc)
     t.wait(lambda: t.diag('localizer: gallery', lambda s: _values(s).get('gallery') == 'ok'), 60,
            'localizer diagnostics with gallery ok', procs)
@@ -398,8 +303,8 @@ def test_gallery_mismatch_is_refused(system):
         pytest.skip('needs the gallery node of test_localization_over_dds')
     params = _params_yaml(tmp / 'localizer_mismatch.yaml', 'localizer_mismatch', system['scene'], system['cache'],
                           system['descriptor'], {'map_mode': 'satellite'})
-    p = _Proc('localizer_mismatch', 'localizer', params, system['env'], tmp,
-              ros_args=('-r', '__node:=localizer_mismatch'))
+    p = NodeProc('localizer_mismatch', node_command('localizer'), params, system['env'], tmp,
+                 ros_args=('-r', '__node:=localizer_mismatch'))
     procs.append(p)
     s = t.wait(lambda: t.diag('localizer_mismatch: gallery', lambda s: s.level == DiagnosticStatus.ERROR), 60,
                'ERROR gallery mismatch from the mismatched localizer', [p])
@@ -428,9 +333,7 @@ def test_rebuild_service_republishes(system):
 def test_bad_parameter_exits_nonzero(system):
     params = _params_yaml(system['tmp'] / 'bad.yaml', 'localizer', system['scene'], system['cache'],
                           system['descriptor'], {'localizer.top_n': 0})
-    exe = [str(BIN / 'localizer')] if (BIN / 'localizer').exists() else \
-        [sys.executable, '-m', 'anyvisloc_ros.nodes.localizer_node']
-    r = subprocess.run(exe + ['--ros-args', '--params-file', str(params)], env=system['env'],
+    r = subprocess.run(node_command('localizer') + ['--ros-args', '--params-file', str(params)], env=system['env'],
                        capture_output=True, text=True, timeout=60)
     assert r.returncode != 0 and "localizer.top_n" in (r.stdout + r.stderr)
 

@@ -10,6 +10,7 @@ import logging
 import numpy as np
 import pytest
 from geometry_msgs.msg import PointStamped
+from helpers import ManualClock, StubDescriptor
 from nav_msgs.msg import Odometry
 from sensor_msgs.msg import Range
 from std_msgs.msg import Header
@@ -26,18 +27,6 @@ from anyvisloc_ros.session import (DROPPED, FIX, NO_FIX, NO_GALLERY, GalleryBuil
 
 MAP_HASH = 'ab' * 32
 CAMERA = Camera.from_fov(64, 48, 60.0)
-
-
-class Clock:
-    def __init__(self, t=100.0):
-        self.t = t
-
-    def __call__(self):
-        return self.t
-
-
-class Descriptor:
-    model_id = 'effnet:1234'
 
 
 class RecordingLocalizer:
@@ -80,8 +69,8 @@ def _publish_gallery(session, gallery=None, **manifest_changes):
 
 
 def _session(clock=None, **settings):
-    clock = clock or Clock()
-    s = LocalizerSession(SessionSettings(**settings), Descriptor(), RecordingLocalizer, clock=clock,
+    clock = clock or ManualClock()
+    s = LocalizerSession(SessionSettings(**settings), StubDescriptor(), RecordingLocalizer, clock=clock,
                          logger=logging.getLogger('test_session'))
     s.gallery.own_map_hash = MAP_HASH
     return s, clock
@@ -298,7 +287,7 @@ def test_rate_window_is_bounded():
 
 
 def test_gallery_build_states(tmp_path):
-    clock = Clock(0.0)
+    clock = ManualClock(0.0)
     b = GalleryBuild(clock=clock)
     assert b.status('g').level is Level.WARN and b.status('g').message == 'no gallery yet'
     assert b.begin() and not b.begin()                    # one build at a time
@@ -319,7 +308,7 @@ def test_gallery_build_states(tmp_path):
 
 
 def test_throttled_log(caplog):
-    clock = Clock(0.0)
+    clock = ManualClock(0.0)
     t = ThrottledLog(logging.getLogger('throttle'), 2.0, clock)
     with caplog.at_level(logging.WARNING, logger='throttle'):
         assert t.warning('a', 'one') and not t.warning('a', 'two') and t.warning('b', 'three')

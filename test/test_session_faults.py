@@ -15,6 +15,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 from geometry_msgs.msg import PointStamped
+from helpers import ManualClock, StubDescriptor
 from sensor_msgs.msg import Imu
 from std_msgs.msg import Header
 
@@ -35,18 +36,6 @@ MODELS = Path(os.environ.get('ANYVISLOC_MODELS', Path(__file__).resolve().parent
 LOG = logging.getLogger('test_session_faults')
 
 
-class Clock:
-    def __init__(self, t=100.0):
-        self.t = t
-
-    def __call__(self):
-        return self.t
-
-
-class Descriptor:
-    model_id = 'effnet:1234'
-
-
 class Recorder:
     """Stands in for the core localizer: counts frames and resets, answers a FIX."""
 
@@ -62,7 +51,7 @@ class Recorder:
         self.resets += 1
 
 
-def _session(clock, descriptor=Descriptor()):
+def _session(clock, descriptor=StubDescriptor()):
     s = LocalizerSession(SessionSettings(), descriptor, Recorder, clock=clock, logger=LOG)
     s.gallery.own_map_hash = MAP_HASH
     return s
@@ -117,7 +106,7 @@ def test_file_watch_tells_each_kind_of_change(tmp_path):
 def test_map_changed_under_the_localizer_stops_it_until_a_restart(tmp_path, caplog):
     dsm = tmp_path / 'dsm.npy'
     np.save(dsm, np.zeros((8, 8), np.float32))
-    clock = Clock()
+    clock = ManualClock()
     s = _session(clock)
     guard = MapGuard(FileWatch([dsm]), logger=LOG)
     s.guards.append(guard)
@@ -178,7 +167,7 @@ def test_model_of_the_wrong_kind_is_a_config_mistake(tmp_path):
 
 def test_model_missing_is_retried_with_backoff_then_loads(tmp_path, caplog):
     d = _models_dir(tmp_path, with_file=False)
-    clock = Clock(0.0)
+    clock = ManualClock(0.0)
     loader = ModelLoader(lambda: load_localizer_models(_cfg(d)), retry_s=5.0, max_retry_s=12.0, logger=LOG,
                          clock=clock)
     s = _session(clock, descriptor=None)
@@ -209,7 +198,7 @@ def test_model_missing_is_retried_with_backoff_then_loads(tmp_path, caplog):
     assert loader.poll() is None and loader.attempts == 4     # loaded once, never again
     assert loader.status('loc: models').level is Level.OK
     assert _feed(s, 11.0).reason == NO_GALLERY               # the gallery is checked only with the descriptor
-    s.gallery.descriptor = Descriptor()
+    s.gallery.descriptor = StubDescriptor()
     s.update_gallery()
     assert s.gallery.state == 'ok' and _feed(s, 12.0).kind == FIX
     (d / 'effnet_lite0_gem.onnx').unlink()                   # removed after loading: changes nothing
@@ -220,7 +209,7 @@ def test_config_mistake_in_the_models_is_raised_at_the_first_attempt():
     def load():
         raise ConfigError("parameter 'gallery.descriptor': cannot load 'x': wrong kind")
 
-    loader = ModelLoader(load, logger=LOG, clock=Clock(0.0))
+    loader = ModelLoader(load, logger=LOG, clock=ManualClock(0.0))
     with pytest.raises(ConfigError, match='gallery.descriptor'):
         loader.poll()
     with pytest.raises(ValueError, match='retry_s'):
@@ -230,7 +219,7 @@ def test_config_mistake_in_the_models_is_raised_at_the_first_attempt():
 # -- clock jumps -------------------------------------------------------------------------------
 
 def test_clock_jump_back_resets_the_timeline_and_warns_for_a_while(caplog):
-    clock = Clock(1000.0)
+    clock = ManualClock(1000.0)
     s = _session(clock)
     jumps = ClockJumps('/clock', hold_s=3.0, logger=LOG, clock=clock)
     s.guards.append(jumps)
@@ -268,7 +257,7 @@ def test_clock_jump_back_resets_the_timeline_and_warns_for_a_while(caplog):
 # -- liveness, logged once per change ---------------------------------------------------------
 
 def test_gallery_node_loss_and_return_are_logged_once_each(caplog):
-    clock = Clock(100.0)
+    clock = ManualClock(100.0)
     s = _session(clock)
     _publish_gallery(s)
     with caplog.at_level(logging.INFO, logger=LOG.name):
@@ -286,7 +275,7 @@ def test_gallery_node_loss_and_return_are_logged_once_each(caplog):
 
 
 def test_camera_stall_and_its_end_are_logged_once_each(caplog):
-    clock = Clock(100.0)
+    clock = ManualClock(100.0)
     s = _session(clock)
     _publish_gallery(s)
     with caplog.at_level(logging.INFO, logger=LOG.name):

@@ -9,8 +9,6 @@ from __future__ import annotations
 import json
 import logging
 import math
-import os
-import subprocess
 import sys
 import time
 
@@ -21,6 +19,7 @@ from diagnostic_msgs.msg import DiagnosticArray
 from geometry_msgs.msg import PointStamped
 from localizer_scene import Scene, shared_scene
 from nav_msgs.msg import Odometry
+from ros_helpers import NodeProc, ros_context, ros_env
 from std_msgs.msg import Header
 
 from anyvisloc_ros.config import TrackingConfig, build_config
@@ -344,38 +343,23 @@ def test_localizer_node_reports_its_track(tmp_path):
     params.write_text(json.dumps({'localizer': {'ros__parameters': {
         'map_path': str(scene), 'diagnostics_period_s': 0.2, 'localizer.tracking.enabled': True,
         'localizer.extractor': 'sift', 'localizer.matcher': 'ratio'}}}))
-    env = dict(os.environ)
-    env.pop('ROS_LOCALHOST_ONLY', None)
-    env.update({'ROS_DOMAIN_ID': str(200 + os.getpid() % 30), 'ROS_AUTOMATIC_DISCOVERY_RANGE': 'LOCALHOST'})
-    saved = {k: os.environ.get(k) for k in ('ROS_DOMAIN_ID', 'ROS_AUTOMATIC_DISCOVERY_RANGE')}
-    os.environ.update({k: env[k] for k in saved})
-    log = open(tmp_path / 'localizer.log', 'w')
-    proc = subprocess.Popen([sys.executable, '-m', 'anyvisloc_ros.nodes.localizer_node', '--ros-args',
-                             '--params-file', str(params)], env=env, stdout=log, stderr=subprocess.STDOUT)
-    ctx = rclpy.Context()
-    rclpy.init(context=ctx)
+    env = ros_env(200, 30)
+    proc = NodeProc('localizer', [sys.executable, '-m', 'anyvisloc_ros.nodes.localizer_node'], params, env, tmp_path)
     seen = []
     try:
-        node = rclpy.create_node('tracking_diag_reader', context=ctx)
-        node.create_subscription(DiagnosticArray, '/diagnostics', lambda m: seen.extend(m.status), 10)
-        executor = rclpy.executors.SingleThreadedExecutor(context=ctx)
-        executor.add_node(node)
-        deadline = time.monotonic() + 60
-        while not any(s.name == 'localizer: tracking' for s in seen):
-            assert time.monotonic() < deadline and proc.poll() is None, (tmp_path / 'localizer.log').read_text()
-            executor.spin_once(timeout_sec=0.2)
-        st = next(s for s in seen if s.name == 'localizer: tracking')
-        values = {kv.key: kv.value for kv in st.values}
-        assert st.message == 'no track yet: searching globally' and values['state'] == 'lost'
-        assert values['track_losses'] == '0' and values['heading_bias_deg'] == 'n/a'
-        assert {s.name for s in seen} >= {'localizer: inputs', 'localizer: gallery', 'localizer: fix quality'}
+        with ros_context(env) as ctx:
+            node = rclpy.create_node('tracking_diag_reader', context=ctx)
+            node.create_subscription(DiagnosticArray, '/diagnostics', lambda m: seen.extend(m.status), 10)
+            executor = rclpy.executors.SingleThreadedExecutor(context=ctx)
+            executor.add_node(node)
+            deadline = time.monotonic() + 60
+            while not any(s.name == 'localizer: tracking' for s in seen):
+                assert time.monotonic() < deadline and proc.p.poll() is None, proc.log()
+                executor.spin_once(timeout_sec=0.2)
     finally:
-        proc.terminate()
-        proc.wait(20)
-        log.close()
-        rclpy.shutdown(context=ctx)
-        for k, v in saved.items():
-            if v is None:
-                os.environ.pop(k, None)
-            else:
-                os.environ[k] = v
+        proc.stop()
+    st = next(s for s in seen if s.name == 'localizer: tracking')
+    values = {kv.key: kv.value for kv in st.values}
+    assert st.message == 'no track yet: searching globally' and values['state'] == 'lost'
+    assert values['track_losses'] == '0' and values['heading_bias_deg'] == 'n/a'
+    assert {s.name for s in seen} >= {'localizer: inputs', 'localizer: gallery', 'localizer: fix quality'}

@@ -16,6 +16,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from .ranges import min_max
+
 PATTERNS = ('survey', 'orbit', 'corridor', 'wander')
 SEGMENT_KINDS = ('camera_loss', 'horizon', 'water', 'kidnap')
 #: a segment's length when ``KIND@T0`` gives none (a kidnap is an instant)
@@ -72,16 +74,6 @@ def parse_segments(text: str) -> tuple[Segment, ...]:
     return tuple(sorted(out, key=lambda s: (s.t0, s.kind)))
 
 
-def _pair(name: str, v, lo: float, hi: float) -> tuple[float, float]:
-    try:
-        a, b = (float(x) for x in v)
-    except (TypeError, ValueError):
-        raise ValueError(f"FlightSpec.{name} must be (min, max), got {v!r}") from None
-    if not (lo <= a <= b <= hi):
-        raise ValueError(f"FlightSpec.{name} must satisfy {lo} <= min <= max <= {hi}, got {v!r}")
-    return a, b
-
-
 @dataclass(frozen=True)
 class FlightSpec:
     pattern: str = 'survey'
@@ -110,9 +102,8 @@ class FlightSpec:
                 raise ValueError(f"FlightSpec.{name} must be a positive number, got {v!r}")
         if self.rate_hz > _STEP_HZ:
             raise ValueError(f"FlightSpec.rate_hz must be <= {_STEP_HZ:g}, got {self.rate_hz!r}")
-        object.__setattr__(self, 'speed_range', _pair('speed_range', self.speed_range, 0.5, 60.0))
-        object.__setattr__(self, 'altitude_range', _pair('altitude_range', self.altitude_range, 5.0, 1e4))
-        object.__setattr__(self, 'pitch_range', _pair('pitch_range', self.pitch_range, 1.0, 90.0))
+        for name, lo, hi in (('speed_range', 0.5, 60.0), ('altitude_range', 5.0, 1e4), ('pitch_range', 1.0, 90.0)):
+            object.__setattr__(self, name, min_max(f'FlightSpec.{name}', getattr(self, name), lo, hi))
         if not -30.0 <= self.horizon_pitch_deg <= 90.0:
             raise ValueError(f"FlightSpec.horizon_pitch_deg must be in [-30, 90], got {self.horizon_pitch_deg!r}")
         if not (math.isfinite(self.ground_smoothing_s) and self.ground_smoothing_s >= 0):

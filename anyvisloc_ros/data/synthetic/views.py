@@ -20,6 +20,7 @@ import numpy as np
 from ...core.camera import Camera, Pose, pitch_to_tilt
 from ..anyvisloc import format_scene_id, sample_from_pose, write_sample
 from .dsm_window import read_dsm_window
+from .ranges import min_max
 from .raycast import HIT_GROUND, HIT_WALL, cast_rays
 from .render import render_view
 
@@ -36,16 +37,6 @@ class ViewSpec:
     yaw_deg: float               # heading, clockwise from north
     roll_deg: float
     centre: tuple[float, float, float] = (math.nan, math.nan, math.nan)   # axis meets the DSM
-
-
-def _range(name: str, v, lo: float, hi: float) -> tuple[float, float]:
-    try:
-        a, b = (float(x) for x in v)
-    except (TypeError, ValueError):
-        raise ValueError(f"ViewSamplingConfig.{name} must be (min, max), got {v!r}") from None
-    if not (lo <= a <= b <= hi):
-        raise ValueError(f"ViewSamplingConfig.{name} must satisfy {lo} <= min <= max <= {hi}, got {v!r}")
-    return a, b
 
 
 @dataclass(frozen=True)
@@ -68,9 +59,8 @@ class ViewSamplingConfig:
     def __post_init__(self):
         if int(self.n) < 0:
             raise ValueError(f"ViewSamplingConfig.n must be >= 0, got {self.n}")
-        object.__setattr__(self, 'altitude_range', _range('altitude_range', self.altitude_range, 1.0, 1e5))
-        object.__setattr__(self, 'pitch_range', _range('pitch_range', self.pitch_range, 1.0, 90.0))
-        object.__setattr__(self, 'yaw_range', _range('yaw_range', self.yaw_range, -360.0, 720.0))
+        for name, lo, hi in (('altitude_range', 1.0, 1e5), ('pitch_range', 1.0, 90.0), ('yaw_range', -360.0, 720.0)):
+            object.__setattr__(self, name, min_max(f'ViewSamplingConfig.{name}', getattr(self, name), lo, hi))
         if not (0.0 <= self.margin_frac < 0.5):
             raise ValueError(f"ViewSamplingConfig.margin_frac must be in [0, 0.5), got {self.margin_frac}")
         if not (1.0 < self.hfov_deg < 179.0):
