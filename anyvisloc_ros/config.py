@@ -127,7 +127,7 @@ class LocalizerConfig:
     sigma_dsm_fraction: float = _f(0.2, "Horizontal 1-sigma added per metre of DSM cell size (a coarse DSM "
                                           "misplaces roof and tree heights; calibrated on a 30 m satellite DSM).",
                                    lo=0.0)
-    tilt_prior_sigma_deg: float = _f(0.0, "1-sigma of the IMU's tilt (its gravity direction) as a prior in the chosen "
+    tilt_prior_sigma_deg: float = _f(1.0, "1-sigma of the IMU's tilt (its gravity direction) as a prior in the chosen "
                                           "pose's refit; 0 = no prior (docs).", lo=0.0, hi=10.0)
     tilt_prior_n_eff: float = _f(50.0, "The inliers weigh as this many independent ones against the tilt prior.",
                                  lo=1.0)

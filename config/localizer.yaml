@@ -178,7 +178,7 @@
     localizer.sigma_dsm_fraction: 0.2
     # 1-sigma of the IMU's tilt (its gravity direction) as a prior in the chosen pose's refit; 0 =
     # no prior (docs).
-    localizer.tilt_prior_sigma_deg: 0.0
+    localizer.tilt_prior_sigma_deg: 1.0
     # The inliers weigh as this many independent ones against the tilt prior.
     localizer.tilt_prior_n_eff: 50.0
     # Horizontal 1-sigma added in camera pixels at the inliers' median depth (the image's own
