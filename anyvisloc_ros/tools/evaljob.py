@@ -10,6 +10,7 @@ sub-folder and ``compare.md`` / ``compare.csv`` / ``compare.json`` put them side
 from __future__ import annotations
 
 import logging
+import sys
 import time
 from dataclasses import asdict, dataclass
 from pathlib import Path
@@ -22,7 +23,7 @@ from anyvisloc_ros.tools.checkpoint import Checkpoint
 from anyvisloc_ros.tools.ray_eval import INSTALL_HINT, RayPool, ray_installed
 from anyvisloc_ros.tools.integrity import annotate_run
 from anyvisloc_ros.tools.report import compare_csv, compare_table, print_summary, summarize, write_json, write_report
-from anyvisloc_ros.tools.runner import RunOptions, SampleWorker, plan_jobs, run_extra
+from anyvisloc_ros.tools.runner import RunOptions, SampleWorker, collect_sample_paths, plan_jobs, run_extra
 
 __all__ = ['RunSpec', 'add_run_arguments', 'default_out', 'evaluate_run', 'evaluate_runs', 'open_pool',
            'run_options']
@@ -151,3 +152,22 @@ def evaluate_runs(specs: list[RunSpec], scenes, out: Path, opts: RunOptions, poo
         write_json(out / 'compare.json', summaries)
         print(table)
     return summaries
+
+
+def evaluate_samples(prog: str, root: Path, specs: list[RunSpec], args, opts: RunOptions,
+                     compare: bool | None = None) -> Path | None:
+    """What ``evaluate`` and ``sweep`` share: collect the samples under ``root`` and run every config
+    over them (on Ray when ``args`` asks), into :func:`default_out`; None, after saying so, when
+    there is no sample."""
+    scenes = collect_sample_paths(root, args.limit)
+    if not any(p for _, p in scenes):
+        print(f"{prog}: no samples under {root}", file=sys.stderr)
+        return None
+    out = default_out(args)
+    pool = open_pool(args)
+    try:
+        evaluate_runs(specs, scenes, out, opts, pool, progress=not args.no_progress, compare=compare)
+    finally:
+        if pool is not None:
+            pool.shutdown()
+    return out

@@ -20,8 +20,8 @@ import sys
 from pathlib import Path
 
 from anyvisloc_ros.errors import AnyVisLocError
-from anyvisloc_ros.tools.evaljob import RunSpec, add_run_arguments, default_out, evaluate_runs, open_pool, run_options
-from anyvisloc_ros.tools.runner import collect_sample_paths, config_from_args
+from anyvisloc_ros.tools.evaljob import RunSpec, add_run_arguments, evaluate_samples, run_options
+from anyvisloc_ros.tools.runner import config_from_args
 
 __all__ = ['configure', 'run']
 
@@ -60,18 +60,9 @@ def run(args) -> int:
     try:
         opts = run_options(args)
         specs = _specs(args)
-        root = Path(args.scenes)
-        scenes = collect_sample_paths(root, args.limit)
-        if not any(p for _, p in scenes):
-            print(f"anyvisloc evaluate: no samples under {root}", file=sys.stderr)
+        out = evaluate_samples('anyvisloc evaluate', Path(args.scenes), specs, args, opts)
+        if out is None:
             return 2
-        out = default_out(args)
-        pool = open_pool(args)
-        try:
-            evaluate_runs(specs, scenes, out, opts, pool, progress=not args.no_progress)
-        finally:
-            if pool is not None:
-                pool.shutdown()
     except AnyVisLocError as e:
         print(f"anyvisloc evaluate: {e}", file=sys.stderr)
         return 2

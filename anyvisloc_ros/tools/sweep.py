@@ -32,11 +32,10 @@ from pathlib import Path
 
 import yaml
 
-from anyvisloc_ros import config
 from anyvisloc_ros.config import Config
 from anyvisloc_ros.errors import AnyVisLocError, ConfigError
-from anyvisloc_ros.tools.evaljob import RunSpec, add_run_arguments, default_out, evaluate_runs, open_pool, run_options
-from anyvisloc_ros.tools.runner import collect_sample_paths, config_from_args
+from anyvisloc_ros.tools.evaljob import RunSpec, add_run_arguments, evaluate_samples, run_options
+from anyvisloc_ros.tools.runner import config_from_args
 
 __all__ = ['configure', 'read_grid', 'run']
 
@@ -77,7 +76,7 @@ def _safe_name(name: str) -> str:
 def _config(path: Path, where: str, preset, cfg_path, sets) -> Config:
     try:
         return config_from_args(preset, cfg_path, sets)
-    except (ConfigError, config.ConfigError) as e:  # config.ConfigError until config.py takes errors.ConfigError
+    except ConfigError as e:
         raise ConfigError(f"{path} [{where}]: {e}") from None
 
 
@@ -132,18 +131,10 @@ def run(args) -> int:
         if root is None:
             print("anyvisloc sweep: give SCENES or scenes: in the grid file", file=sys.stderr)
             return 2
-        scenes = collect_sample_paths(root, args.limit)
-        if not any(p for _, p in scenes):
-            print(f"anyvisloc sweep: no samples under {root}", file=sys.stderr)
+        out = evaluate_samples('anyvisloc sweep', root, specs, args, opts, compare=True)
+        if out is None:
             return 2
-        out = default_out(args)
-        pool = open_pool(args)
-        try:
-            evaluate_runs(specs, scenes, out, opts, pool, progress=not args.no_progress, compare=True)
-        finally:
-            if pool is not None:
-                pool.shutdown()
-    except (AnyVisLocError, config.ConfigError) as e:  # config.ConfigError until config.py takes errors.ConfigError
+    except AnyVisLocError as e:
         print(f"anyvisloc sweep: {e}", file=sys.stderr)
         return 2
     print(f"report: {out} ({len(specs)} runs; compare.md, compare.csv)")
