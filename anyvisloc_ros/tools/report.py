@@ -120,8 +120,14 @@ class SampleRecord:
     cov_yy: float = float('nan')
     dsm_cell_m: float = float('nan')
     query_gsd_m: float = float('nan')   # one camera pixel's ground footprint at the inliers' depth
+    attitude_error_deg: float = float('nan')   # PnP against the prior camera attitude (the gate's value)
     hard_cases: str | None = None   # the view's hard cases, '+'-joined (tools/integrity.py); None: not known
     timings_ms: dict = field(default_factory=dict)
+
+
+def _gate_value(res: Result, key: str) -> float:
+    v = res.gates.get(key)
+    return float('nan') if v is None else float(v)
 
 
 def score_sample(sample: Sample, res: Result, loc: Localizer, refmap: ReferenceMap) -> SampleRecord:
@@ -146,6 +152,7 @@ def score_sample(sample: Sample, res: Result, loc: Localizer, refmap: ReferenceM
         n_inliers=res.n_inliers, n_matches=res.n_matches, reproj_rms=res.reproj_rms, sigma_xy_m=res.sigma_xy,
         mahalanobis2=m2, level=res.level, view_gsd_m=res.view_gsd_m, dsm_cell_m=refmap.dsm_cell_m,
         query_gsd_m=res.query_gsd_m,
+        attitude_error_deg=_gate_value(res, 'attitude_error_deg'),
         timings_ms=dict(res.timings_ms))
     if res.covariance is not None:
         rec.cov_xx, rec.cov_xy, rec.cov_yy = (float(res.covariance[i, j]) for i, j in ((0, 0), (0, 1), (1, 1)))
