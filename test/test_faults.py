@@ -238,7 +238,10 @@ def test_frames_before_any_gallery(rig):
                                          == 'no_gallery=2'), 10, 'the NO_FIXes counted as no_gallery', procs)
     assert fq.level == DiagnosticStatus.WARN
     g = player.diag(f'{node}: gallery')
-    assert g.level == DiagnosticStatus.WARN and g.message == 'waiting for the gallery'
+    # No gallery yet: WARN while waiting, STALE once no publisher has shown up for lost_after_s
+    # (a loaded machine crossed that while the frames were answered; CI saw it once).
+    assert (g.level, g.message) in {(DiagnosticStatus.WARN, 'waiting for the gallery'),
+                                    (DiagnosticStatus.STALE, 'no gallery publisher')}, (g.level, g.message)
     assert 'no_gallery: no usable gallery: waiting (no gallery received yet)' in loc.log()
     loc.stop()
 
