@@ -190,7 +190,7 @@ def test_mnn_recovers_a_permutation_and_drops_non_mutual():
     assert strict.idx.tolist() == [[0, 0]]
 
 
-def test_batched_mnn_equals_one_matcher_call_per_block():
+def test_batched_mnn_equals_mutual_nearest_on_each_block():
     rng = np.random.default_rng(3)
     q = rng.normal(size=(300, 64)).astype(np.float32)
     q /= np.linalg.norm(q, axis=1, keepdims=True)
@@ -202,17 +202,34 @@ def test_batched_mnn_equals_one_matcher_call_per_block():
         b /= np.maximum(np.linalg.norm(b, axis=1, keepdims=True), 1e-9)
         blocks.append(b.astype(np.float16))
     got = F.mutual_nearest_batch(q, blocks)
+    for b, (idx, s) in zip(blocks, got):
+        b32 = b.astype(np.float32)
+        want, want_s = F.mutual_nearest(q @ b32.T)     # the plain two-way arg-max on one block
+        assert np.array_equal(idx, want)
+        np.testing.assert_allclose(s, want_s, rtol=1e-5)
+    assert len(got[0][0]) >= 150 and len(got[3][0]) >= 150 and len(got[2][0]) == 0
+    assert np.array_equal(got[3][0][:150], np.stack([np.arange(150)] * 2, axis=1))
+    # chunked (a bound of one block's rows per product) gives the same pairs
+    for (a, _), (b, _) in zip(F.mutual_nearest_batch(q, blocks, max_cells=300 * 300), got):
+        assert np.array_equal(a, b)
+    assert F.mutual_nearest_batch(q[:0], blocks)[0][0].shape == (0, 2)
+    # the matcher's batched call is the same as one call per block
     m = F.MnnMatcher()
     fq = Features(np.zeros((300, 2)), np.zeros(300), q, (64, 64), 'x')
-    for b, idx in zip(blocks, got):
-        fb = Features(np.zeros((len(b), 2)), np.zeros(len(b)), b, (64, 64), 'x')
-        want = m.match(fq, fb).idx
-        assert np.array_equal(idx, want)
-    assert len(got[0]) >= 150 and len(got[3]) >= 150 and len(got[2]) == 0
-    # chunked (bounded memory) gives the same pairs
-    for a, b in zip(F.mutual_nearest_batch(q, blocks, chunk=3), got):
-        assert np.array_equal(a, b)
-    assert F.mutual_nearest_batch(q[:0], blocks)[0].shape == (0, 2)
+    fbs = [Features(np.zeros((len(b), 2)), np.zeros(len(b)), b, (64, 64), 'x') for b in blocks]
+    for many, fb in zip(m.match_many(fq, fbs), fbs):
+        assert np.array_equal(many.idx, m.match(fq, fb).idx)
+
+
+def test_batched_mnn_ties_keep_the_first_block_keypoint():
+    q = np.eye(4, dtype=np.float32)
+    b = np.array([[0, 1, 0, 0], [1, 0, 0, 0], [1, 0, 0, 0], [0, 0, 0, 1]], dtype=np.float32)
+    (idx, s), = F.mutual_nearest_batch(q, [b])
+    want, _ = F.mutual_nearest(q @ b.T)
+    assert idx.tolist() == want.tolist() == [[0, 1], [1, 0], [3, 3]]
+    # min_similarity drops the weak pairs
+    (idx, _), = F.mutual_nearest_batch(q, [0.5 * b], min_similarity=0.6)
+    assert len(idx) == 0
 
 
 def test_mnn_is_fast_enough_shape_wise_on_4k():

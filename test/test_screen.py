@@ -79,7 +79,8 @@ def setting():
 
 def test_correspondences_lift_the_matches_onto_the_dsm(setting):
     q, t, desc, refmap, view, offset = setting
-    c = screen.correspondences(MnnMatcher(), _features(q, desc), view, _features(t, desc), GRID, refmap,
+    fq, ft = _features(q, desc), _features(t, desc)
+    c = screen.correspondences(MnnMatcher().match(fq, ft), fq, view, ft, GRID, refmap,
                                LocalizerConfig())
     assert c.n_matches == 60 and c.n_agree >= 58
     XY = GRID.pixel_to_map(t)
@@ -97,8 +98,9 @@ def test_correspondences_of_a_disagreeing_tile_are_empty(setting):
     q, _, desc, refmap, view, _ = setting
     t = np.random.default_rng(8).uniform(0.0, TILE_PX - 1.0, (60, 2))
     feats, tile = _features(q, desc), _features(t, desc)
-    c = screen.correspondences(MnnMatcher(), feats, view, tile, GRID, refmap, LocalizerConfig())
+    c = screen.correspondences(MnnMatcher().match(feats, tile), feats, view, tile, GRID, refmap, LocalizerConfig())
     assert c.n_matches == 60 and 0 <= c.n_agree < 17 and len(c.uv) == 0 and c.xyz.shape == (0, 3)
     # without the 2D check every match with a height goes to PnP
-    c = screen.correspondences(MnnMatcher(), feats, view, tile, GRID, refmap, LocalizerConfig(verify_2d=False))
+    c = screen.correspondences(MnnMatcher().match(feats, tile), feats, view, tile, GRID, refmap,
+                               LocalizerConfig(verify_2d=False))
     assert c.n_agree == -1 and len(c.uv) == int(np.isfinite(refmap.dsm_height(GRID.pixel_to_map(t))).sum()) > 0

@@ -19,7 +19,7 @@ from anyvisloc_ros.config import LocalizerConfig
 from anyvisloc_ros.core import gates, pnp, query, screen
 from anyvisloc_ros.core.camera import Camera
 from anyvisloc_ros.core.covariance import fix_covariance, query_gsd_m
-from anyvisloc_ros.core.features import Extractor, Features, Matcher, validate_image
+from anyvisloc_ros.core.features import Extractor, Features, Matcher, match_each, validate_image
 from anyvisloc_ros.core.gallery import Gallery, read_tile
 from anyvisloc_ros.core.query import Hypothesis
 from anyvisloc_ros.core.rectify import QueryGeometryError
@@ -191,7 +191,8 @@ class Localizer:
             img, grid = self.refmap.read_ortho_region(xmin, ymin, xmax, ymax, gsd)
             feats = self.extractor.extract(img)
             timer.lap('extract')
-            corr = screen.correspondences(self.matcher, hy.feats, hy.view, feats, grid, self.refmap, self.cfg)
+            corr = screen.correspondences(self.matcher.match(hy.feats, feats), hy.feats, hy.view, feats, grid,
+                                          self.refmap, self.cfg)
             timer.lap('match')
             cand = Candidate(tile_id=-1, rank=0, similarity=float('nan'), hypothesis=k, n_matches=corr.n_matches)
             self._solve(cand, corr, camera)
@@ -223,16 +224,17 @@ class Localizer:
             if n_screen:
                 ranks = screen.shortlist_order(hy.feats, self.gallery, ranked[:n_screen], cfg.shortlist_keypoints)
                 timer.lap('screen')
-            for r in ranks[:n_take]:
+            take = [int(r) for r in ranks[:n_take]]
+            tfs = [self._tile_features(int(ranked[r])) for r in take]
+            timer.lap('tile_features')
+            # One batched product for all of them (docs/design.md, Matching).
+            for r, tf, m in zip(take, tfs, match_each(self.matcher, hy.feats, tfs)):
                 tid = int(ranked[r])
-                tf = self._tile_features(tid)
-                timer.lap('tile_features')
-                corr = screen.correspondences(self.matcher, hy.feats, hy.view, tf, self.gallery.tile_grid(tid),
-                                              self.refmap, cfg)
-                timer.lap('match')
-                cand = Candidate(tile_id=tid, rank=int(r), similarity=float(sim[r]), hypothesis=k,
+                corr = screen.correspondences(m, hy.feats, hy.view, tf, self.gallery.tile_grid(tid), self.refmap, cfg)
+                cand = Candidate(tile_id=tid, rank=r, similarity=float(sim[r]), hypothesis=k,
                                  n_matches=corr.n_matches, n_agree=corr.n_agree)
                 pending.append((cand, corr))
+            timer.lap('match')
         best_agree = max((c.n_agree for c, _ in pending), default=-1)
         for cand, corr in pending:
             if screen.worth_solving(cand.n_agree, best_agree, cfg.gates.ambiguity_ratio):
@@ -295,7 +297,8 @@ class Localizer:
     def _refine(self, cands: list[Candidate], hyps: list[Hypothesis], camera: Camera):
         for cand in cands:
             hy = hyps[cand.hypothesis]
-            corr = screen.correspondences(self.refine_matcher, hy.feats, hy.view, self._tile_features(cand.tile_id),
+            tf = self._tile_features(cand.tile_id)
+            corr = screen.correspondences(self.refine_matcher.match(hy.feats, tf), hy.feats, hy.view, tf,
                                           self.gallery.tile_grid(cand.tile_id), self.refmap, self.cfg)
             trial = Candidate(tile_id=cand.tile_id, rank=cand.rank, similarity=cand.similarity,
                               hypothesis=cand.hypothesis, n_matches=corr.n_matches)

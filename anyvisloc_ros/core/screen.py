@@ -13,7 +13,7 @@ import cv2
 import numpy as np
 
 from anyvisloc_ros.config import LocalizerConfig
-from anyvisloc_ros.core.features import Features, Matcher, mutual_nearest_batch
+from anyvisloc_ros.core.features import Features, Matches, mutual_nearest_batch
 from anyvisloc_ros.core.gallery import Gallery
 from anyvisloc_ros.core.rectify import QueryView
 from anyvisloc_ros.core.refmap import RasterGrid, ReferenceMap
@@ -72,7 +72,7 @@ def shortlist_order(feats: Features, gallery: Gallery, tile_ids: np.ndarray, n_k
     tiles = [gallery.tile_features(int(t), limit=n_keypoints) for t in tile_ids]
     pairs = mutual_nearest_batch(qf.descriptors, [tf.descriptors for tf in tiles])
     score = np.zeros(len(tile_ids), dtype=np.int64)
-    for i, (tf, idx) in enumerate(zip(tiles, pairs)):
+    for i, (tf, (idx, _)) in enumerate(zip(tiles, pairs)):
         if len(idx) >= 3:
             score[i] = agreement_2d(qf.keypoints[idx[:, 0]], tf.keypoints[idx[:, 1]], tf.image_size[0])
     return np.argsort(-score, kind='stable')
@@ -85,12 +85,11 @@ def worth_solving(n_agree: int, best_agree: int, ambiguity_ratio: float) -> bool
     return not (best_agree > 0 and 0 <= n_agree < 0.5 * ambiguity_ratio * best_agree)
 
 
-def correspondences(matcher: Matcher, feats: Features, view: QueryView, tile_feats: Features, grid: RasterGrid,
+def correspondences(m: Matches, feats: Features, view: QueryView, tile_feats: Features, grid: RasterGrid,
                     refmap: ReferenceMap, cfg: LocalizerConfig) -> Correspondences:
-    """Match the view's features to a map image's and lift the matches onto the DSM.  With the 2D
+    """Lift the matches ``m`` of the view's features to a map image's onto the DSM.  With the 2D
     check on, a candidate below :func:`min_agreement` gets no correspondences."""
     none = (np.zeros((0, 2)), np.zeros((0, 3)))
-    m = matcher.match(feats, tile_feats)
     if len(m) == 0:
         return Correspondences(*none, n_matches=0)
     q_xy, t_xy = m.points(feats, tile_feats)

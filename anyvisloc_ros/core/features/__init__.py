@@ -17,7 +17,7 @@ from anyvisloc_ros.core.features.classical import OrbExtractor, SiftExtractor
 from anyvisloc_ros.core.features.image import (PREPROCESSING, Prepared, bucket_side, prepare, resize_for, to_tensor,
                                                validate_image)
 from anyvisloc_ros.core.features.matchers import (HammingMatcher, MnnMatcher, RatioMatcher, check_pair,
-                                                  mutual_nearest, mutual_nearest_batch)
+                                                  match_each, mutual_nearest, mutual_nearest_batch)
 from anyvisloc_ros.core.features.onnx import OnnxExtractor, OnnxLightGlueMatcher
 from anyvisloc_ros.core.features.registry import create_extractor, create_matcher
 from anyvisloc_ros.core.features.types import (DEFAULT_BUCKETS, MIN_IMAGE_SIDE, Extractor, FeatureConfig, Features,
@@ -28,6 +28,6 @@ __all__ = [
     'Extractor', 'FeatureConfig', 'Features', 'Matcher', 'Matches', 'Prepared',
     'HammingMatcher', 'MnnMatcher', 'OnnxExtractor', 'OnnxLightGlueMatcher', 'OrbExtractor', 'RatioMatcher',
     'SiftExtractor',
-    'bucket_side', 'check_pair', 'create_extractor', 'create_matcher', 'mutual_nearest', 'mutual_nearest_batch',
-    'prepare', 'resize_for', 'to_tensor', 'validate_image',
+    'bucket_side', 'check_pair', 'create_extractor', 'create_matcher', 'match_each', 'mutual_nearest',
+    'mutual_nearest_batch', 'prepare', 'resize_for', 'to_tensor', 'validate_image',
 ]

@@ -3,6 +3,7 @@ SIFT) and the Hamming cross-check (``hamming``, ORB); and the mutual-nearest hel
 with the ONNX LightGlue family and the localizer's shortlist screen."""
 from __future__ import annotations
 
+import threading
 from collections.abc import Sequence
 
 import cv2
@@ -44,39 +45,75 @@ def mutual_nearest(sim: np.ndarray, min_similarity: float | None = None,
     return np.stack([i[mutual], nn01[mutual]], axis=1).astype(np.int64), s[mutual].astype(np.float32)
 
 
-def mutual_nearest_batch(q: np.ndarray, blocks: Sequence[np.ndarray],
-                         min_similarity: float | None = None, chunk: int = 64) -> list[np.ndarray]:
+#: Bound on the similarity matrix of one :func:`mutual_nearest_batch` product (float32 cells):
+#: 16 Mi cells = 64 MiB, e.g. 2048 query keypoints against eight tiles of 1024.
+MAX_SIMILARITY_CELLS = 1 << 24
+
+_workspace = threading.local()
+
+
+def _similarity_buffer(rows: int, cols: int) -> np.ndarray:
+    """A reused (rows, cols) float32 buffer.  A fresh matrix of tens of MB is a fresh mmap, and its
+    page faults cost more than the product itself (measured in docs/benchmarks.md, Profile of the
+    fast preset); one buffer per thread, grown to the largest chunk, avoids them."""
+    buf = getattr(_workspace, 'buf', None)
+    if buf is None or buf.size < rows * cols:
+        buf = _workspace.buf = np.empty(rows * cols, dtype=np.float32)
+    return buf[:rows * cols].reshape(rows, cols)
+
+
+def mutual_nearest_batch(q: np.ndarray, blocks: Sequence[np.ndarray], min_similarity: float | None = None,
+                         max_cells: int = MAX_SIMILARITY_CELLS) -> list[tuple[np.ndarray, np.ndarray]]:
     """Mutual nearest neighbours of one float descriptor set (Nq, D) against each of ``blocks``.
 
-    One matrix product covers ``chunk`` blocks at once (the blocks are zero-padded to one length;
-    a padding column has similarity 0 and is dropped if it wins), which is several times faster
-    than a product pair per block when screening many gallery tiles; the chunks bound the
-    similarity matrix (16 MB for 256 x 64 x 256).  Returns one (M, 2) index array per block.
+    Returns one (idx (M, 2), similarities (M,)) per block, ordered by query index, the same pairs
+    as :func:`mutual_nearest` on each block alone (exact float ties aside).  The blocks are stacked and one product
+    ``blocks @ q.T`` serves them all: its rows are the block keypoints, so both arg-max
+    directions are cheap (a row arg-max for the block side, a per-block column max for the query
+    side) and no transposed copy is made.  Chunks of blocks keep the matrix within ``max_cells``.
     """
-    if len(blocks) > chunk:
-        return [m for i in range(0, len(blocks), chunk)
-                for m in mutual_nearest_batch(q, blocks[i:i + chunk], min_similarity, chunk)]
     q = np.ascontiguousarray(q, dtype=np.float32)
-    n = max((len(b) for b in blocks), default=0)
-    if not len(q) or n == 0:
-        return [np.zeros((0, 2), np.int64) for _ in blocks]
-    t = np.zeros((len(blocks), n, q.shape[1]), dtype=np.float32)
-    valid = np.zeros((len(blocks), n), dtype=bool)
-    for i, b in enumerate(blocks):
-        t[i, :len(b)] = b
-        valid[i, :len(b)] = True
-    sim = q @ t.reshape(-1, q.shape[1]).T                        # (Nq, B * n)
-    nn_t = sim.argmax(axis=0).reshape(len(blocks), n)            # (B, n)
-    sim = sim.reshape(len(q), len(blocks), n)
-    nn_q = sim.argmax(axis=2)                                    # (Nq, B)
-    iq = np.arange(len(q))
-    out = []
-    for i in range(len(blocks)):
-        j = nn_q[:, i]
-        keep = valid[i, j] & (nn_t[i, j] == iq)
+    out: list[tuple[np.ndarray, np.ndarray]] = []
+    chunk: list[np.ndarray] = []
+    rows = 0
+    for b in blocks:
+        if chunk and (rows + len(b)) * len(q) > max_cells:
+            out += _mnn_chunk(q, chunk, min_similarity)
+            chunk, rows = [], 0
+        chunk.append(b)
+        rows += len(b)
+    return out + _mnn_chunk(q, chunk, min_similarity) if chunk else out
+
+
+def _mnn_chunk(q: np.ndarray, blocks: list[np.ndarray], min_similarity: float | None):
+    empty = (np.zeros((0, 2), np.int64), np.zeros(0, np.float32))
+    sizes = [len(b) for b in blocks]
+    if not len(q) or not sum(sizes):
+        return [empty for _ in blocks]
+    T = np.concatenate(blocks, axis=0) if len(blocks) > 1 else blocks[0]
+    S = _similarity_buffer(len(T), len(q))
+    np.matmul(np.asarray(T, dtype=np.float32), q.T, out=S)
+    nn_q_of_t = S.argmax(axis=1)
+    out, a = [], 0
+    for n in sizes:
+        if n == 0:
+            out.append(empty)
+            continue
+        blk, nn = S[a:a + n], nn_q_of_t[a:a + n]
+        s = blk[np.arange(n), nn]
+        # A block keypoint is its query keypoint's nearest when it reaches the column's maximum.
+        ok = s >= blk.max(axis=0)[nn]
         if min_similarity is not None:
-            keep &= sim[iq, i, j] > min_similarity
-        out.append(np.stack([iq[keep], j[keep]], axis=1).astype(np.int64))
+            ok &= s > min_similarity
+        j = np.flatnonzero(ok)
+        i = nn[j]
+        order = np.lexsort((j, i))
+        i, j = i[order], j[order]
+        first = np.ones(len(i), dtype=bool)
+        first[1:] = i[1:] != i[:-1]       # a tie keeps the first block keypoint, as an arg-max does
+        i, j = i[first], j[first]
+        out.append((np.stack([i, j], axis=1).astype(np.int64), s[j].astype(np.float32)))
+        a += n
     return out
 
 
@@ -89,13 +126,15 @@ class MnnMatcher:
         self.cfg = cfg or FeatureConfig()
 
     def match(self, a: Features, b: Features) -> Matches:
-        check_pair(self.name, a, b)
-        if not len(a) or not len(b):
-            return Matches.empty()
-        sim = a.descriptors @ b.descriptors.T
-        sim_t = b.descriptors @ a.descriptors.T
-        idx, s = mutual_nearest(sim, self.cfg.min_similarity if self.cfg.min_similarity > 0 else None, sim_t)
-        return Matches(idx, s)
+        return self.match_many(a, [b])[0]
+
+    def match_many(self, a: Features, bs: Sequence[Features]) -> list[Matches]:
+        """``match`` against each of ``bs`` in one batched product (the localizer's top-N)."""
+        for b in bs:
+            check_pair(self.name, a, b)
+        thr = self.cfg.min_similarity if self.cfg.min_similarity > 0 else None
+        pairs = mutual_nearest_batch(a.descriptors, [b.descriptors for b in bs], thr)
+        return [Matches(idx, s) for idx, s in pairs]
 
 
 def _two_nearest(sim: np.ndarray, axis: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -173,3 +212,10 @@ class HammingMatcher:
         if not pairs:
             return Matches.empty()
         return Matches(np.array(pairs), np.array(scores))
+
+
+def match_each(matcher, a: Features, bs: Sequence[Features]) -> list[Matches]:
+    """``matcher.match(a, b)`` for each of ``bs``; batched where the matcher can (MNN)."""
+    if isinstance(matcher, MnnMatcher):
+        return matcher.match_many(a, bs)
+    return [matcher.match(a, b) for b in bs]
