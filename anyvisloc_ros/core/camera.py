@@ -174,6 +174,9 @@ class Camera:
         return rays / np.linalg.norm(rays, axis=1, keepdims=True)
 
 
+_I3 = np.eye(3)
+
+
 @dataclass(frozen=True)
 class Pose:
     """Camera pose in the map frame: ``X_map = R @ X_cam + C``."""
@@ -186,7 +189,8 @@ class Pose:
         C = np.asarray(self.C, dtype=np.float64).reshape(3)
         if R.shape != (3, 3) or not np.all(np.isfinite(R)) or not np.all(np.isfinite(C)):
             raise ValueError("pose must have a finite 3x3 rotation and a finite centre")
-        if abs(np.linalg.det(R) - 1.0) > 1e-4 or not np.allclose(R.T @ R, np.eye(3), atol=1e-4):
+        # plain array arithmetic: a pose is built tens of times per frame, np.allclose costs 10x more
+        if abs(np.linalg.det(R) - 1.0) > 1e-4 or np.abs(R.T @ R - _I3).max() > 1e-4:
             raise ValueError(f"pose rotation is not a proper rotation (det = {np.linalg.det(R):.6f})")
         object.__setattr__(self, 'R', R)
         object.__setattr__(self, 'C', C)

@@ -69,12 +69,17 @@ def shortlist_order(feats: Features, gallery: Gallery, tile_ids: np.ndarray, n_k
     2D similarity on MNN matches of the strongest keypoints (about 0.5 ms a tile) find it
     there.  Ties keep the retrieval order."""
     qf = feats.top(n_keypoints)
-    tiles = [gallery.tile_features(int(t), limit=n_keypoints) for t in tile_ids]
-    pairs = mutual_nearest_batch(qf.descriptors, [tf.descriptors for tf in tiles])
+    # Slices of the cache's arrays, not Features: building and checking a hundred of those per
+    # frame cost as much as the screen's matching (docs/design.md, Shortlist screen).
+    tile_ids = np.asarray(tile_ids, dtype=np.int64)
+    start = gallery.kp_offsets[tile_ids].astype(np.int64)
+    stop = np.minimum(gallery.kp_offsets[tile_ids + 1].astype(np.int64), start + n_keypoints)
+    pairs = mutual_nearest_batch(qf.descriptors, [gallery.local_desc[a:b] for a, b in zip(start, stop)])
     score = np.zeros(len(tile_ids), dtype=np.int64)
-    for i, (tf, (idx, _)) in enumerate(zip(tiles, pairs)):
+    for i, (t, a, (idx, _)) in enumerate(zip(tile_ids, start, pairs)):
         if len(idx) >= 3:
-            score[i] = agreement_2d(qf.keypoints[idx[:, 0]], tf.keypoints[idx[:, 1]], tf.image_size[0])
+            px = gallery.levels[int(gallery.level_of[t])].tile_px
+            score[i] = agreement_2d(qf.keypoints[idx[:, 0]], gallery.keypoints[a + idx[:, 1]], px)
     return np.argsort(-score, kind='stable')
 
 

@@ -75,46 +75,47 @@ def mutual_nearest_batch(q: np.ndarray, blocks: Sequence[np.ndarray], min_simila
     q = np.ascontiguousarray(q, dtype=np.float32)
     out: list[tuple[np.ndarray, np.ndarray]] = []
     chunk: list[np.ndarray] = []
-    rows = 0
+    longest = 0
     for b in blocks:
-        if chunk and (rows + len(b)) * len(q) > max_cells:
+        if chunk and (len(chunk) + 1) * max(longest, len(b)) * len(q) > max_cells:
             out += _mnn_chunk(q, chunk, min_similarity)
-            chunk, rows = [], 0
+            chunk, longest = [], 0
         chunk.append(b)
-        rows += len(b)
+        longest = max(longest, len(b))
     return out + _mnn_chunk(q, chunk, min_similarity) if chunk else out
 
 
 def _mnn_chunk(q: np.ndarray, blocks: list[np.ndarray], min_similarity: float | None):
-    empty = (np.zeros((0, 2), np.int64), np.zeros(0, np.float32))
-    sizes = [len(b) for b in blocks]
-    if not len(q) or not sum(sizes):
-        return [empty for _ in blocks]
-    T = np.concatenate(blocks, axis=0) if len(blocks) > 1 else blocks[0]
-    S = _similarity_buffer(len(T), len(q))
-    np.matmul(np.asarray(T, dtype=np.float32), q.T, out=S)
-    nn_q_of_t = S.argmax(axis=1)
-    out, a = [], 0
-    for n in sizes:
-        if n == 0:
-            out.append(empty)
-            continue
-        blk, nn = S[a:a + n], nn_q_of_t[a:a + n]
-        s = blk[np.arange(n), nn]
-        # A block keypoint is its query keypoint's nearest when it reaches the column's maximum.
-        ok = s >= blk.max(axis=0)[nn]
-        if min_similarity is not None:
-            ok &= s > min_similarity
-        j = np.flatnonzero(ok)
-        i = nn[j]
-        order = np.lexsort((j, i))
-        i, j = i[order], j[order]
-        first = np.ones(len(i), dtype=bool)
-        first[1:] = i[1:] != i[:-1]       # a tie keeps the first block keypoint, as an arg-max does
-        i, j = i[first], j[first]
-        out.append((np.stack([i, j], axis=1).astype(np.int64), s[j].astype(np.float32)))
-        a += n
-    return out
+    sizes = np.array([len(b) for b in blocks], dtype=np.int64)
+    n = int(sizes.max(initial=0))
+    if not len(q) or n == 0:
+        return [(np.zeros((0, 2), np.int64), np.zeros(0, np.float32)) for _ in blocks]
+    # Blocks padded to one length, so every step below is one vectorized pass over the chunk.
+    T = np.zeros((len(blocks), n, q.shape[1]), dtype=np.float32)
+    valid = np.arange(n)[None, :] < sizes[:, None]
+    for k, b in enumerate(blocks):
+        T[k, :len(b)] = b
+    S = _similarity_buffer(len(blocks) * n, len(q))
+    np.matmul(T.reshape(-1, q.shape[1]), q.T, out=S)
+    S[~valid.ravel()] = -np.inf                          # a padding row is nobody's nearest
+    nn = S.argmax(axis=1)                                # each block keypoint's nearest query keypoint
+    s = np.take_along_axis(S, nn[:, None], axis=1)[:, 0]
+    col_max = S.reshape(len(blocks), n, len(q)).max(axis=1)   # each query keypoint's best, per block
+    block = np.repeat(np.arange(len(blocks)), n)
+    # A block keypoint is its query keypoint's nearest when it reaches that column's maximum.
+    ok = valid.ravel() & (s >= col_max[block, nn])
+    if min_similarity is not None:
+        ok &= s > min_similarity
+    r = np.flatnonzero(ok)
+    blk, i, j = block[r], nn[r], r - block[r] * n
+    order = np.lexsort((j, i, blk))
+    blk, i, j, sim = blk[order], i[order], j[order], s[r][order]
+    first = np.ones(len(i), dtype=bool)
+    first[1:] = (i[1:] != i[:-1]) | (blk[1:] != blk[:-1])     # a tie keeps the first, as an arg-max does
+    blk, i, j, sim = blk[first], i[first], j[first], sim[first]
+    cut = np.searchsorted(blk, np.arange(len(blocks) + 1))
+    return [(np.stack([i[a:b], j[a:b]], axis=1).astype(np.int64), sim[a:b].astype(np.float32))
+            for a, b in zip(cut[:-1], cut[1:])]
 
 
 class MnnMatcher:
