@@ -115,6 +115,9 @@ class LocalizerConfig:
     search_radius_m: float = _f(0.0, "With a position prior, search tiles within this radius (0 = from its sigma).",
                                 lo=0.0)
     verify_2d: bool = _f(True, "rectify: skip PnP for candidates whose matches agree on no 2D similarity.")
+    solve_overlapping: bool = _f(True, "PnP on every candidate worth it, also on one whose tile overlaps a "
+                                 "better-agreeing candidate's that already has a pose (false: skip it; the "
+                                 "ambiguity gate ignores such a rival anyway).")
     pnp: str = _f('p3p', "Minimal solver inside RANSAC.", choices=('p3p', 'ap3p', 'epnp'))
     ransac_reproj_px: float = _f(8.0, "RANSAC reprojection threshold, raw pixels (paper: 8).", lo=0.1)
     ransac_iterations: int = _f(2000, "RANSAC iterations (paper: 2000).", lo=10)

@@ -236,9 +236,15 @@ class Localizer:
                 pending.append((cand, corr))
             timer.lap('match')
         best_agree = max((c.n_agree for c, _ in pending), default=-1)
-        for cand, corr in pending:
-            if screen.worth_solving(cand.n_agree, best_agree, cfg.gates.ambiguity_ratio):
-                self._solve(cand, corr, camera)
+        posed: list[int] = []
+        for cand, corr in sorted(pending, key=lambda p: -p[0].n_agree):
+            if not screen.worth_solving(cand.n_agree, best_agree, cfg.gates.ambiguity_ratio):
+                continue
+            if not cfg.solve_overlapping and any(self._overlap(cand.tile_id, t) for t in posed):
+                continue
+            self._solve(cand, corr, camera)
+            if cand.n_inliers >= cfg.gates.min_inliers:
+                posed.append(cand.tile_id)
         timer.lap('pnp')
         return [c for c, _ in pending], retrieved
 
@@ -254,6 +260,11 @@ class Localizer:
                 sig = math.sqrt(max(np.linalg.eigvalsh(np.asarray(prior.position_cov)).max(), 0.0))
             radius = 3.0 * sig + self.gallery.levels[level].size_m
         return self.gallery.tiles_near(centre, radius, level=level)
+
+    def _overlap(self, a: int, b: int) -> bool:
+        """Tiles whose centres are within a tile size: the same place, for the ambiguity gate too."""
+        g = self.gallery
+        return float(np.linalg.norm(g.centres[a] - g.centres[b])) <= g.levels[int(g.level_of[a])].size_m
 
     def _tile_features(self, tile_id: int) -> Features:
         if self._use_cached:
