@@ -38,6 +38,8 @@ class ModelsConfig:
     provider: str = _f('cpu', "onnxruntime execution provider; falls back to cpu with a warning when missing.",
                        choices=('cpu', 'cuda', 'tensorrt'))
     threads: int = _f(0, "onnxruntime intra-op threads (0 = onnxruntime's default).", lo=0)
+    spin: bool = _f(False, "Let onnxruntime's CPU threads busy-wait between runs (onnxruntime's default). Off: "
+                    "the matching that runs between the models gets the cores (docs/benchmarks.md).")
 
 
 @dataclass
@@ -153,7 +155,7 @@ class Config:
 #: Documented presets: 'fast' meets the latency targets, 'accurate' the accuracy ones.
 PRESETS: dict[str, dict] = {
     'fast': {'localizer': {'extractor': 'xfeat', 'matcher': 'mnn', 'top_k': 2048, 'query_max_px': 640,
-                           'top_n': 5, 'shortlist': 100}},
+                           'top_n': 5, 'shortlist': 100, 'solve_overlapping': False}},
     # The screen covers the whole tile level (up to 2000 tiles): about 1 s more at low altitude.
     'accurate': {'localizer': {'extractor': 'xfeat', 'matcher': 'mnn', 'refine_matcher': 'lighterglue',
                                'refine_top': 2, 'top_k': 2048, 'query_max_px': 640, 'top_n': 10,

@@ -103,6 +103,8 @@
     models.provider: cpu
     # onnxruntime intra-op threads (0 = onnxruntime's default).
     models.threads: 0
+    # Let onnxruntime's CPU threads busy-wait between runs (off: the matching between the models gets the cores).
+    models.spin: false
     # Global descriptor: a manifest 'global' model name, or 'vlad'.
     gallery.descriptor: effnet_lite0_gem
     # Lowest flight height above ground the tiling must cover.
@@ -157,6 +159,8 @@
     localizer.search_radius_m: 0.0
     # rectify: skip PnP for candidates whose matches agree on no 2D similarity.
     localizer.verify_2d: true
+    # PnP also on a candidate whose tile overlaps a better-agreeing candidate's that already has a pose.
+    localizer.solve_overlapping: true
     # Minimal solver inside RANSAC.
     localizer.pnp: p3p
     # RANSAC reprojection threshold, raw pixels (paper: 8).

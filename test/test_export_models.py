@@ -98,6 +98,17 @@ def test_extractors_run_on_cpu(specs, name):
     _extract(model, textured(256, 320))
 
 
+@pytest.mark.parametrize('spin', [False, True])
+def test_spin_setting_reaches_the_session_and_changes_no_output(specs, spin):
+    img = textured(256, 320)
+    model = om.OnnxModel(specs['xfeat_2048'], threads=2, spin=spin)
+    entry = model.session.get_session_options().get_session_config_entry('session.intra_op.allow_spinning')
+    assert entry == ('1' if spin else '0')
+    other = om.OnnxModel(specs['xfeat_2048'], threads=2, spin=not spin)
+    a, b = _extract(model, img), _extract(other, img)
+    np.testing.assert_array_equal(a['keypoints'], b['keypoints'])
+
+
 @pytest.mark.parametrize('name', ['lighterglue', 'aliked_lightglue'])
 def test_matchers_find_the_shift_between_two_views(specs, name):
     """Real extractor + matcher on a shifted copy: mutual matches must carry the shift."""

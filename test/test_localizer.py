@@ -49,6 +49,31 @@ def test_topn_with_position_prior(scene, view):
     assert len(res.candidates) <= 5 and res.retrieved
 
 
+def test_overlapping_candidates_get_one_pnp(scene):
+    """solve_overlapping=False: once a candidate has a pose, the tiles overlapping it get no PnP
+    (the ambiguity gate ignores them), and the fix is still right."""
+    x, y, agl, tilt, yaw = VIEWS[0]
+    pose = scene.pose((x, y), agl, tilt, yaw)
+    frame, prior = scene.frame(pose), prior_for(pose, agl, sigma_m=15.0)
+    every = scene.localizer(strategy='topn', top_n=5, search_radius_m=150.0).localize(frame, prior)
+    fewer = scene.localizer(strategy='topn', top_n=5, search_radius_m=150.0,
+                            solve_overlapping=False).localize(frame, prior)
+    check_fix(every, pose, 'every candidate solved')
+    check_fix(fewer, pose, 'overlapping ones skipped')
+    g = scene.gallery
+
+    def overlap(a, b):
+        return np.linalg.norm(g.centres[a.tile_id] - g.centres[b.tile_id]) <= g.levels[int(g.level_of[a.tile_id])].size_m
+
+    posed_every = [c for c in every.candidates if c.pose is not None]
+    posed_fewer = [c for c in fewer.candidates if c.pose is not None]
+    assert sum(overlap(a, b) for i, a in enumerate(posed_every) for b in posed_every[i + 1:]) >= 1
+    assert not any(overlap(a, b) for i, a in enumerate(posed_fewer) for b in posed_fewer[i + 1:])
+    assert len(posed_fewer) < len(posed_every)
+    # the posed one is the best-agreeing candidate
+    assert posed_fewer[0].n_agree == max(c.n_agree for c in fewer.candidates)
+
+
 class _FixedQuery:
     """A global descriptor whose every query is [1, 0]: with the gallery descriptors below, the
     retrieval ranks tiles by their distance from the truth, farthest first."""

@@ -285,13 +285,16 @@ def resolve_providers(provider: str, name: str = '') -> list[str]:
 class OnnxModel:
     """One verified onnxruntime session for a manifest entry."""
 
-    def __init__(self, spec: ModelSpec, provider: str = 'cpu', threads: int = 0):
+    def __init__(self, spec: ModelSpec, provider: str = 'cpu', threads: int = 0, spin: bool = False):
         import onnxruntime as ort
         self.spec = spec
         verify_file(spec)
         providers = resolve_providers(provider, spec.name)
         so = ort.SessionOptions()
         so.intra_op_num_threads = int(threads)
+        # Spinning threads hold both cores of a small computer between runs, while the numpy
+        # matching that follows each model run needs them (docs/benchmarks.md, Profile of the fast preset).
+        so.add_session_config_entry('session.intra_op.allow_spinning', '1' if spin else '0')
         # docs/design.md, Measured model facts: the default CPU arena kept a block per new input shape and grew until the
         # process was killed; without it memory stays flat over varying sizes
         so.enable_cpu_mem_arena = False
@@ -368,11 +371,11 @@ class OnnxModel:
 
 
 def open_model(name: str, models_dir: Path | str | None = None, provider: str = 'cpu',
-               threads: int = 0) -> OnnxModel:
+               threads: int = 0, spin: bool = False) -> OnnxModel:
     """Open model ``name`` from the manifest in ``models_dir`` (default :func:`default_models_dir`)."""
     specs = load_manifest(models_dir)
     if name not in specs:
         where = Path(models_dir) if models_dir is not None else default_models_dir()
         raise ModelError(f'no model {name!r} in {where / MANIFEST_NAME} (has: {", ".join(sorted(specs))}); '
                          f'{FIX_HINT}')
-    return OnnxModel(specs[name], provider=provider, threads=threads)
+    return OnnxModel(specs[name], provider=provider, threads=threads, spin=spin)
