@@ -217,6 +217,14 @@ def test_bad_manifest_entry_and_unknown_name(tmp_path):
         om.open_model('nope', MODELS_DIR)
 
 
+def test_tensorrt_engines_are_cached_beside_the_models(tmp_path):
+    opts = om.provider_options('TensorrtExecutionProvider', tmp_path / 'trt_cache')
+    assert opts['trt_engine_cache_enable'] == 'True' and opts['trt_engine_cache_path'] == str(tmp_path / 'trt_cache')
+    assert opts['trt_timing_cache_path'] == str(tmp_path / 'trt_cache')
+    assert om.provider_options('CUDAExecutionProvider', tmp_path) == {'arena_extend_strategy': 'kSameAsRequested'}
+    assert om.provider_options('CPUExecutionProvider', tmp_path) == {}
+
+
 def test_unavailable_provider_falls_back_to_cpu_with_warning(specs, caplog):
     import onnxruntime as ort
     if 'TensorrtExecutionProvider' in ort.get_available_providers():

@@ -282,6 +282,18 @@ def resolve_providers(provider: str, name: str = '') -> list[str]:
     return chosen or ['CPUExecutionProvider']
 
 
+def provider_options(provider: str, trt_cache: Path) -> dict:
+    if provider == 'CUDAExecutionProvider':
+        return {'arena_extend_strategy': 'kSameAsRequested'}
+    if provider == 'TensorrtExecutionProvider':
+        # Building an engine takes minutes; the extractors' inputs are padded to a few bucket
+        # shapes (docs/design.md, Pixels and images), so an engine per bucket, cached on disk,
+        # is built once per machine and model.
+        return {'trt_engine_cache_enable': 'True', 'trt_engine_cache_path': str(trt_cache),
+                'trt_timing_cache_enable': 'True', 'trt_timing_cache_path': str(trt_cache)}
+    return {}
+
+
 class OnnxModel:
     """One verified onnxruntime session for a manifest entry."""
 
@@ -299,8 +311,7 @@ class OnnxModel:
         # process was killed; without it memory stays flat over varying sizes
         so.enable_cpu_mem_arena = False
         so.log_severity_level = 3
-        provider_options = [{'arena_extend_strategy': 'kSameAsRequested'} if p == 'CUDAExecutionProvider'
-                            else {} for p in providers]
+        provider_options = [provider_options(p, spec.path.parent / 'trt_cache') for p in providers]
         try:
             self.session = ort.InferenceSession(str(spec.path), so, providers=providers,
                                                 provider_options=provider_options)
