@@ -311,10 +311,10 @@ class OnnxModel:
         # process was killed; without it memory stays flat over varying sizes
         so.enable_cpu_mem_arena = False
         so.log_severity_level = 3
-        provider_options = [provider_options(p, spec.path.parent / 'trt_cache') for p in providers]
+        options = [provider_options(p, spec.path.parent / 'trt_cache') for p in providers]
         try:
             self.session = ort.InferenceSession(str(spec.path), so, providers=providers,
-                                                provider_options=provider_options)
+                                                provider_options=options)
         except Exception as e:  # noqa: BLE001 -- ORT raises several unrelated types
             raise ModelError(f'model {spec.name!r}: onnxruntime cannot load {spec.path} '
                              f'({type(e).__name__}: {str(e).splitlines()[0][:200]}); {FIX_HINT}') from None
