@@ -38,6 +38,9 @@ setup(
         'test': ['pytest>=7', 'pytest-timeout>=2', 'hypothesis>=6.100', 'import-linter>=2.1'],
         # Scale-out evaluation on a Ray cluster (optional).
         'scale': ['ray>=2.30'],
+        # CUDA / TensorRT providers (models.provider); replaces the CPU onnxruntime wheel:
+        # pip uninstall onnxruntime && pip install -e .[gpu]
+        'gpu': ['onnxruntime-gpu>=1.20'],
     },
     zip_safe=True,
     maintainer='anyvisloc_ros developers',

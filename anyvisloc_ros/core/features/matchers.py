@@ -46,8 +46,8 @@ def mutual_nearest(sim: np.ndarray, min_similarity: float | None = None,
 
 
 #: Bound on the similarity matrix of one :func:`mutual_nearest_batch` product (float32 cells):
-#: 16 Mi cells = 64 MiB, e.g. 2048 query keypoints against eight tiles of 1024.
-MAX_SIMILARITY_CELLS = 1 << 24
+#: 8 Mi cells = 32 MiB, e.g. 2048 query keypoints against two tiles of 2048.
+MAX_SIMILARITY_CELLS = 1 << 23
 
 _workspace = threading.local()
 
