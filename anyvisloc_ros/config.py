@@ -117,9 +117,9 @@ class LocalizerConfig:
     search_radius_m: float = _f(0.0, "With a position prior, search tiles within this radius (0 = from its sigma).",
                                 lo=0.0)
     verify_2d: bool = _f(True, "rectify: skip PnP for candidates whose matches agree on no 2D similarity.")
-    solve_overlapping: bool = _f(True, "PnP on every candidate worth it, also on one whose tile overlaps a "
-                                 "better-agreeing candidate's that already has a pose (false: skip it; the "
-                                 "ambiguity gate ignores such a rival anyway).")
+    overlap_solve_ratio: float = _f(0.0, "A candidate whose tile overlaps a better-agreeing one that already has "
+                                    "a pose gets PnP only if its 2D agreement is at least this share of that "
+                                    "one's (0 = always; the ambiguity gate ignores such rivals).", lo=0.0, hi=1.0)
     pnp: str = _f('p3p', "Minimal solver inside RANSAC.", choices=('p3p', 'ap3p', 'epnp'))
     ransac_reproj_px: float = _f(8.0, "RANSAC reprojection threshold, raw pixels (paper: 8).", lo=0.1)
     ransac_iterations: int = _f(2000, "RANSAC iterations (paper: 2000).", lo=10)
@@ -155,7 +155,7 @@ class Config:
 #: Documented presets: 'fast' meets the latency targets, 'accurate' the accuracy ones.
 PRESETS: dict[str, dict] = {
     'fast': {'localizer': {'extractor': 'xfeat', 'matcher': 'mnn', 'top_k': 2048, 'query_max_px': 640,
-                           'top_n': 5, 'shortlist': 100, 'solve_overlapping': False}},
+                           'top_n': 5, 'shortlist': 100, 'overlap_solve_ratio': 0.8}},
     # The screen covers the whole tile level (up to 2000 tiles): about 1 s more at low altitude.
     'accurate': {'localizer': {'extractor': 'xfeat', 'matcher': 'mnn', 'refine_matcher': 'lighterglue',
                                'refine_top': 2, 'top_k': 2048, 'query_max_px': 640, 'top_n': 10,

@@ -159,8 +159,8 @@
     localizer.search_radius_m: 0.0
     # rectify: skip PnP for candidates whose matches agree on no 2D similarity.
     localizer.verify_2d: true
-    # PnP also on a candidate whose tile overlaps a better-agreeing candidate's that already has a pose.
-    localizer.solve_overlapping: true
+    # A candidate overlapping a better-agreeing posed one gets PnP only above this share of its agreement (0 = always).
+    localizer.overlap_solve_ratio: 0.0
     # Minimal solver inside RANSAC.
     localizer.pnp: p3p
     # RANSAC reprojection threshold, raw pixels (paper: 8).

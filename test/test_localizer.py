@@ -50,14 +50,14 @@ def test_topn_with_position_prior(scene, view):
 
 
 def test_overlapping_candidates_get_one_pnp(scene):
-    """solve_overlapping=False: once a candidate has a pose, the tiles overlapping it get no PnP
+    """overlap_solve_ratio=1: once a candidate has a pose, the tiles overlapping it get no PnP
     (the ambiguity gate ignores them), and the fix is still right."""
     x, y, agl, tilt, yaw = VIEWS[0]
     pose = scene.pose((x, y), agl, tilt, yaw)
     frame, prior = scene.frame(pose), prior_for(pose, agl, sigma_m=15.0)
     every = scene.localizer(strategy='topn', top_n=5, search_radius_m=150.0).localize(frame, prior)
     fewer = scene.localizer(strategy='topn', top_n=5, search_radius_m=150.0,
-                            solve_overlapping=False).localize(frame, prior)
+                            overlap_solve_ratio=1.0).localize(frame, prior)
     check_fix(every, pose, 'every candidate solved')
     check_fix(fewer, pose, 'overlapping ones skipped')
     g = scene.gallery
@@ -72,6 +72,14 @@ def test_overlapping_candidates_get_one_pnp(scene):
     assert len(posed_fewer) < len(posed_every)
     # the posed one is the best-agreeing candidate
     assert posed_fewer[0].n_agree == max(c.n_agree for c in fewer.candidates)
+    # at 0.8, an overlapping candidate is solved only when it agrees almost as well as the best
+    some = scene.localizer(strategy='topn', top_n=5, search_radius_m=150.0,
+                           overlap_solve_ratio=0.8).localize(frame, prior)
+    check_fix(some, pose, 'overlapping ones at 0.8')
+    top = max(some.candidates, key=lambda c: c.n_agree)
+    for c in some.candidates:
+        if c is not top and overlap(c, top):
+            assert (c.pose is not None) == (c.n_agree >= 0.8 * top.n_agree)
 
 
 class _FixedQuery:

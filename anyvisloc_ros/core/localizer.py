@@ -236,15 +236,15 @@ class Localizer:
                 pending.append((cand, corr))
             timer.lap('match')
         best_agree = max((c.n_agree for c, _ in pending), default=-1)
-        posed: list[int] = []
+        posed: list[Candidate] = []
         for cand, corr in sorted(pending, key=lambda p: -p[0].n_agree):
             if not screen.worth_solving(cand.n_agree, best_agree, cfg.gates.ambiguity_ratio):
                 continue
-            if not cfg.solve_overlapping and any(self._overlap(cand.tile_id, t) for t in posed):
+            if self._redundant(cand, posed):
                 continue
             self._solve(cand, corr, camera)
             if cand.n_inliers >= cfg.gates.min_inliers:
-                posed.append(cand.tile_id)
+                posed.append(cand)
         timer.lap('pnp')
         return [c for c, _ in pending], retrieved
 
@@ -261,10 +261,19 @@ class Localizer:
             radius = 3.0 * sig + self.gallery.levels[level].size_m
         return self.gallery.tiles_near(centre, radius, level=level)
 
-    def _overlap(self, a: int, b: int) -> bool:
-        """Tiles whose centres are within a tile size: the same place, for the ambiguity gate too."""
+    def _redundant(self, cand: Candidate, posed: list[Candidate]) -> bool:
+        """A tile overlapping (centres within a tile size: the same place, for the ambiguity gate
+        too) a posed candidate that agrees clearly better: its PnP would give the same pose with
+        fewer inliers.  On the dev views, at 0.8 the winner never changed (docs/design.md,
+        Candidate choice)."""
+        ratio = self.cfg.overlap_solve_ratio
+        if ratio <= 0 or cand.n_agree < 0:
+            return False
         g = self.gallery
-        return float(np.linalg.norm(g.centres[a] - g.centres[b])) <= g.levels[int(g.level_of[a])].size_m
+        size = g.levels[int(g.level_of[cand.tile_id])].size_m
+        return any(cand.n_agree < ratio * p.n_agree
+                   and float(np.linalg.norm(g.centres[cand.tile_id] - g.centres[p.tile_id])) <= size
+                   for p in posed)
 
     def _tile_features(self, tile_id: int) -> Features:
         if self._use_cached:
