@@ -188,6 +188,19 @@
     # the attitude gate into a tilt check and a heading check that allows for it (0 = one combined
     # gate).
     localizer.heading_sigma_deg: 0.0
+    # Prior 'yp': with a heading 1-sigma (heading_sigma_deg, or the prior's own) of at least this, the
+    # query is also rectified at heading turns of heading_search_step_deg out to the heading gate's
+    # tolerance; the shortlist screen keeps the best heading_search_keep of them (0 = never; docs).
+    localizer.heading_search_sigma_deg: 10.0
+    # Heading step between searched hypotheses (the matchers hold about +-45 deg of in-plane
+    # rotation).
+    localizer.heading_search_step_deg: 30.0
+    # Searched heading hypotheses kept for full matching and PnP.
+    localizer.heading_search_keep: 2
+    # Re-rectify the query with the best candidate's PnP attitude when that is this far from the
+    # attitude its view was rectified with, and match its tile again; kept only when the inliers grow
+    # (0 = never; docs).
+    localizer.rerectify_deg: 5.0
     # Fewest PnP inliers for a FIX.
     localizer.gates.min_inliers: 35
     # Fewest inliers / matches for a FIX.

@@ -14,7 +14,7 @@ import numpy as np
 
 from anyvisloc_ros.config import GateConfig
 from anyvisloc_ros.core.camera import angle_between_rotations_deg, R_to_attitude
-from anyvisloc_ros.core.heading import split_attitude_error_deg
+from anyvisloc_ros.core.heading import heading_offset_deg, split_attitude_error_deg
 from anyvisloc_ros.core.result import Candidate, Reason
 
 Outcome = tuple[Reason, str] | None
@@ -47,6 +47,8 @@ class GateInputs:
     attitude_error_deg: float | None = None    # None: no attitude prior is used; tilt only when split
     heading_error_deg: float | None = None     # split attitude gate only (None: one combined gate)
     heading_tolerance_deg: float = math.inf
+    search_heading_error_deg: float | None = None  # heading search: PnP heading vs the hypothesis' (None: off)
+    search_heading_tolerance_deg: float = math.inf
     implied_speed_mps: float | None = None     # from the last fix (None: none, or not earlier)
     since_last_fix_s: float = math.inf
     jump_rejections: int = 0               # JUMPs in a row just before this frame
@@ -111,6 +113,16 @@ def heading_gate(v: GateInputs) -> Outcome:
     return None
 
 
+def search_heading_gate(v: GateInputs) -> Outcome:
+    # A searched heading hypothesis vouches only for headings near its own: a wrong tile whose PnP
+    # heading some other turn would have allowed is not a fix (docs/design.md, Heading search).
+    if v.search_heading_error_deg is not None and v.search_heading_error_deg > v.search_heading_tolerance_deg:
+        return Reason.ATTITUDE_MISMATCH, (f"PnP heading is {v.search_heading_error_deg:.1f} deg from the searched "
+                                          f"hypothesis it was found at (tolerance "
+                                          f"{v.search_heading_tolerance_deg:.1f} deg)")
+    return None
+
+
 def altitude_gate(v: GateInputs) -> Outcome:
     # Height priors (baro, rangefinder) err in proportion to the height: the tolerance grows with it.
     if v.altitude_error_m > v.limits.max_altitude_error_m + 0.1 * v.height_agl_m:
@@ -152,6 +164,7 @@ GATES: tuple[tuple[Callable[[GateInputs], Outcome], str | None], ...] = (
     (map_gate, None),
     (attitude_gate, 'attitude_error_deg'),
     (heading_gate, 'heading_error_deg'),
+    (search_heading_gate, 'search_heading_error_deg'),
     (altitude_gate, 'altitude_error_m'),
     (jump_gate, 'implied_speed_mps'),
     (ambiguity_gate, 'runner_up_score'),
@@ -184,6 +197,11 @@ def attitude_error_deg(R_pnp: np.ndarray, R_prior: np.ndarray, mode: str) -> flo
     if mode == 'yp':
         return angle_between_rotations_deg(R_pnp, R_prior)
     return abs(R_to_attitude(R_pnp)[1] - R_to_attitude(R_prior)[1])
+
+
+def heading_error_deg(R_pnp: np.ndarray, R_ref: np.ndarray) -> float:
+    """Size of the heading turn about the up axis between two camera attitudes, degrees."""
+    return abs(heading_offset_deg(R_pnp, R_ref))
 
 
 def attitude_errors(R_pnp: np.ndarray, R_prior: np.ndarray, mode: str, heading_sigma_deg: float,

@@ -16,7 +16,7 @@ from collections import OrderedDict
 import numpy as np
 
 from anyvisloc_ros.config import LocalizerConfig
-from anyvisloc_ros.core import gates, pnp, query, screen
+from anyvisloc_ros.core import gates, heading_search, pnp, query, screen
 from anyvisloc_ros.core.camera import Camera
 from anyvisloc_ros.core.covariance import fix_covariance, query_gsd_m
 from anyvisloc_ros.core.features import Extractor, Features, Matcher, validate_image
@@ -125,6 +125,8 @@ class Localizer:
             timer.lap('refine')
             candidates.sort(key=lambda c: c.n_inliers, reverse=True)
         best = candidates[0]
+        if best.solution is not None and heading_search.rerectifies(cfg, best.pose.R, hyps[best.hypothesis].R_wc):
+            self._rerectify(best, image, frame.camera, h, timer)
         res = Result(Status.NO_FIX, None, candidates=candidates, retrieved=retrieved, level=level,
                      n_matches=best.n_matches, n_inliers=best.n_inliers, reproj_rms=best.reproj_rms)
         if best.solution is None:
@@ -140,7 +142,7 @@ class Localizer:
                                         self.refmap.dsm_cell_m, res.query_gsd_m)
         res.view_gsd_m = float(view.gsd)
         res.inliers_uv, res.inliers_xyz = best.inlier_uv, best.inlier_xyz
-        verdict = gates.judge(self._gate_inputs(res, best, candidates, prior, frame.stamp, h))
+        verdict = gates.judge(self._gate_inputs(res, best, candidates, prior, frame.stamp, h, hyps[best.hypothesis]))
         res.gates = verdict.values
         res.status = Status.FIX if verdict.reason is None else Status.NO_FIX
         res.reason, res.detail = verdict.reason, verdict.detail
@@ -166,14 +168,34 @@ class Localizer:
         return image
 
     def _hypotheses(self, image, camera: Camera, prior: Prior, h: float, timer: _Timer) -> tuple[list[Hypothesis], int]:
+        offsets = heading_search.heading_offsets(heading_search.heading_sigma_deg(self.cfg, prior), self.cfg)
+        searched = len(offsets) > 1
         hyps, level = [], -1
-        for R in query.attitude_hypotheses(prior, self.cfg.prior):
+        for d, R in zip(offsets, query.attitude_hypotheses(prior, self.cfg.prior, offsets)):
             view, level = query.make_view(image, camera, R, h, self.gallery, self.cfg)
             timer.lap('rectify')
             feats = query.view_features(self.extractor, view)
             timer.lap('extract')
-            hyps.append(Hypothesis(view=view, feats=feats, R_wc=R))
+            hyps.append(Hypothesis(view=view, feats=feats, R_wc=R, heading_offset_deg=d if searched else None))
+        if searched and screen.screens(self.cfg, self._use_cached, self.gallery):
+            hyps = [hyps[i] for i in heading_search.keep_best(self._screen_scores(hyps, level, prior),
+                                                               self.cfg.heading_search_keep)]
+            timer.lap('heading_search')
         return hyps, level
+
+    def _screen_scores(self, hyps: list[Hypothesis], level: int, prior: Prior) -> np.ndarray:
+        """Each hypothesis' best shortlist-screen agreement over the tiles it retrieves (docs/design.md,
+        Heading search); without the screen every searched hypothesis goes on."""
+        out = np.zeros(len(hyps), dtype=np.int64)
+        for k, hy in enumerate(hyps):
+            pool = self._search_pool(level, hy.view, prior)
+            if len(pool) == 0:
+                continue
+            idx, _ = search(self.descriptor.describe(hy.view.image), self.gallery.descriptors[pool],
+                            min(self.cfg.shortlist, len(pool)))
+            scores = screen.shortlist_scores(hy.feats, self.gallery, pool[idx], self.cfg.shortlist_keypoints)
+            out[k] = scores.max(initial=0)
+        return out
 
     def _region_candidates(self, hyps: list[Hypothesis], level: int, prior: Prior, camera: Camera,
                            timer: _Timer) -> list[Candidate]:
@@ -292,6 +314,28 @@ class Localizer:
             err = pnp.reprojection_errors(fit.pose, camera, best.inlier_uv, best.inlier_xyz)
             best.reproj_rms = float(np.sqrt(np.mean(err ** 2)))
 
+    def _rerectify(self, best: Candidate, image: np.ndarray, camera: Camera, h: float, timer: _Timer) -> None:
+        """The best candidate's tile matched again from a view rectified with its PnP attitude; the
+        new solution replaces the old only with more inliers (docs/design.md, Heading search)."""
+        tid = best.tile_id
+        if tid < 0:
+            return
+        try:
+            view = query.view_at_level(image, camera, best.pose.R, h, self.gallery, int(self.gallery.level_of[tid]),
+                                       self.cfg)
+        except QueryGeometryError:
+            return
+        feats = query.view_features(self.extractor, view)
+        corr = screen.correspondences(self.refine_matcher or self.matcher, feats, view, self._tile_features(tid),
+                                      self.gallery.tile_grid(tid), self.refmap, self.cfg)
+        trial = Candidate(tile_id=tid, rank=best.rank, similarity=best.similarity, hypothesis=best.hypothesis,
+                          n_matches=corr.n_matches)
+        self._solve(trial, corr, camera)
+        if trial.n_inliers > best.n_inliers:
+            for f in ('n_matches', 'n_inliers', 'reproj_rms', 'pose', 'solution', 'inlier_uv', 'inlier_xyz'):
+                setattr(best, f, getattr(trial, f))
+        timer.lap('rerectify')
+
     def _refine(self, cands: list[Candidate], hyps: list[Hypothesis], camera: Camera):
         for cand in cands:
             hy = hyps[cand.hypothesis]
@@ -305,7 +349,7 @@ class Localizer:
                     setattr(cand, f, getattr(trial, f))
 
     def _gate_inputs(self, res: Result, best: Candidate, candidates: list[Candidate], prior: Prior, stamp: float,
-                     h: float) -> gates.GateInputs:
+                     h: float, hy: Hypothesis) -> gates.GateInputs:
         C = best.pose.C
         if prior.altitude_ref == 'agl':
             ground = self.refmap.dsm_height(C[None, :2])[0]
@@ -316,9 +360,12 @@ class Localizer:
             alt_err = abs(C[2] - prior.altitude)
         att, heading, heading_tol = None, None, math.inf
         if prior.camera_R is not None and self.cfg.prior != 'unknown':
-            sigma = self.cfg.heading_sigma_deg if prior.heading_sigma_deg is None else prior.heading_sigma_deg
-            att, heading, heading_tol = gates.attitude_errors(best.pose.R, prior.camera_R, self.cfg.prior, sigma,
+            att, heading, heading_tol = gates.attitude_errors(best.pose.R, prior.camera_R, self.cfg.prior,
+                                                              heading_search.heading_sigma_deg(self.cfg, prior),
                                                               self.cfg.gates)
+        search_heading = None
+        if hy.heading_offset_deg is not None:
+            search_heading = gates.heading_error_deg(best.pose.R, hy.R_wc)
         speed, dt = None, float('inf')
         if self._last_fix is not None and stamp > self._last_fix[0]:
             dt = stamp - self._last_fix[0]
@@ -339,6 +386,7 @@ class Localizer:
             limits=self.cfg.gates, n_inliers=best.n_inliers, n_matches=best.n_matches, reproj_rms=best.reproj_rms,
             position=C, map_bounds=tuple(self.refmap.bounds), height_agl_m=h, altitude_error_m=alt_err,
             sigma_xy_m=res.sigma_xy, attitude_error_deg=att, heading_error_deg=heading,
-            heading_tolerance_deg=heading_tol, implied_speed_mps=speed, since_last_fix_s=dt,
+            heading_tolerance_deg=heading_tol, search_heading_error_deg=search_heading,
+            search_heading_tolerance_deg=heading_search.search_heading_tolerance_deg(self.cfg), implied_speed_mps=speed, since_last_fix_s=dt,
             jump_rejections=self._jump_rejections, best_score=best.primary_inliers or best.n_inliers,
             rivals=tuple(rivals))

@@ -13,6 +13,7 @@ from anyvisloc_ros.config import LocalizerConfig
 from anyvisloc_ros.core.camera import Camera, R_to_attitude, attitude_to_R
 from anyvisloc_ros.core.features import Extractor, Features
 from anyvisloc_ros.core.gallery import Gallery
+from anyvisloc_ros.core.heading import turn_heading
 from anyvisloc_ros.core.rectify import QueryView, axis_ground_offset, baseline_query, footprint, rectify_query
 from anyvisloc_ros.core.refmap import ReferenceMap
 from anyvisloc_ros.core.result import Prior
@@ -20,11 +21,14 @@ from anyvisloc_ros.core.result import Prior
 
 @dataclass(frozen=True)
 class Hypothesis:
-    """One attitude tried for the frame: its query view and the view's features."""
+    """One attitude tried for the frame: its query view and the view's features;
+    ``heading_offset_deg`` the turn from the prior's heading when it is one of a heading search
+    (None: not searched)."""
 
     view: QueryView
     feats: Features
     R_wc: np.ndarray | None
+    heading_offset_deg: float | None = None
 
 
 def height_agl(prior: Prior, refmap: ReferenceMap, ground_median: float) -> float:
@@ -40,11 +44,12 @@ def height_agl(prior: Prior, refmap: ReferenceMap, ground_median: float) -> floa
     return float(prior.altitude) - ground
 
 
-def attitude_hypotheses(prior: Prior, mode: str) -> list[np.ndarray]:
-    """Camera attitudes to try: the prior's own ('yp'), or four yaws at its tilt ('p') or at nadir."""
+def attitude_hypotheses(prior: Prior, mode: str, heading_offsets: tuple[float, ...] = (0.0,)) -> list[np.ndarray]:
+    """Camera attitudes to try: the prior's own turned by each of ``heading_offsets`` ('yp'), or
+    four yaws at its tilt ('p') or at nadir."""
     R = prior.camera_R
     if mode == 'yp' and R is not None:
-        return [R]
+        return [R if d == 0 else turn_heading(R, d) for d in heading_offsets]
     if mode == 'p' and R is not None:
         roll, tilt, _ = R_to_attitude(R)
     else:
@@ -65,19 +70,26 @@ def make_view(image: np.ndarray, camera: Camera, R_wc: np.ndarray, h: float, gal
     if cfg.geometry == 'rectify' and cfg.view_extent == 'footprint':
         pts = footprint(camera, R_wc, h, cfg.max_gsd_degradation)
         level = g.level_for_size(float(np.max(pts.max(axis=0) - pts.min(axis=0))))
-        view = rectify_query(image, camera, R_wc, h, g.levels[level].gsd, max_px=cfg.query_max_px,
+    else:
+        level = g.level_for_size(slant_size)
+    return view_at_level(image, camera, R_wc, h, gallery, level, cfg), level
+
+
+def view_at_level(image: np.ndarray, camera: Camera, R_wc: np.ndarray, h: float, gallery: Gallery, level: int,
+                  cfg: LocalizerConfig) -> QueryView:
+    """The query view for one attitude, made to compare with the tiles of gallery ``level``."""
+    lv = gallery.levels[level]
+    if cfg.geometry == 'rectify' and cfg.view_extent == 'footprint':
+        return rectify_query(image, camera, R_wc, h, lv.gsd, max_px=cfg.query_max_px,
                              max_degradation=cfg.max_gsd_degradation)
-        return view, level
-    level = g.level_for_size(slant_size)
-    lv = g.levels[level]
     if cfg.geometry == 'rectify':
         # A tile-sized square around the optical axis's ground point: the query then looks
         # like a tile to the global descriptor (no black, trapezoid-shaped margins).
-        view = rectify_query(image, camera, R_wc, h, lv.gsd, max_px=cfg.query_max_px,
+        return rectify_query(image, camera, R_wc, h, lv.gsd, max_px=cfg.query_max_px,
                              max_degradation=cfg.max_gsd_degradation, size_m=lv.size_m,
                              centre=axis_ground_offset(R_wc, h))
-        return view, level
-    return baseline_query(image, camera, yaw, tilt, h, lv.gsd, lv.tile_px), level
+    _, tilt, yaw = R_to_attitude(R_wc)
+    return baseline_query(image, camera, yaw, tilt, h, lv.gsd, lv.tile_px)
 
 
 def view_features(extractor: Extractor, view: QueryView) -> Features:

@@ -68,6 +68,11 @@ def shortlist_order(feats: Features, gallery: Gallery, tile_ids: np.ndarray, n_k
     of Autzen: R@5 0.63, R@50 0.84, R@100 0.87); a north-up, GSD-matched rectified view lets a
     2D similarity on MNN matches of the strongest keypoints (about 0.5 ms a tile) find it
     there.  Ties keep the retrieval order."""
+    return np.argsort(-shortlist_scores(feats, gallery, tile_ids, n_keypoints), kind='stable')
+
+
+def shortlist_scores(feats: Features, gallery: Gallery, tile_ids: np.ndarray, n_keypoints: int) -> np.ndarray:
+    """Each tile's 2D agreement with the view on the strongest ``n_keypoints`` of both."""
     qf = feats.top(n_keypoints)
     tiles = [gallery.tile_features(int(t), limit=n_keypoints) for t in tile_ids]
     pairs = mutual_nearest_batch(qf.descriptors, [tf.descriptors for tf in tiles])
@@ -75,7 +80,7 @@ def shortlist_order(feats: Features, gallery: Gallery, tile_ids: np.ndarray, n_k
     for i, (tf, idx) in enumerate(zip(tiles, pairs)):
         if len(idx) >= 3:
             score[i] = agreement_2d(qf.keypoints[idx[:, 0]], tf.keypoints[idx[:, 1]], tf.image_size[0])
-    return np.argsort(-score, kind='stable')
+    return score
 
 
 def worth_solving(n_agree: int, best_agree: int, ambiguity_ratio: float) -> bool:

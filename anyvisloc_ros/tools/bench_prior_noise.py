@@ -6,6 +6,7 @@ noise model is the replayer's (``core.camera.perturb_attitude``): tilt and headi
 """
 from __future__ import annotations
 
+import dataclasses
 import time
 from pathlib import Path
 
@@ -17,8 +18,10 @@ __all__ = ['configure', 'run']
 
 YAW_SIGMAS = (0, 5, 10, 20, 30, 50, 60)
 PITCH_SIGMAS = (0, 3, 5, 7, 10, 20, 30)
-#: AnyVisLoc paper, aerial map, CAMP + RoMa + Top-5: A@5 loss at yaw sigma 30 and 60 (docs/design.md, Replay and evaluation).
-PAPER_YAW_LOSS = {30: 4.1, 60: 25.7}
+#: AnyVisLoc paper, aerial map, CAMP + RoMa + Top-5: A@5 loss at yaw sigma 30, 50 and 60 (docs/design.md, Replay and evaluation).
+PAPER_YAW_LOSS = {30: 4.1, 50: 13.7, 60: 25.7}
+#: ... and at pitch sigma 10 and 30.
+PAPER_PITCH_LOSS = {10: 2.5, 30: 4.9}
 
 
 def configure(p):
@@ -31,6 +34,10 @@ def configure(p):
     p.add_argument('--yaw', type=float, nargs='*', default=list(YAW_SIGMAS))
     p.add_argument('--pitch', type=float, nargs='*', default=list(PITCH_SIGMAS))
     p.add_argument('--out', default='runs/prior-noise')
+    p.add_argument('--declare-sigma', action='store_true',
+                   help="declare each yaw row's noise sigma as the prior's heading sigma "
+                        "(localizer.heading_sigma_deg), as an honest AHRS would: the split attitude gate and the "
+                        "heading search use it")
     p.add_argument('--no-progress', action='store_true')
 
 
@@ -44,7 +51,10 @@ def run(args) -> int:
     grid = [('yaw', s, (s, 0.0, 0.0)) for s in args.yaw] + [('pitch', s, (0.0, s, 0.0)) for s in args.pitch if s]
     t0 = time.perf_counter()
     for axis, sigma, noise in grid:
-        _, summary, _, _ = run_config(f"{axis}{sigma:g}", cfg, scenes, map_arg=args.map, mode=args.mode,
+        row_cfg = _declared(cfg, noise[0]) if args.declare_sigma else cfg
+        for _, loc in localizers.values():   # the cached localizers keep their config: give them this row's
+            loc.cfg = row_cfg.localizer
+        _, summary, _, _ = run_config(f"{axis}{sigma:g}", row_cfg, scenes, map_arg=args.map, mode=args.mode,
                                       noise=PriorNoise(*noise), progress=not args.no_progress,
                                       localizers=localizers)
         acc = summary['accuracy_ungated']
@@ -59,7 +69,7 @@ def run(args) -> int:
     lines = ['| prior | sigma (deg) | A@5m | A@10m | A@20m | A@5m loss (points) | paper A@5m loss | FIX A@5m | '
              'fixes > 20 m |', '|---|---|---|---|---|---|---|---|---|']
     for r in rows:
-        paper = PAPER_YAW_LOSS.get(int(r['sigma_deg'])) if r['axis'] == 'yaw' else None
+        paper = (PAPER_YAW_LOSS if r['axis'] == 'yaw' else PAPER_PITCH_LOSS).get(int(r['sigma_deg']))
         lines.append(f"| {r['axis']} | {r['sigma_deg']:g} | {r['A@5m']*100:.1f} | {r['A@10m']*100:.1f} | "
                      f"{r['A@20m']*100:.1f} | {(base - r['A@5m'])*100:.1f} | "
                      f"{'' if paper is None else f'{paper:.1f}'} | {r['A@5m_fix']*100:.1f} | "
@@ -70,3 +80,8 @@ def run(args) -> int:
     print(table)
     print(f"({time.perf_counter() - t0:.0f} s; {out})")
     return 0
+
+
+def _declared(cfg, yaw_sigma_deg: float):
+    """``cfg`` with the yaw noise declared as the heading's 1-sigma."""
+    return dataclasses.replace(cfg, localizer=dataclasses.replace(cfg.localizer, heading_sigma_deg=yaw_sigma_deg))

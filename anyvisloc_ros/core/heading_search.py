@@ -1,0 +1,75 @@
+"""Heading hypotheses for an uncertain yaw prior, and re-rectification from a first PnP
+(docs/design.md, Heading search).
+
+Rectifying with a heading off by more than the matchers' in-plane tolerance (about 45 degrees
+for XFeat + MNN, 20-30 in practice) rotates the view away from the north-up tiles, and the frame
+is lost.  When the prior declares its heading uncertain, the query is rectified at a few heading
+turns as well (:func:`heading_offsets`), out to the heading gate's own tolerance and no further,
+so the search never tries a heading the gate would refuse.  The shortlist screen (2D agreement
+of the strongest keypoints against the retrieved tiles) ranks them, and only the best few go
+on to full matching and PnP (:func:`keep_best`).  The heading a fix was found at then bounds
+its PnP heading (:func:`search_heading_tolerance_deg`): a wrong tile cannot pass merely because
+some hypothesis allowed its heading.
+
+A tilt (or heading) error of the prior distorts the rectified view the same way: after a first
+PnP the best candidate's view is rectified again with the PnP attitude and matched to its tile
+once more (:func:`rerectifies`); the new solution is kept only when it has more inliers.
+"""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from anyvisloc_ros.config import LocalizerConfig
+from anyvisloc_ros.core.camera import angle_between_rotations_deg
+from anyvisloc_ros.core.result import Prior
+
+__all__ = ['heading_offsets', 'heading_sigma_deg', 'keep_best', 'rerectifies', 'search_heading_tolerance_deg']
+
+
+def heading_sigma_deg(cfg: LocalizerConfig, prior: Prior) -> float:
+    """The heading 1-sigma the frame is judged with: the prior's own, else the configured one."""
+    return cfg.heading_sigma_deg if prior.heading_sigma_deg is None else float(prior.heading_sigma_deg)
+
+
+def heading_offsets(sigma_deg: float, cfg: LocalizerConfig) -> tuple[float, ...]:
+    """Heading turns (degrees, clockwise) to rectify the query at: 0 first, then +-step, +-2 step ...
+    out to the heading gate's tolerance (max_attitude_error_deg + heading_sigmas x sigma, at most
+    the full circle).  Just (0,) without a yaw prior, or when ``sigma_deg`` is below the search
+    threshold."""
+    threshold = cfg.heading_search_sigma_deg
+    if cfg.prior != 'yp' or threshold <= 0 or not sigma_deg >= threshold:
+        return (0.0,)
+    step = cfg.heading_search_step_deg
+    span = min(cfg.gates.max_attitude_error_deg + cfg.gates.heading_sigmas * sigma_deg, 180.0)
+    out = [0.0]
+    for k in range(1, int(span // step) + 1):
+        for d in (k * step, -k * step):
+            # past a half turn both signs meet: each heading once
+            if all(abs((d - o + 180.0) % 360.0 - 180.0) > 1e-6 for o in out):
+                out.append(float(d))
+    return tuple(out)
+
+
+def keep_best(scores: np.ndarray, keep: int) -> list[int]:
+    """Indices of the ``keep`` best-scoring hypotheses, best first; ties keep the order of
+    :func:`heading_offsets` (the smaller turn first)."""
+    order = np.argsort(-np.asarray(scores), kind='stable')
+    return [int(i) for i in order[:max(keep, 1)]]
+
+
+def search_heading_tolerance_deg(cfg: LocalizerConfig) -> float:
+    """How far a fix's PnP heading may be from the searched hypothesis it was found at: the
+    attitude gate's limit plus half a step (the farthest the true heading is from the nearest
+    hypothesis)."""
+    return cfg.gates.max_attitude_error_deg + 0.5 * cfg.heading_search_step_deg
+
+
+def rerectifies(cfg: LocalizerConfig, R_pnp: np.ndarray, R_view: np.ndarray | None) -> bool:
+    """Whether the PnP attitude is far enough from the one the view was rectified with to warp
+    the query again (rectified geometry only)."""
+    if cfg.geometry != 'rectify' or cfg.rerectify_deg <= 0 or R_view is None:
+        return False
+    angle = angle_between_rotations_deg(R_pnp, R_view)
+    return math.isfinite(angle) and angle > cfg.rerectify_deg
