@@ -68,6 +68,11 @@ def shortlist_order(feats: Features, gallery: Gallery, tile_ids: np.ndarray, n_k
     of Autzen: R@5 0.63, R@50 0.84, R@100 0.87); a north-up, GSD-matched rectified view lets a
     2D similarity on MNN matches of the strongest keypoints (about 0.5 ms a tile) find it
     there.  Ties keep the retrieval order."""
+    return np.argsort(-shortlist_scores(feats, gallery, tile_ids, n_keypoints), kind='stable')
+
+
+def shortlist_scores(feats: Features, gallery: Gallery, tile_ids: np.ndarray, n_keypoints: int) -> np.ndarray:
+    """Each tile's 2D agreement with the view on the strongest ``n_keypoints`` of both."""
     qf = feats.top(n_keypoints)
     # Slices of the cache's arrays, not Features: building and checking a hundred of those per
     # frame cost as much as the screen's matching (docs/design.md, Shortlist screen).
@@ -80,7 +85,7 @@ def shortlist_order(feats: Features, gallery: Gallery, tile_ids: np.ndarray, n_k
         if len(idx) >= 3:
             px = gallery.levels[int(gallery.level_of[t])].tile_px
             score[i] = agreement_2d(qf.keypoints[idx[:, 0]], gallery.keypoints[a + idx[:, 1]], px)
-    return np.argsort(-score, kind='stable')
+    return score
 
 
 def worth_solving(n_agree: int, best_agree: int, ambiguity_ratio: float) -> bool:
