@@ -108,6 +108,8 @@ class LocalizerConfig:
     refine_matcher: str = _f('', "Stronger matcher re-run on the best candidates only ('' = none).",
                              choices=('', *catalog.REFINE_MATCHERS))
     refine_top: int = _f(2, "Candidates re-matched with refine_matcher.", lo=1, hi=20)
+    refine_skip_inliers: int = _f(0, "No refine when the best candidate already has this many PnP inliers: the "
+                                  "refine rarely finds more there (0 = always refine).", lo=0, hi=100000)
     refine_keypoints: int = _f(0, "Strongest query and tile keypoints (each) given to refine_matcher; its cost "
                                "grows with their product (0 = all of them, up to top_k).", lo=0, hi=8192)
     top_k: int = _f(2048, "Keypoints per image.", lo=64, hi=8192)

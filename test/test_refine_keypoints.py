@@ -1,5 +1,6 @@
-"""localizer.refine_keypoints: only the strongest query and tile keypoints reach the refine matcher
-(core/localizer.py ``_refine``), on the rendered scene of localizer_scene.py; and the leaf's validation."""
+"""What reaches the refine matcher (core/localizer.py ``_refine``), on the rendered scene of
+localizer_scene.py: only the strongest ``refine_keypoints`` of each side, and nothing when the best
+candidate already has ``refine_skip_inliers``; and the two leaves' validation."""
 from __future__ import annotations
 
 import numpy as np
@@ -29,16 +30,17 @@ def scene(tmp_path_factory) -> Scene:
     return shared_scene(tmp_path_factory)
 
 
-def _localize(scene: Scene, refine_keypoints: int):
+def _localize(scene: Scene, refine_keypoints: int = 0, refine_skip_inliers: int = 0):
     x, y, agl, tilt, yaw = VIEWS[2]
     pose = scene.pose((x, y), agl, tilt, yaw)
     cfg = build_config({'localizer': {**BASE, 'strategy': 'topn', 'top_n': 3, 'search_radius_m': 150.0,
-                                      'refine_top': 2, 'refine_keypoints': refine_keypoints}}).localizer
+                                      'refine_top': 2, 'refine_keypoints': refine_keypoints,
+                                      'refine_skip_inliers': refine_skip_inliers}}).localizer
     primary, refine = _Recording('ratio'), _Recording('ratio')
     loc = Localizer(scene.refmap, scene.gallery, scene.descriptor, scene.extractor, primary, cfg,
                     refine_matcher=refine)
     res = loc.localize(scene.frame(pose), prior_for(pose, agl, sigma_m=15.0))
-    check_fix(res, pose, f"refine_keypoints={refine_keypoints}")
+    check_fix(res, pose, f"refine_keypoints={refine_keypoints} refine_skip_inliers={refine_skip_inliers}")
     return res, primary, refine
 
 
@@ -71,6 +73,16 @@ def test_zero_gives_the_refine_matcher_every_keypoint(scene):
         assert any(_same(b, t) for t in tiles)
 
 
+def test_no_refine_when_the_best_candidate_has_refine_skip_inliers(scene):
+    res, _, refine = _localize(scene)
+    best = max(c.primary_inliers for c in res.candidates)      # the primary matcher's best, before the refine
+    assert best > 0 and len(refine.calls) == min(2, len(res.candidates))
+    _, _, refine = _localize(scene, refine_skip_inliers=best)
+    assert refine.calls == []
+    _, _, refine = _localize(scene, refine_skip_inliers=best + 1)
+    assert len(refine.calls) == min(2, len(res.candidates))
+
+
 def test_refine_keypoints_validation():
     typ, meta = field_meta(Config)['localizer.refine_keypoints']
     assert typ is int and (meta['min'], meta['max']) == (0, 8192)
@@ -80,3 +92,12 @@ def test_refine_keypoints_validation():
                      ('many', 'expected int')):
         with pytest.raises(ConfigError, match=f"'localizer.refine_keypoints'.*{why}"):
             build_config({'localizer': {'refine_keypoints': bad}})
+
+
+def test_refine_skip_inliers_validation():
+    typ, meta = field_meta(Config)['localizer.refine_skip_inliers']
+    assert typ is int and (meta['min'], meta['max']) == (0, 100000)
+    assert build_config().localizer.refine_skip_inliers == 0        # default: always refine, as before
+    for bad, why in ((-5, 'below the minimum 0'), (100001, 'above the maximum 100000'), (2.5, 'expected int')):
+        with pytest.raises(ConfigError, match=f"'localizer.refine_skip_inliers'.*{why}"):
+            build_config({'localizer': {'refine_skip_inliers': bad}})

@@ -293,6 +293,9 @@ class Localizer:
             best.reproj_rms = float(np.sqrt(np.mean(err ** 2)))
 
     def _refine(self, cands: list[Candidate], hyps: list[Hypothesis], camera: Camera):
+        skip = self.cfg.refine_skip_inliers
+        if skip and cands and cands[0].n_inliers >= skip:
+            return
         for cand in cands:
             hy = hyps[cand.hypothesis]
             qf, tf = self._refine_inputs(hy.feats, self._tile_features(cand.tile_id))
