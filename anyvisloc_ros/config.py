@@ -110,8 +110,6 @@ class LocalizerConfig:
     refine_top: int = _f(2, "Candidates re-matched with refine_matcher.", lo=1, hi=20)
     refine_skip_inliers: int = _f(0, "No refine when the best candidate already has this many PnP inliers: the "
                                   "refine rarely finds more there (0 = always refine).", lo=0, hi=100000)
-    refine_keypoints: int = _f(0, "Strongest query and tile keypoints (each) given to refine_matcher; its cost "
-                               "grows with their product (0 = all of them, up to top_k).", lo=0, hi=8192)
     top_k: int = _f(2048, "Keypoints per image.", lo=64, hi=8192)
     query_max_px: int = _f(640, "Longest side of the rectified query.", lo=128, hi=4096)
     max_gsd_degradation: float = _f(4.0, "Clip the rectified view where the ground resolution is this much worse.",
@@ -156,9 +154,11 @@ PRESETS: dict[str, dict] = {
     'fast': {'localizer': {'extractor': 'xfeat', 'matcher': 'mnn', 'top_k': 2048, 'query_max_px': 640,
                            'top_n': 5, 'shortlist': 100}},
     # The screen covers the whole tile level (up to 2000 tiles): about 1 s more at low altitude.
+    # LighterGlue only where MNN's winner has under 500 inliers (docs/benchmarks.md, The accurate
+    # preset under 600 ms).
     'accurate': {'localizer': {'extractor': 'xfeat', 'matcher': 'mnn', 'refine_matcher': 'lighterglue',
-                               'refine_top': 2, 'top_k': 2048, 'query_max_px': 640, 'top_n': 10,
-                               'shortlist': 2000}},
+                               'refine_top': 2, 'refine_skip_inliers': 500, 'top_k': 2048, 'query_max_px': 640,
+                               'top_n': 10, 'shortlist': 2000}},
     # LighterGlue on every one of the top-5 candidates: the slow upper bound of 'accurate'.
     'accurate-full': {'localizer': {'extractor': 'xfeat', 'matcher': 'lighterglue', 'top_k': 2048,
                                     'query_max_px': 640, 'top_n': 5}},

@@ -104,8 +104,6 @@
     localizer.refine_top: 2
     # No refine when the best candidate already has this many PnP inliers: the refine rarely finds more there (0 = always refine).
     localizer.refine_skip_inliers: 0
-    # Strongest query and tile keypoints (each) given to refine_matcher; its cost grows with their product (0 = all of them, up to top_k).
-    localizer.refine_keypoints: 0
     # Keypoints per image.
     localizer.top_k: 2048
     # Longest side of the rectified query.

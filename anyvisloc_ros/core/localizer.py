@@ -298,8 +298,7 @@ class Localizer:
             return
         for cand in cands:
             hy = hyps[cand.hypothesis]
-            qf, tf = self._refine_inputs(hy.feats, self._tile_features(cand.tile_id))
-            corr = screen.correspondences(self.refine_matcher, qf, hy.view, tf,
+            corr = screen.correspondences(self.refine_matcher, hy.feats, hy.view, self._tile_features(cand.tile_id),
                                           self.gallery.tile_grid(cand.tile_id), self.refmap, self.cfg)
             trial = Candidate(tile_id=cand.tile_id, rank=cand.rank, similarity=cand.similarity,
                               hypothesis=cand.hypothesis, n_matches=corr.n_matches)
@@ -307,12 +306,6 @@ class Localizer:
             if trial.n_inliers > cand.n_inliers:
                 for f in ('n_matches', 'n_inliers', 'reproj_rms', 'pose', 'solution', 'inlier_uv', 'inlier_xyz'):
                     setattr(cand, f, getattr(trial, f))
-
-    def _refine_inputs(self, query_feats: Features, tile_feats: Features) -> tuple[Features, Features]:
-        """The strongest ``refine_keypoints`` of each side: LightGlue's attention costs grow with the
-        product of the two keypoint counts (docs/benchmarks.md, The accurate preset under 600 ms)."""
-        k = self.cfg.refine_keypoints
-        return (query_feats.top(k), tile_feats.top(k)) if k else (query_feats, tile_feats)
 
     def _gate_inputs(self, res: Result, best: Candidate, candidates: list[Candidate], prior: Prior, stamp: float,
                      h: float) -> gates.GateInputs:
