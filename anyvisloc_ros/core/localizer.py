@@ -360,6 +360,9 @@ class Localizer:
         timer.lap('rerectify')
 
     def _refine(self, cands: list[Candidate], hyps: list[Hypothesis], camera: Camera):
+        skip = self.cfg.refine_skip_inliers
+        if skip and cands and cands[0].n_inliers >= skip:
+            return
         for cand in cands:
             hy = hyps[cand.hypothesis]
             tf = self._tile_features(cand.tile_id)
