@@ -13,7 +13,7 @@ import json
 import logging
 import math
 import os
-import tempfile
+import time
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
@@ -21,14 +21,17 @@ import numpy as np
 
 from anyvisloc_ros.config import GalleryConfig
 from anyvisloc_ros.core.features import Features
-from anyvisloc_ros.core.gallery_file import read_cache_arrays
+from anyvisloc_ros.core.gallery_chunks import CHUNK_TILES, ChunkArrays, PartialBuild
+from anyvisloc_ros.core.gallery_file import MMAP_MIN_BYTES, read_cache_arrays, read_cache_key
+from anyvisloc_ros.core.npz import write_npz
 from anyvisloc_ros.core.raster import dir_writable  # one writability rule for the map and gallery caches
 from anyvisloc_ros.core.refmap import RasterGrid, ReferenceMap
 from anyvisloc_ros.errors import GalleryCacheError
 
 log = logging.getLogger(__name__)
 
-CACHE_VERSION = 4
+# 5: uncompressed entries, the big ones memory-mapped (docs/design.md, Gallery cache).
+CACHE_VERSION = 5
 #: The rectified oblique footprint reaches about this many nadir footprints (clipped at 4x GSD loss).
 OBLIQUE_FOOTPRINT_FACTOR = 2.5
 
@@ -135,9 +138,8 @@ class Gallery:
 
     # -- cache file ------------------------------------------------------------------------
     def save(self, path) -> Path:
-        """Atomic write of an npz with no object arrays (loadable with allow_pickle=False)."""
-        path = Path(path)
-        path.parent.mkdir(parents=True, exist_ok=True)
+        """Atomic write of an uncompressed npz with no object arrays (loadable with
+        allow_pickle=False, and memory-mapped by :meth:`load` when big)."""
         arrays = {
             'key': np.array(self.key.to_json()),
             'levels': np.array([[lv.index, lv.size_m, lv.tile_px, lv.stride_m] for lv in self.levels]),
@@ -148,23 +150,19 @@ class Gallery:
             v = getattr(self, name)
             if v is not None:
                 arrays[name] = v
-        fd, tmp = tempfile.mkstemp(dir=path.parent, suffix='.tmp.npz')
-        os.close(fd)
-        try:
-            np.savez(tmp, **arrays)
-            os.replace(tmp, path)
-        finally:
-            if os.path.exists(tmp):
-                os.unlink(tmp)
-        return path
+        return write_npz(path, arrays)
 
     @classmethod
-    def load(cls, path, expected: GalleryKey | None = None) -> Gallery:
+    def load(cls, path, expected: GalleryKey | None = None, *, mmap_min_bytes: int = MMAP_MIN_BYTES) -> Gallery:
         """Load a cache; raise :class:`GalleryCacheError` naming the file (and the field) when it is
         unreadable, truncated or malformed (see :func:`~anyvisloc_ros.core.gallery_file.read_cache_arrays`)
-        or its key differs from ``expected``."""
+        or its key differs from ``expected``.  Arrays of ``mmap_min_bytes`` or more (tile descriptors
+        and features of a big map) are memory-mapped read-only: the file must then be replaced, never
+        rewritten in place, while a gallery uses it (the build and :meth:`save` rename a new file over it)."""
         path = Path(path)
-        key_fields, data = read_cache_arrays(path)
+        if expected is not None:
+            _check_key(path, GalleryKey(**read_cache_key(path)), expected)
+        key_fields, data = read_cache_arrays(path, mmap_min_bytes)
         key = GalleryKey(**key_fields)
         levels = [TileLevel(int(r[0]), float(r[1]), int(r[2]), float(r[3])) for r in data['levels']]
         g = cls(levels=levels, centres=data['centres'], heights=data['heights'],
@@ -172,17 +170,16 @@ class Gallery:
                 feature_kind=str(data['feature_kind']),
                 kp_offsets=data.get('kp_offsets'), keypoints=data.get('keypoints'), scores=data.get('scores'),
                 local_desc=data.get('local_desc'), vlad_centroids=data.get('vlad_centroids'))
-        if expected is not None and key != expected:
-            diff = [f for f in asdict(key) if getattr(key, f) != getattr(expected, f)]
-            raise GalleryCacheError(f"gallery cache {path} is stale: {', '.join(diff)} changed")
+        if expected is not None:
+            _check_key(path, key, expected)
         g._sort_features_strongest_first(path)
         return g
 
     def _sort_features_strongest_first(self, path):
         """Caches written before features were stored strongest first (SIFT, ORB) are sorted once
         in memory, so that ``tile_features(limit=...)`` stays a slice of the strongest."""
-        if self.kp_offsets is None or len(self.scores) < 2:
-            return
+        if self.kp_offsets is None or len(self.scores) < 2 or isinstance(self.scores, np.memmap):
+            return   # a cache big enough to be mapped is of version 5: written strongest first
         d = np.diff(self.scores)
         inside = np.ones(len(d), dtype=bool)
         starts = self.kp_offsets[1:-1]
@@ -193,6 +190,12 @@ class Gallery:
         order = np.lexsort((-self.scores, tile))
         self.keypoints, self.scores, self.local_desc = self.keypoints[order], self.scores[order], self.local_desc[order]
         log.info("gallery cache %s: tile features re-ordered strongest first", path)
+
+
+def _check_key(path: Path, key: GalleryKey, expected: GalleryKey) -> None:
+    if key != expected:
+        diff = [f for f in asdict(key) if getattr(key, f) != getattr(expected, f)]
+        raise GalleryCacheError(f"gallery cache {path} is stale: {', '.join(diff)} changed")
 
 
 # -- tiling -------------------------------------------------------------------------------
@@ -282,15 +285,24 @@ def default_cache_path(refmap: ReferenceMap, cfg: GalleryConfig, key: GalleryKey
     return base / name
 
 
+def _tile_plan(refmap: ReferenceMap, levels: list[TileLevel]) -> tuple[np.ndarray, np.ndarray]:
+    centres, level_of = [], []
+    for lv in levels:
+        c = tile_centres(refmap, lv)
+        centres.append(c)
+        level_of.append(np.full(len(c), lv.index))
+    return np.concatenate(centres), np.concatenate(level_of)
+
+
 def build_gallery(refmap: ReferenceMap, cfg: GalleryConfig, descriptor, extractor=None, *,
-                  cache_path=None, progress: bool = True, batch: int = 16) -> Gallery:
+                  cache_path=None, progress: bool = True, batch: int = 16, chunk_tiles: int = CHUNK_TILES) -> Gallery:
     """Load the gallery from its cache when the cache matches, else build and cache it.
 
     ``descriptor`` is a retrieval.GlobalDescriptor, ``extractor`` a features.Extractor (or None to
-    skip local features).  Only one tile image is in memory at a time (plus one batch).
+    skip local features).  Only one tile image is in memory at a time (plus one batch), and the
+    extracted arrays of one chunk of ``chunk_tiles`` tiles: finished chunks go to disk, and a
+    build interrupted and run again resumes after the last of them (:mod:`.gallery_chunks`).
     """
-    from tqdm import tqdm  # noqa: PLC0415
-
     levels = plan_levels(refmap, cfg)
     want_features = bool(cfg.cache_local_features and extractor is not None)
     key = GalleryKey(version=CACHE_VERSION, map_hash=refmap.content_hash(), descriptor_id=descriptor.model_id,
@@ -306,62 +318,69 @@ def build_gallery(refmap: ReferenceMap, cfg: GalleryConfig, descriptor, extracto
         except GalleryCacheError as e:
             log.warning("%s; rebuilding", e)
 
-    centres, level_of = [], []
-    for lv in levels:
-        c = tile_centres(refmap, lv)
-        centres.append(c)
-        level_of.append(np.full(len(c), lv.index))
-    centres = np.concatenate(centres)
-    level_of = np.concatenate(level_of)
+    t0 = time.perf_counter()
+    centres, level_of = _tile_plan(refmap, levels)
     n = len(centres)
-
+    # A chunk boundary is a batch boundary, so a resumed build describes the same batches.
+    chunk_tiles = max(batch, chunk_tiles // batch * batch)
+    part = PartialBuild(path, {'key': key.to_json(), 'tiles': n}, chunk_tiles)
     codebook = None
     if _needs_codebook(descriptor):
-        sample = np.random.default_rng(0).choice(n, size=min(n, 64), replace=False)
-        codebook = descriptor.fit([read_tile(refmap, centres[i], levels[level_of[i]]) for i in sample])
+        codebook = part.codebook()
+        if codebook is None:
+            sample = np.random.default_rng(0).choice(n, size=min(n, 64), replace=False)
+            codebook = descriptor.fit([read_tile(refmap, centres[i], levels[level_of[i]]) for i in sample]).centroids
+            part.save_codebook(codebook)
+        from anyvisloc_ros.core.retrieval import VladCodebook  # noqa: PLC0415
+        descriptor.codebook = VladCodebook(codebook)
+    resumed = part.start_of(part.done)
+    from tqdm import tqdm  # noqa: PLC0415
+    with tqdm(total=n, initial=resumed, desc=f"gallery {refmap.name}/{refmap.mode}", unit='tile',
+              disable=not progress, mininterval=1.0) as bar:
+        for c in range(part.done, part.n_chunks):
+            tiles = range(part.start_of(c), part.start_of(c + 1))
+            part.write(c, _extract_chunk(refmap, levels, centres, level_of, tiles, descriptor,
+                                         extractor if want_features else None, batch, bar))
+    head = {'key': np.array(key.to_json()),
+            'levels': np.array([[lv.index, lv.size_m, lv.tile_px, lv.stride_m] for lv in levels]),
+            'centres': centres, 'heights': refmap.dsm_height(centres), 'level_of': level_of,
+            'feature_kind': np.array(part.feature_kind() if want_features else '')}
+    if codebook is not None:
+        head['vlad_centroids'] = codebook
+    part.finish(head, with_features=want_features)
+    g = Gallery.load(path, expected=key)
+    log.info("gallery cache %s: %d tiles in %d levels, built in %.1f s (%d tiles extracted, %d resumed)",
+             path, n, len(levels), time.perf_counter() - t0, n - resumed, resumed)
+    return g
 
-    desc = None
-    kps, scs, lds, counts = [], [], [], np.zeros(n, dtype=np.int64)
+
+def _extract_chunk(refmap, levels, centres, level_of, tiles: range, descriptor, extractor, batch: int,
+                   bar) -> ChunkArrays:
+    """Global descriptors (and local features, with ``extractor``) of the tiles ``tiles``."""
+    descs, kps, scs, lds, counts = [], [], [], [], []
     kind = ''
-    pending_imgs, pending_ids = [], []
-
-    def flush():
-        nonlocal desc
-        if not pending_imgs:
-            return
-        d = descriptor.describe_batch(pending_imgs)
-        if desc is None:
-            desc = np.zeros((n, d.shape[1]), dtype=np.float32)
-        desc[pending_ids] = d
-        pending_imgs.clear()
-        pending_ids.clear()
-
-    for i in tqdm(range(n), desc=f"gallery {refmap.name}/{refmap.mode}", unit='tile', disable=not progress,
-                  mininterval=1.0):
+    pending = []
+    for i in tiles:
         img = read_tile(refmap, centres[i], levels[level_of[i]])
-        if want_features:
+        if extractor is not None:
             f = extractor.extract(img)
             f = f.subset(np.argsort(-f.scores, kind='stable'))   # strongest first: see tile_features(limit)
             kps.append(f.keypoints.astype(np.float32))
             scs.append(f.scores.astype(np.float32))
             # float16 halves the cache (hundreds of MB for a town); matching similarity is unaffected.
             lds.append(f.descriptors.astype(np.float16) if f.descriptors.dtype == np.float32 else f.descriptors)
-            counts[i] = len(f.keypoints)
+            counts.append(len(f.keypoints))
             kind = f.kind
-        pending_imgs.append(img)
-        pending_ids.append(i)
-        if len(pending_imgs) >= batch:
-            flush()
-    flush()
-    heights = refmap.dsm_height(centres)
-    g = Gallery(levels=levels, centres=centres, heights=heights, level_of=level_of,
-                descriptors=desc if desc is not None else np.zeros((0, 1), np.float32), key=key,
-                feature_kind=kind, vlad_centroids=None if codebook is None else codebook.centroids)
-    if want_features:
-        g.kp_offsets = np.concatenate([[0], np.cumsum(counts)]).astype(np.int64)
-        g.keypoints = np.concatenate(kps) if kps else np.zeros((0, 2), np.float32)
-        g.scores = np.concatenate(scs) if scs else np.zeros(0, np.float32)
-        g.local_desc = np.concatenate(lds) if lds else np.zeros((0, 1), np.float32)
-    g.save(path)
-    log.info("gallery cache %s: %d tiles in %d levels, built", path, n, len(levels))
-    return g
+        pending.append(img)
+        if len(pending) >= batch:
+            descs.append(descriptor.describe_batch(pending))
+            pending.clear()
+        bar.update(1)
+    if pending:
+        descs.append(descriptor.describe_batch(pending))
+    out = ChunkArrays(start=tiles.start, descriptors=np.concatenate(descs).astype(np.float32))
+    if extractor is not None:
+        out.counts = np.array(counts, np.int64)
+        out.keypoints, out.scores, out.local_desc = np.concatenate(kps), np.concatenate(scs), np.concatenate(lds)
+        out.feature_kind = kind
+    return out

@@ -3,6 +3,10 @@
 A cache is outside data like any other: it may be truncated, hand-edited or written by another
 version.  Every field is checked here for its dtype, shape, range and finiteness, so that what
 :meth:`~anyvisloc_ros.core.gallery.Gallery.load` builds from it can be used without a check.
+
+The per-tile and per-keypoint arrays (:data:`MAPPED_FIELDS`) of a big cache are memory-mapped,
+not read (docs/design.md, Gallery cache); their values are checked as they stream past once, so
+the same damage is refused either way.
 """
 from __future__ import annotations
 
@@ -14,17 +18,46 @@ import numpy as np
 from anyvisloc_ros.core.npz import load_npz
 from anyvisloc_ros.errors import GalleryCacheError
 
-__all__ = ['KEY_FIELDS', 'MAX_TILE_PX', 'read_cache_arrays']
+__all__ = ['KEY_FIELDS', 'MAPPED_FIELDS', 'MAX_TILE_PX', 'MMAP_MIN_BYTES', 'read_cache_arrays', 'read_cache_key']
 
 #: The fields of the cache key, with their JSON types.
 KEY_FIELDS = {'version': int, 'map_hash': str, 'descriptor_id': str, 'extractor_id': str, 'tiling': str}
 #: No level's tile image is larger than this (a bigger value is corruption, not a setting).
 MAX_TILE_PX = 1 << 14
 _FEATURES = ('kp_offsets', 'keypoints', 'scores', 'local_desc')
+#: The arrays that grow with the map: memory-mapped when big.
+MAPPED_FIELDS = ('descriptors', 'keypoints', 'scores', 'local_desc')
+#: An entry of at least this many bytes is memory-mapped (smaller ones are simply read).
+MMAP_MIN_BYTES = 32 << 20
 
 
-def read_cache_arrays(path) -> tuple[dict, dict[str, np.ndarray]]:
-    """(key fields, arrays) of the cache at ``path``, every field checked.
+def _error_factory(path: Path):
+    def error(name, problem):
+        where = f"gallery cache {path}" + (f": field {name!r}" if name else '')
+        return GalleryCacheError(f"{where}: {problem}")
+    return error
+
+
+def read_cache_key(path) -> dict:
+    """The key fields of the cache at ``path``, reading nothing else (a stale cache is told
+    before its big arrays are streamed)."""
+    path = Path(path)
+    error = _error_factory(path)
+    data = load_npz(path, error, only=('key',))
+    if 'key' not in data:
+        raise error('key', f"missing (the file has {sorted(data)})")
+    return _key(data['key'], error)
+
+
+def _finite_values(key: str, values: np.ndarray) -> str | None:
+    if values.dtype.kind == 'f' and not np.all(np.isfinite(values)):
+        return "values must be finite"
+    return None
+
+
+def read_cache_arrays(path, mmap_min_bytes: int = MMAP_MIN_BYTES) -> tuple[dict, dict[str, np.ndarray]]:
+    """(key fields, arrays) of the cache at ``path``, every field checked; the
+    :data:`MAPPED_FIELDS` of at least ``mmap_min_bytes`` come back memory-mapped.
 
     Raises :class:`GalleryCacheError` naming the file and the field: unreadable or truncated
     (memory bounded as in :func:`~anyvisloc_ros.core.npz.load_npz`), a missing field, a wrong
@@ -32,12 +65,8 @@ def read_cache_arrays(path) -> tuple[dict, dict[str, np.ndarray]]:
     not index the feature arrays, or feature arrays only partly present.
     """
     path = Path(path)
-
-    def error(name, problem):
-        where = f"gallery cache {path}" + (f": field {name!r}" if name else '')
-        return GalleryCacheError(f"{where}: {problem}")
-
-    data = load_npz(path, error)
+    error = _error_factory(path)
+    data = load_npz(path, error, mmap_keys=MAPPED_FIELDS, mmap_min_bytes=mmap_min_bytes, check_chunk=_finite_values)
     for name in ('key', 'levels', 'centres', 'heights', 'level_of', 'descriptors', 'feature_kind'):
         if name not in data:
             raise error(name, f"missing (the file has {sorted(data)})")
@@ -102,7 +131,8 @@ def _real(data: dict, name: str, error, *, ndim: int, finite: bool = False) -> n
     a = data[name]
     if a.dtype.kind not in 'iuf' or a.ndim != ndim:
         raise error(name, f"must be a {ndim}-D array of real numbers, got {a.dtype} {a.shape}")
-    if finite and a.dtype.kind == 'f' and not np.all(np.isfinite(a)):
+    # A mapped array's values were checked as they streamed past (read_cache_arrays).
+    if finite and a.dtype.kind == 'f' and not isinstance(a, np.memmap) and not np.all(np.isfinite(a)):
         raise error(name, "values must be finite")
     return a
 
