@@ -24,6 +24,8 @@ BENCHMARKS: dict[str, tuple[str, str]] = {
     'soak': ('anyvisloc_ros.tools.bench_soak', 'a bag looped through the real nodes: RSS, fds, threads, latency'),
     'ray-overhead': ('anyvisloc_ros.tools.bench_ray', 'what Ray adds per sample of evaluate --ray (no localization)'),
     'integrity': ('anyvisloc_ros.tools.bench_integrity', 'false fixes and covariance coverage over the hard cases'),
+    'city': ('anyvisloc_ros.tools.bench_city', 'a 40000 px city map: gallery build and localizer memory and start-up'),
+    'scale': ('anyvisloc_ros.tools.bench_scale', 'per-frame time and memory against the number of tiles (1k-100k)'),
 }
 
 

@@ -7,7 +7,6 @@ pressure).  The map's in-memory size (H x W x 3 bytes + DSM) is printed beside t
 """
 from __future__ import annotations
 
-import threading
 import time
 from pathlib import Path
 
@@ -16,9 +15,10 @@ from anyvisloc_ros.data.anyvisloc import find_reference_json
 from anyvisloc_ros.data.maps import open_map
 from anyvisloc_ros.data.synthetic.town import TownSpec, generate_town
 from anyvisloc_ros.tools.benchkit import emit_json, procedural_texture
+from anyvisloc_ros.tools.citykit import MemorySampler, status_kb
 from anyvisloc_ros.tools.runner import config_from_args
 
-__all__ = ['MemorySampler', 'configure', 'configure_onnx', 'run', 'run_onnx']
+__all__ = ['configure', 'configure_onnx', 'run', 'run_onnx']
 
 
 def configure(p):
@@ -29,35 +29,6 @@ def configure(p):
     p.add_argument('--set', action='append', default=['gallery.altitude_min_m=150', 'gallery.cache_local_features=false'],
                    metavar='KEY=VALUE', help='config overrides (default: 150-300 m tiling, no local features)')
     p.add_argument('--out', help='write the figures as JSON here')
-
-
-def _status_kb(key: str) -> int:
-    for line in Path('/proc/self/status').read_text().splitlines():
-        if line.startswith(key + ':'):
-            return int(line.split()[1])
-    return 0
-
-
-class MemorySampler:
-    def __init__(self, period_s: float = 0.05):
-        self.period = period_s
-        self.peak_anon = self.peak_rss = 0
-        self._stop = threading.Event()
-        self._t = threading.Thread(target=self._run, daemon=True)
-
-    def _run(self):
-        while not self._stop.is_set():
-            self.peak_anon = max(self.peak_anon, _status_kb('RssAnon'))
-            self.peak_rss = max(self.peak_rss, _status_kb('VmRSS'))
-            time.sleep(self.period)
-
-    def __enter__(self):
-        self._t.start()
-        return self
-
-    def __exit__(self, *exc):
-        self._stop.set()
-        self._t.join()
 
 
 def run(args) -> int:
@@ -73,7 +44,7 @@ def run(args) -> int:
         gen_s = time.perf_counter() - t0
         print(f"generated {args.size_px} px town in {gen_s:.0f} s (peak RssAnon {gen_mem.peak_anon / 1024:.0f} MiB)")
     cfg = config_from_args('fast', None, args.set)
-    base_anon = _status_kb('RssAnon')
+    base_anon = status_kb('RssAnon')
     t1 = time.perf_counter()
     with MemorySampler() as mem:
         refmap = open_map(scene, 'aerial')
@@ -124,7 +95,7 @@ def run_onnx(args) -> int:
             if prev is not None:
                 mat.match(prev, cur)
             prev = cur
-        trace.append(_status_kb('RssAnon') / 1024)
+        trace.append(status_kb('RssAnon') / 1024)
         if (i + 1) % 50 == 0:
             print(f"frame {i + 1}: RssAnon {trace[-1]:.0f} MiB", flush=True)
     warm = trace[min(20, len(trace) - 1)]
