@@ -89,9 +89,11 @@ def _serve(args, city: Path) -> dict:
     t_ready = time.perf_counter()
     started = _memory()
     views = city_views(refmap, args.views, Path(args.dir) / f"views_{args.views}.npz")
+    loc.localize(views[0].frame, views[0].prior(PRIOR_SIGMA_M))     # warm-up: first ONNX runs
     rows = []
     for v in views:
         for sigma in (PRIOR_SIGMA_M, None):
+            loc.reset()   # the views are far apart: each one is a first fix, not a jump
             t = time.perf_counter()
             res = loc.localize(v.frame, v.prior(sigma))
             ms = (time.perf_counter() - t) * 1e3
