@@ -114,12 +114,12 @@ def test_a_flipped_value_in_a_mapped_array_is_refused_by_its_crc(saved, tmp_path
         Gallery.load(path, mmap_min_bytes=MAPPED)
 
 
-@pytest.mark.parametrize('name', ['descriptors', 'keypoints', 'scores', 'local_desc'])
-def test_a_non_finite_mapped_value_names_its_field(saved, tmp_path, name):
+@pytest.mark.parametrize('name, value', [('descriptors', np.nan), ('keypoints', np.inf), ('scores', np.nan),
+                                         ('local_desc', np.nan), ('local_desc', -np.inf)])
+def test_a_non_finite_mapped_value_names_its_field(saved, tmp_path, name, value):
     g, _, _ = saved
-    arrays = {k: getattr(g, k) for k in MAPPED_FIELDS}
-    bad = arrays[name].copy()
-    bad.reshape(-1)[-1] = np.nan
+    bad = getattr(g, name).copy()
+    bad.reshape(-1)[-1] = value
     broken = Gallery(**{**g.__dict__, name: bad})
     path = broken.save(tmp_path / 'nan.npz')
     with pytest.raises(GalleryCacheError, match=f"gallery cache .*nan.npz: field '{name}': values must be finite"):
