@@ -6,7 +6,9 @@ path is exercised here on a file of a few kilobytes.
 """
 from __future__ import annotations
 
+import dataclasses
 import io
+import logging
 import zipfile
 
 import numpy as np
@@ -14,10 +16,12 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from anyvisloc_ros.core.gallery import Gallery, GalleryKey, TileLevel
+from helpers import ThumbnailDescriptor  # noqa: E402
+from anyvisloc_ros.core.gallery import CACHE_VERSION, Gallery, GalleryKey, TileLevel, build_gallery
 from anyvisloc_ros.core.gallery_file import MAPPED_FIELDS
 from anyvisloc_ros.errors import GalleryCacheError
 from fuzz_helpers import mutated
+from test_gallery import gallery_cfg, make_map
 
 MAPPED = 0    # mmap_min_bytes that maps every mapped field
 
@@ -145,3 +149,15 @@ def test_a_stale_cache_is_told_from_its_key_alone(saved, tmp_path):
         Gallery.load(path, expected=other, mmap_min_bytes=MAPPED)
     with pytest.raises(GalleryCacheError, match='CRC-32'):
         Gallery.load(path, expected=g.key, mmap_min_bytes=MAPPED)
+
+
+def test_a_cache_of_the_previous_format_is_rebuilt_with_a_log_line(tmp_path, caplog):
+    refmap, path = make_map(), tmp_path / 'g.npz'
+    new = build_gallery(refmap, gallery_cfg(), ThumbnailDescriptor(), cache_path=path, progress=False)
+    old = Gallery(**{**new.__dict__, 'key': dataclasses.replace(new.key, version=CACHE_VERSION - 1)})
+    old.save(path)
+    desc = ThumbnailDescriptor()
+    with caplog.at_level(logging.INFO, logger='anyvisloc_ros.core'):
+        g = build_gallery(refmap, gallery_cfg(), desc, cache_path=path, progress=False)
+    assert desc.calls == len(g) and g.key.version == CACHE_VERSION == 5
+    assert f"gallery cache {path} is stale: version changed; rebuilding" in caplog.text
