@@ -19,6 +19,7 @@ from hypothesis import strategies as st
 from helpers import ThumbnailDescriptor  # noqa: E402
 from anyvisloc_ros.core.gallery import CACHE_VERSION, Gallery, GalleryKey, TileLevel, build_gallery
 from anyvisloc_ros.core.gallery_file import MAPPED_FIELDS
+from anyvisloc_ros.core.npz import StreamedArray, write_npz
 from anyvisloc_ros.errors import GalleryCacheError
 from fuzz_helpers import mutated
 from test_gallery import gallery_cfg, make_map
@@ -161,3 +162,13 @@ def test_a_cache_of_the_previous_format_is_rebuilt_with_a_log_line(tmp_path, cap
         g = build_gallery(refmap, gallery_cfg(), desc, cache_path=path, progress=False)
     assert desc.calls == len(g) and g.key.version == CACHE_VERSION == 5
     assert f"gallery cache {path} is stale: version changed; rebuilding" in caplog.text
+
+
+def test_a_streamed_array_whose_chunks_do_not_add_up_leaves_no_file(tmp_path):
+    a = StreamedArray((5, 2), np.float32, lambda: iter([np.zeros((2, 2)), np.ones((2, 2))]))
+    with pytest.raises(ValueError, match="the chunks hold 4 rows, the header says 5"):
+        write_npz(tmp_path / 'x.npz', {'a': a})
+    assert list(tmp_path.iterdir()) == []
+    b = StreamedArray((4, 2), np.float32, lambda: iter([np.zeros((2, 2)), np.ones((2, 2))]))
+    with np.load(write_npz(tmp_path / 'y.npz', {'b': b})) as z:
+        np.testing.assert_array_equal(z['b'], np.r_[np.zeros((2, 2)), np.ones((2, 2))].astype(np.float32))
