@@ -191,7 +191,7 @@ class Localizer:
             pool = self._search_pool(level, hy.view, prior)
             if len(pool) == 0:
                 continue
-            idx, _ = search(self.descriptor.describe(hy.view.image), self.gallery.descriptors[pool],
+            idx, _ = search(self.descriptor.describe(hy.view.image), self._pool_descriptors(pool),
                             min(self.cfg.shortlist, len(pool)))
             scores = screen.shortlist_scores(hy.feats, self.gallery, pool[idx], self.cfg.shortlist_keypoints)
             out[k] = scores.max(initial=0)
@@ -237,7 +237,7 @@ class Localizer:
             n_take = {'top1': 1, 'topn': cfg.top_n, 'all': len(pool)}[cfg.strategy]
             n_screen = cfg.shortlist if screen.screens(cfg, self._use_cached, self.gallery) and cfg.shortlist > n_take \
                 else 0
-            idx, sim = search(qd, self.gallery.descriptors[pool], min(max(n_take, n_screen, 5), len(pool)))
+            idx, sim = search(qd, self._pool_descriptors(pool), min(max(n_take, n_screen, 5), len(pool)))
             ranked = pool[idx]
             timer.lap('retrieve')
             if k == 0:
@@ -269,6 +269,14 @@ class Localizer:
                 posed.append(cand)
         timer.lap('pnp')
         return [c for c, _ in pending], retrieved
+
+    def _pool_descriptors(self, pool: np.ndarray) -> np.ndarray:
+        """The pool's global descriptors: a view when the pool is one run of tiles (a whole level, as
+        stored), since copying 100k rows every frame cost more than the search (docs/benchmarks.md)."""
+        d = self.gallery.descriptors
+        if len(pool) and int(pool[-1]) - int(pool[0]) + 1 == len(pool):
+            return d[int(pool[0]):int(pool[-1]) + 1]
+        return d[pool]
 
     def _search_pool(self, level: int, view, prior: Prior) -> np.ndarray:
         pool = self.gallery.tiles_of_level(level)
