@@ -73,14 +73,14 @@ def test_rerectifies_past_its_threshold_only():
 def test_search_heading_gate():
     cfg = LocalizerConfig()
     tol = heading_search.search_heading_tolerance_deg(cfg)
-    assert tol == 25.0
+    assert tol == 40.0
     R = attitude_to_R(0.0, 30.0, 100.0)
     err = gates.heading_error_deg(perturb_attitude(R, 20.0, 0.0), R)
     assert err == pytest.approx(20.0, abs=1e-6)
     v = passing(search_heading_error_deg=err, search_heading_tolerance_deg=tol)
     verdict = gates.judge(v)
     assert verdict.reason is None and verdict.values['search_heading_error_deg'] == pytest.approx(20.0)
-    verdict = gates.judge(passing(search_heading_error_deg=26.0, search_heading_tolerance_deg=tol))
+    verdict = gates.judge(passing(search_heading_error_deg=41.0, search_heading_tolerance_deg=tol))
     assert verdict.reason is Reason.ATTITUDE_MISMATCH and 'searched hypothesis' in verdict.detail
 
 

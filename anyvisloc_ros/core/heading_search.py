@@ -61,9 +61,10 @@ def keep_best(scores: np.ndarray, keep: int) -> list[int]:
 
 def search_heading_tolerance_deg(cfg: LocalizerConfig) -> float:
     """How far a fix's PnP heading may be from the searched hypothesis it was found at: the
-    attitude gate's limit plus half a step (the farthest the true heading is from the nearest
-    hypothesis)."""
-    return cfg.gates.max_attitude_error_deg + 0.5 * cfg.heading_search_step_deg
+    attitude gate's limit plus one step.  Half a step (the farthest the true heading is from the
+    nearest hypothesis) was too tight: on the dev town at yaw sigma 10, 3 of 30 right fixes
+    (0.3-0.4 m off) were found at the neighbouring hypothesis, 26-29 deg from their heading."""
+    return cfg.gates.max_attitude_error_deg + cfg.heading_search_step_deg
 
 
 def rerectifies(cfg: LocalizerConfig, R_pnp: np.ndarray, R_view: np.ndarray | None) -> bool:
