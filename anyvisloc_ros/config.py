@@ -108,8 +108,9 @@ class LocalizerConfig:
     refine_matcher: str = _f('', "Stronger matcher re-run on the best candidates only ('' = none).",
                              choices=('', *catalog.REFINE_MATCHERS))
     refine_top: int = _f(2, "Candidates re-matched with refine_matcher.", lo=1, hi=20)
-    refine_skip_inliers: int = _f(0, "No refine when the best candidate already has this many PnP inliers: the "
-                                  "refine rarely finds more there (0 = always refine).", lo=0, hi=100000)
+    refine_skip_inliers: int = _f(0, "No refine when the best candidate already has this many PnP inliers; such a "
+                                  "fix seldom moves by more than a metre with it (0 = always refine).",
+                                  lo=0, hi=100000)
     top_k: int = _f(2048, "Keypoints per image.", lo=64, hi=8192)
     query_max_px: int = _f(640, "Longest side of the rectified query.", lo=128, hi=4096)
     max_gsd_degradation: float = _f(4.0, "Clip the rectified view where the ground resolution is this much worse.",

@@ -102,7 +102,7 @@
     localizer.refine_matcher: ''
     # Candidates re-matched with refine_matcher.
     localizer.refine_top: 2
-    # No refine when the best candidate already has this many PnP inliers: the refine rarely finds more there (0 = always refine).
+    # No refine when the best candidate already has this many PnP inliers; such a fix seldom moves by more than a metre with it (0 = always refine).
     localizer.refine_skip_inliers: 0
     # Keypoints per image.
     localizer.top_k: 2048
