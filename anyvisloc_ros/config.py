@@ -144,9 +144,10 @@ class LocalizerConfig:
     heading_search_step_deg: float = _f(30.0, "Heading step between searched hypotheses (the matchers hold about "
                                         "+-45 deg of in-plane rotation).", lo=5.0, hi=90.0)
     heading_search_keep: int = _f(2, "Searched heading hypotheses kept for full matching and PnP.", lo=1, hi=12)
-    rerectify_deg: float = _f(5.0, "Re-rectify the query with the best candidate's PnP attitude when that is this "
+    rerectify_deg: float = _f(0.0, "Re-rectify the query with the best candidate's PnP attitude when that is this "
                               "far from the attitude its view was rectified with, and match its tile again; kept "
-                              "only when the inliers grow (0 = never; docs).", lo=0.0, hi=90.0)
+                              "only when the inliers grow (0 = never; 5 measured no change on the dev town, docs).",
+                              lo=0.0, hi=90.0)
     gates: GateConfig = field(default_factory=GateConfig)
     tracking: TrackingConfig = field(default_factory=TrackingConfig)
 

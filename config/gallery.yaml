@@ -154,8 +154,8 @@
     localizer.heading_search_keep: 2
     # Re-rectify the query with the best candidate's PnP attitude when that is this far from the
     # attitude its view was rectified with, and match its tile again; kept only when the inliers grow
-    # (0 = never; docs).
-    localizer.rerectify_deg: 5.0
+    # (0 = never; 5 measured no change on the dev town, docs).
+    localizer.rerectify_deg: 0.0
     # Fewest PnP inliers for a FIX.
     localizer.gates.min_inliers: 35
     # Fewest inliers / matches for a FIX.

@@ -63,10 +63,11 @@ def test_keep_best_prefers_the_smaller_turn_on_ties():
 def test_rerectifies_past_its_threshold_only():
     cfg = LocalizerConfig(rerectify_deg=5.0)
     R = attitude_to_R(0.0, 30.0, 100.0)
+    assert not heading_search.rerectifies(LocalizerConfig(), perturb_attitude(R, 0.0, 30.0), R)   # off by default
     assert not heading_search.rerectifies(cfg, perturb_attitude(R, 0.0, 4.0), R)
     assert heading_search.rerectifies(cfg, perturb_attitude(R, 0.0, 6.0), R)
     assert not heading_search.rerectifies(LocalizerConfig(rerectify_deg=0.0), perturb_attitude(R, 0.0, 30.0), R)
-    assert not heading_search.rerectifies(LocalizerConfig(geometry='baseline'), perturb_attitude(R, 0.0, 30.0), R)
+    assert not heading_search.rerectifies(LocalizerConfig(geometry='baseline', rerectify_deg=5.0), perturb_attitude(R, 0.0, 30.0), R)
     assert not heading_search.rerectifies(cfg, R, None)
 
 
@@ -138,8 +139,8 @@ def test_heading_search_recovers_a_heading_70_deg_off(xscene):
 def test_rerectification_corrects_a_tilt_error(xscene):
     pose = _pose(xscene[0], (380.0, -250.0), 40.0, 305.0)
     R_prior = perturb_attitude(pose.R, 0.0, 8.0)      # the prior's tilt 8 deg too far from nadir
-    before = _localize(xscene, pose, R_prior, rerectify_deg=0.0, tilt_prior_sigma_deg=0.0)
-    after = _localize(xscene, pose, R_prior, tilt_prior_sigma_deg=0.0)
+    before = _localize(xscene, pose, R_prior, tilt_prior_sigma_deg=0.0)     # the default: off
+    after = _localize(xscene, pose, R_prior, rerectify_deg=5.0, tilt_prior_sigma_deg=0.0)
     assert before.pose is not None and after.pose is not None
     assert 'rerectify' in after.timings_ms and 'rerectify' not in before.timings_ms
     assert after.n_inliers > before.n_inliers
