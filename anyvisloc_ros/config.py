@@ -136,7 +136,7 @@ class LocalizerConfig:
     heading_sigma_deg: float = _f(0.0, "Declared 1-sigma of the attitude prior's heading (e.g. a magnetometer "
                                   "5-30 deg off); > 0 splits the attitude gate into a tilt check and a heading "
                                   "check that allows for it (0 = one combined gate).", lo=0.0, hi=90.0)
-    heading_search_sigma_deg: float = _f(10.0, "Prior 'yp': with a heading 1-sigma (heading_sigma_deg, or the "
+    heading_search_sigma_deg: float = _f(15.0, "Prior 'yp': with a heading 1-sigma (heading_sigma_deg, or the "
                                          "prior's own) of at least this, the query is also rectified at heading turns "
                                          "of heading_search_step_deg out to the heading gate's tolerance; the shortlist "
                                          "screen keeps the best heading_search_keep of them (0 = never; docs).",

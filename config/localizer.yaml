@@ -191,7 +191,7 @@
     # Prior 'yp': with a heading 1-sigma (heading_sigma_deg, or the prior's own) of at least this, the
     # query is also rectified at heading turns of heading_search_step_deg out to the heading gate's
     # tolerance; the shortlist screen keeps the best heading_search_keep of them (0 = never; docs).
-    localizer.heading_search_sigma_deg: 10.0
+    localizer.heading_search_sigma_deg: 15.0
     # Heading step between searched hypotheses (the matchers hold about +-45 deg of in-plane
     # rotation).
     localizer.heading_search_step_deg: 30.0

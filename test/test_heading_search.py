@@ -27,11 +27,11 @@ from test_gates import passing
 
 
 def test_offsets_span_the_heading_gate_and_no_further():
-    cfg = LocalizerConfig()          # threshold 10, step 30; gate 10 + 2 sigma
+    cfg = LocalizerConfig()          # threshold 15, step 30; gate 10 + 2 sigma
     assert heading_search.heading_offsets(0.0, cfg) == (0.0,)
-    assert heading_search.heading_offsets(9.9, cfg) == (0.0,)
-    # sigma 10: the gate allows 30 deg, one step each way
-    assert heading_search.heading_offsets(10.0, cfg) == (0.0, 30.0, -30.0)
+    assert heading_search.heading_offsets(14.9, cfg) == (0.0,)
+    # sigma 15: the gate allows 40 deg, one step each way
+    assert heading_search.heading_offsets(15.0, cfg) == (0.0, 30.0, -30.0)
     # sigma 30: the gate allows 70 deg
     assert heading_search.heading_offsets(30.0, cfg) == (0.0, 30.0, -30.0, 60.0, -60.0)
     # sigma 90: the whole circle, each heading once (+180 and -180 are one)
