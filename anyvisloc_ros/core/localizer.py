@@ -387,6 +387,7 @@ class Localizer:
             position=C, map_bounds=tuple(self.refmap.bounds), height_agl_m=h, altitude_error_m=alt_err,
             sigma_xy_m=res.sigma_xy, attitude_error_deg=att, heading_error_deg=heading,
             heading_tolerance_deg=heading_tol, search_heading_error_deg=search_heading,
-            search_heading_tolerance_deg=heading_search.search_heading_tolerance_deg(self.cfg), implied_speed_mps=speed, since_last_fix_s=dt,
+            search_heading_tolerance_deg=heading_search.search_heading_tolerance_deg(self.cfg),
+            implied_speed_mps=speed, since_last_fix_s=dt,
             jump_rejections=self._jump_rejections, best_score=best.primary_inliers or best.n_inliers,
             rivals=tuple(rivals))
