@@ -137,10 +137,10 @@ class LocalizerConfig:
                                   "5-30 deg off); > 0 splits the attitude gate into a tilt check and a heading "
                                   "check that allows for it (0 = one combined gate).", lo=0.0, hi=90.0)
     heading_search_sigma_deg: float = _f(15.0, "Prior 'yp': with a heading 1-sigma (heading_sigma_deg, or the "
-                                         "prior's own) of at least this, the query is also rectified at heading turns "
-                                         "of heading_search_step_deg out to the heading gate's tolerance; the shortlist "
-                                         "screen keeps the best heading_search_keep of them (0 = never; docs).",
-                                         lo=0.0, hi=90.0)
+                                         "prior's own) of at least this, the query is also rectified at heading "
+                                         "turns of heading_search_step_deg out to the heading gate's tolerance; the "
+                                         "shortlist screen keeps the best heading_search_keep of them (0 = never; "
+                                         "docs).", lo=0.0, hi=90.0)
     heading_search_step_deg: float = _f(30.0, "Heading step between searched hypotheses (the matchers hold about "
                                         "+-45 deg of in-plane rotation).", lo=5.0, hi=90.0)
     heading_search_keep: int = _f(2, "Searched heading hypotheses kept for full matching and PnP.", lo=1, hi=12)

@@ -67,7 +67,8 @@ def test_rerectifies_past_its_threshold_only():
     assert not heading_search.rerectifies(cfg, perturb_attitude(R, 0.0, 4.0), R)
     assert heading_search.rerectifies(cfg, perturb_attitude(R, 0.0, 6.0), R)
     assert not heading_search.rerectifies(LocalizerConfig(rerectify_deg=0.0), perturb_attitude(R, 0.0, 30.0), R)
-    assert not heading_search.rerectifies(LocalizerConfig(geometry='baseline', rerectify_deg=5.0), perturb_attitude(R, 0.0, 30.0), R)
+    baseline = LocalizerConfig(geometry='baseline', rerectify_deg=5.0)
+    assert not heading_search.rerectifies(baseline, perturb_attitude(R, 0.0, 30.0), R)
     assert not heading_search.rerectifies(cfg, R, None)
 
 

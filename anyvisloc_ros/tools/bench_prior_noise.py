@@ -56,9 +56,9 @@ def run(args) -> int:
         row_cfg = _declared(cfg, noise[0]) if args.declare_sigma else cfg
         for _, loc in localizers.values():   # the cached localizers keep their config: give them this row's
             loc.cfg = row_cfg.localizer
-        records, summary, bad, refmap = run_config(f"{axis}{sigma:g}", row_cfg, scenes, map_arg=args.map, mode=args.mode,
-                                      noise=PriorNoise(*noise), progress=not args.no_progress,
-                                      localizers=localizers)
+        records, summary, bad, refmap = run_config(
+            f"{axis}{sigma:g}", row_cfg, scenes, map_arg=args.map, mode=args.mode, noise=PriorNoise(*noise),
+            progress=not args.no_progress, localizers=localizers)
         # each row's samples.csv / failed.jsonl, for reading why a view was lost
         write_report(out / f"{axis}{sigma:g}", records, summary, refmap, bad, plots=False)
         acc = summary['accuracy_ungated']
