@@ -23,6 +23,11 @@ class MatcherEntry:
 #: ``xfeat_2048`` or ``xfeat_4096`` by the keypoint budget.
 EXTRACTORS: tuple[str, ...] = ('xfeat', 'aliked_n16rot', 'aliked_t16', 'sift', 'orb')
 
+#: Extractors whose descriptors do not change with an in-plane rotation: a view rectified at a
+#: wrong heading still matches, so a heading search is pointless for them (docs/design.md,
+#: Heading search).
+ROTATION_INVARIANT: tuple[str, ...] = ('aliked_n16rot', 'sift', 'orb')
+
 #: Prefixes of further manifest extractor models that may be named directly (e.g. ``xfeat_2048``).
 ONNX_EXTRACTOR_PREFIXES: tuple[str, ...] = ('xfeat_', 'aliked')
 

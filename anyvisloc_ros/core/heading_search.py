@@ -21,6 +21,7 @@ import math
 
 import numpy as np
 
+from anyvisloc_ros.catalog import ROTATION_INVARIANT
 from anyvisloc_ros.config import LocalizerConfig
 from anyvisloc_ros.core.camera import angle_between_rotations_deg
 from anyvisloc_ros.core.result import Prior
@@ -36,10 +37,11 @@ def heading_sigma_deg(cfg: LocalizerConfig, prior: Prior) -> float:
 def heading_offsets(sigma_deg: float, cfg: LocalizerConfig) -> tuple[float, ...]:
     """Heading turns (degrees, clockwise) to rectify the query at: 0 first, then +-step, +-2 step ...
     out to the heading gate's tolerance (max_attitude_error_deg + heading_sigmas x sigma, at most
-    the full circle).  Just (0,) without a yaw prior, or when ``sigma_deg`` is below the search
-    threshold."""
+    the full circle).  Just (0,) without a yaw prior, when ``sigma_deg`` is below the search
+    threshold, or for a rotation-invariant extractor (its matches do not need the turn, and the
+    search-heading gate would refuse its right fixes found at a neighbouring turn)."""
     threshold = cfg.heading_search_sigma_deg
-    if cfg.prior != 'yp' or threshold <= 0 or not sigma_deg >= threshold:
+    if cfg.prior != 'yp' or threshold <= 0 or not sigma_deg >= threshold or cfg.extractor in ROTATION_INVARIANT:
         return (0.0,)
     step = cfg.heading_search_step_deg
     span = min(cfg.gates.max_attitude_error_deg + cfg.gates.heading_sigmas * sigma_deg, 180.0)
