@@ -23,7 +23,7 @@ import numpy as np
 
 from anyvisloc_ros.core.geo import GeoAnchor
 from anyvisloc_ros.core.raster import (ArrayRaster, RasterGrid, RasterioRaster, bilinear_separable, check_north_up,
-                                       iter_file, open_rasterio, snap, split_index)
+                                       iter_file, open_rasterio, remembered_digest, snap, split_index)
 from anyvisloc_ros.errors import RefMapError
 
 __all__ = ['MAX_REGION_PX', 'RasterGrid', 'RefMapError', 'ReferenceMap']
@@ -277,17 +277,27 @@ class ReferenceMap:
 
     # -- identity -------------------------------------------------------------------------
     def content_hash(self) -> str:
-        """sha256 over the map's pixels (file bytes, streamed) and grid parameters; cached."""
+        """sha256 over the map's pixels (file bytes, streamed) and grid parameters; cached in the
+        object, and for file-backed maps on disk too (:func:`~anyvisloc_ros.core.raster.remembered_digest`):
+        reading a 6.6 GB city map took 27 s of every start (docs/design.md, Gallery cache)."""
         with self._hash_lock:
             if self._hash is None:
-                hsh = hashlib.sha256(b'anyvisloc_ros.refmap/1\n')
-                hsh.update(json.dumps({'ortho': self.ortho.to_dict(), 'dsm': self.dsm.to_dict()},
-                                      sort_keys=True).encode())
-                for src in (self._ortho_src, self._dsm_src):
-                    files = getattr(src, 'files', ())
-                    chunks = (b for f in files for b in iter_file(f)) if files else src.iter_bytes()
-                    hsh.update(b'\0raster\0')
-                    for b in chunks:
-                        hsh.update(b)
-                self._hash = hsh.hexdigest()
+                srcs = (self._ortho_src, self._dsm_src)
+                backing = [getattr(src, 'backing', None) or getattr(src, 'files', ()) for src in srcs]
+                files = [f for b in backing for f in b]
+                every_file = all(backing)
+                grid = {'ortho': self.ortho.to_dict(), 'dsm': self.dsm.to_dict()}
+                self._hash = (remembered_digest(files, grid, self._compute_hash) if every_file
+                              else self._compute_hash())
             return self._hash
+
+    def _compute_hash(self) -> str:
+        hsh = hashlib.sha256(b'anyvisloc_ros.refmap/1\n')
+        hsh.update(json.dumps({'ortho': self.ortho.to_dict(), 'dsm': self.dsm.to_dict()}, sort_keys=True).encode())
+        for src in (self._ortho_src, self._dsm_src):
+            files = getattr(src, 'files', ())
+            chunks = (b for f in files for b in iter_file(f)) if files else src.iter_bytes()
+            hsh.update(b'\0raster\0')
+            for b in chunks:
+                hsh.update(b)
+        return hsh.hexdigest()

@@ -69,7 +69,7 @@ def open_anyvisloc(scene, mode: str = 'aerial', cache_dir=None, anchor: GeoAncho
     if dsm_path.suffix.lower() in GEOTIFF_SUFFIXES:
         dsrc = RasterioRaster('dsm', dsm_path, open_rasterio(dsm_path, 'DSM'))
     else:
-        dsrc = ArrayRaster('dsm', *_npy_dsm(ref.path, f"modes.{mode}.dsm_path", dsm_path))
+        dsrc = ArrayRaster('dsm', *_npy_dsm(ref.path, f"modes.{mode}.dsm_path", dsm_path), backing=(dsm_path,))
     dsm = _grid(ref.path, f"modes.{mode}.dsm_path", dsm_path, dsrc.shape, m.dsm_resolution, (dx, dy))
     return ReferenceMap(name=ref.scene_id, mode=mode, anchor=anchor, ortho=ortho, dsm=dsm, ortho_src=osrc,
                dsm_src=dsrc, ortho_path=map_path, dsm_path=dsm_path, ortho_cache_path=cache_path)

@@ -20,11 +20,14 @@ STRIP_BYTES = 32 << 20
 
 
 class ArrayRaster:
-    """A numpy array or memmap (possibly loaded lazily on first access)."""
+    """A numpy array or memmap (possibly loaded lazily on first access).  ``files``: the files whose
+    bytes are its content (hashed as they are); ``backing``: a file the array is read from whose
+    bytes are not hashed (a ``.npy``: its pixels are), which still identifies it on disk."""
 
     def __init__(self, kind: str, shape: tuple[int, int], array=None, loader=None, nodata=None,
-                 files: tuple[Path, ...] = ()):
+                 files: tuple[Path, ...] = (), backing: tuple[Path, ...] = ()):
         self.kind, self.shape, self.files, self.nodata = kind, shape, files, nodata
+        self.backing = backing or files
         self._array, self._loader, self._lock = array, loader, threading.Lock()
 
     @property
