@@ -60,10 +60,18 @@ def refit_with_tilt_prior(pose: Pose, camera: Camera, uv: np.ndarray, xyz: np.nd
         dR, _ = cv2.Rodrigues(p[3:].reshape(3, 1))
         return Pose(R=dR @ pose.R, C=pose.C + p[:3])
 
+    X3 = X.reshape(-1, 1, 3)
+
     def residuals(p: np.ndarray) -> np.ndarray:
-        q = at(p)
-        reproj = (q.project(X, camera)[0] - uv).ravel() / sigma_px
-        tilt = np.cross(q.R.T @ DOWN, g_prior) / sigma_rad
+        # Pose.project's arithmetic without building a checked Pose: least_squares calls this
+        # about 25 times a frame, and the checks cost as much as the projection.
+        dR, _ = cv2.Rodrigues(p[3:].reshape(3, 1))
+        R_cw = (dR @ pose.R).T
+        rvec, _ = cv2.Rodrigues(R_cw)
+        tvec = -R_cw @ (pose.C + p[:3])
+        proj, _ = cv2.projectPoints(X3, rvec.reshape(3), tvec.reshape(3), camera.K, camera.dist)
+        reproj = (proj.reshape(-1, 2) - uv).ravel() / sigma_px
+        tilt = np.cross(R_cw @ DOWN, g_prior) / sigma_rad
         return np.concatenate([reproj, tilt])
 
     sol = least_squares(residuals, np.zeros(6), method='lm', x_scale=np.array([1.0, 1.0, 1.0, 1e-2, 1e-2, 1e-2]))
