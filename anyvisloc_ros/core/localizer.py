@@ -21,7 +21,8 @@ from anyvisloc_ros.core.camera import Camera
 from anyvisloc_ros.core.covariance import fix_covariance, query_gsd_m
 from anyvisloc_ros.core.features import Extractor, Features, Matcher, match_each, validate_image
 from anyvisloc_ros.core.gallery import Gallery, read_tile
-from anyvisloc_ros.core.query import Hypothesis
+from anyvisloc_ros.core.gate_inputs import gate_inputs
+from anyvisloc_ros.core.query import Hypothesis, Shortlist
 from anyvisloc_ros.core.rectify import QueryGeometryError
 from anyvisloc_ros.core.refmap import ReferenceMap
 from anyvisloc_ros.core.result import Candidate, Frame, Prior, Reason, Result, Status
@@ -142,7 +143,9 @@ class Localizer:
                                         self.refmap.dsm_cell_m, res.query_gsd_m)
         res.view_gsd_m = float(view.gsd)
         res.inliers_uv, res.inliers_xyz = best.inlier_uv, best.inlier_xyz
-        verdict = gates.judge(self._gate_inputs(res, best, candidates, prior, frame.stamp, h, hyps[best.hypothesis]))
+        verdict = gates.judge(gate_inputs(cfg, self.refmap, self.gallery, self._ground_median, self._last_fix,
+                                          self._jump_rejections, res, best, candidates, prior, frame.stamp, h,
+                                          hyps[best.hypothesis]))
         res.gates = verdict.values
         res.status = Status.FIX if verdict.reason is None else Status.NO_FIX
         res.reason, res.detail = verdict.reason, verdict.detail
@@ -177,25 +180,42 @@ class Localizer:
             feats = query.view_features(self.extractor, view)
             timer.lap('extract')
             hyps.append(Hypothesis(view=view, feats=feats, R_wc=R, heading_offset_deg=d if searched else None))
-        if searched and screen.screens(self.cfg, self._use_cached, self.gallery):
-            hyps = [hyps[i] for i in heading_search.keep_best(self._screen_scores(hyps, level, prior),
-                                                               self.cfg.heading_search_keep)]
-            timer.lap('heading_search')
+        if searched:
+            lists = [self._shortlist(hy, level, prior, timer, 'heading_search') for hy in hyps]
+            if all(sl is None or sl.agreement is not None for sl in lists):
+                # ranked by each view's best screen agreement; without the screen every one goes on
+                scores = [0 if sl is None else int(sl.agreement.max(initial=0)) for sl in lists]
+                hyps = [hyps[i] for i in heading_search.keep_best(np.asarray(scores), self.cfg.heading_search_keep)]
         return hyps, level
 
-    def _screen_scores(self, hyps: list[Hypothesis], level: int, prior: Prior) -> np.ndarray:
-        """Each hypothesis' best shortlist-screen agreement over the tiles it retrieves (docs/design.md,
-        Heading search); without the screen every searched hypothesis goes on."""
-        out = np.zeros(len(hyps), dtype=np.int64)
-        for k, hy in enumerate(hyps):
-            pool = self._search_pool(level, hy.view, prior)
-            if len(pool) == 0:
-                continue
-            idx, _ = search(self.descriptor.describe(hy.view.image), self._pool_descriptors(pool),
-                            min(self.cfg.shortlist, len(pool)))
-            scores = screen.shortlist_scores(hy.feats, self.gallery, pool[idx], self.cfg.shortlist_keypoints)
-            out[k] = scores.max(initial=0)
-        return out
+    def _shortlist(self, hy: Hypothesis, level: int, prior: Prior, timer: _Timer,
+                   lap: str | None = None) -> Shortlist | None:
+        """Retrieval and, where it applies, the screen for one hypothesis; computed once, whether
+        the heading search or the candidate stage asks first (None: no tiles in the search region).
+        ``lap``: one timer name for all of it (the heading search's), else one per stage."""
+        if hy.shortlist is not None:
+            return hy.shortlist
+        cfg = self.cfg
+        pool = self._search_pool(level, hy.view, prior)
+        if len(pool) == 0:
+            return None
+        qd = self.descriptor.describe(hy.view.image)
+        timer.lap(lap or 'describe')
+        n_take = self._n_take(len(pool))
+        n_screen = cfg.shortlist if screen.screens(cfg, self._use_cached, self.gallery) and cfg.shortlist > n_take \
+            else 0
+        idx, sim = search(qd, self._pool_descriptors(pool), min(max(n_take, n_screen, 5), len(pool)))
+        ranked = pool[idx]
+        timer.lap(lap or 'retrieve')
+        agree = None
+        if n_screen:
+            agree = screen.shortlist_scores(hy.feats, self.gallery, ranked[:n_screen], cfg.shortlist_keypoints)
+            timer.lap(lap or 'screen')
+        hy.shortlist = Shortlist(ranked=ranked, similarity=sim, agreement=agree)
+        return hy.shortlist
+
+    def _n_take(self, pool_size: int) -> int:
+        return {'top1': 1, 'topn': self.cfg.top_n, 'all': pool_size}[self.cfg.strategy]
 
     def _region_candidates(self, hyps: list[Hypothesis], level: int, prior: Prior, camera: Camera,
                            timer: _Timer) -> list[Candidate]:
@@ -229,23 +249,14 @@ class Localizer:
         pending: list[tuple[Candidate, Correspondences]] = []
         retrieved: list[int] = []
         for k, hy in enumerate(hyps):
-            pool = self._search_pool(level, hy.view, prior)
-            if len(pool) == 0:
+            sl = self._shortlist(hy, level, prior, timer)
+            if sl is None:
                 continue
-            qd = self.descriptor.describe(hy.view.image)
-            timer.lap('describe')
-            n_take = {'top1': 1, 'topn': cfg.top_n, 'all': len(pool)}[cfg.strategy]
-            n_screen = cfg.shortlist if screen.screens(cfg, self._use_cached, self.gallery) and cfg.shortlist > n_take \
-                else 0
-            idx, sim = search(qd, self._pool_descriptors(pool), min(max(n_take, n_screen, 5), len(pool)))
-            ranked = pool[idx]
-            timer.lap('retrieve')
+            ranked, sim = sl.ranked, sl.similarity
+            n_take = self._n_take(len(ranked))
             if k == 0:
                 retrieved = [int(t) for t in ranked]
-            ranks = np.arange(len(ranked))
-            if n_screen:
-                ranks = screen.shortlist_order(hy.feats, self.gallery, ranked[:n_screen], cfg.shortlist_keypoints)
-                timer.lap('screen')
+            ranks = np.arange(len(ranked)) if sl.agreement is None else np.argsort(-sl.agreement, kind='stable')
             take = [int(r) for r in ranks[:n_take]]
             tfs = [self._tile_features(int(ranked[r])) for r in take]
             timer.lap('tile_features')
@@ -382,47 +393,3 @@ class Localizer:
             if trial.n_inliers > cand.n_inliers:
                 for f in ('n_matches', 'n_inliers', 'reproj_rms', 'pose', 'solution', 'inlier_uv', 'inlier_xyz'):
                     setattr(cand, f, getattr(trial, f))
-
-    def _gate_inputs(self, res: Result, best: Candidate, candidates: list[Candidate], prior: Prior, stamp: float,
-                     h: float, hy: Hypothesis) -> gates.GateInputs:
-        C = best.pose.C
-        if prior.altitude_ref == 'agl':
-            ground = self.refmap.dsm_height(C[None, :2])[0]
-            if not math.isfinite(ground):
-                ground = self._ground_median
-            alt_err = abs((C[2] - ground) - h)
-        else:
-            alt_err = abs(C[2] - prior.altitude)
-        att, heading, heading_tol = None, None, math.inf
-        if prior.camera_R is not None and self.cfg.prior != 'unknown':
-            att, heading, heading_tol = gates.attitude_errors(best.pose.R, prior.camera_R, self.cfg.prior,
-                                                              heading_search.heading_sigma_deg(self.cfg, prior),
-                                                              self.cfg.gates)
-        search_heading = None
-        if hy.heading_offset_deg is not None:
-            search_heading = gates.heading_error_deg(best.pose.R, hy.R_wc)
-        speed, dt = None, float('inf')
-        if self._last_fix is not None and stamp > self._last_fix[0]:
-            dt = stamp - self._last_fix[0]
-            speed = float(np.linalg.norm(C[:2] - self._last_fix[1])) / dt
-        # Scores come from the primary matcher for every candidate (or its 2D agreement when PnP
-        # was skipped), so a refined winner is not compared with unrefined runner-ups.
-        rivals = []
-        if best.tile_id >= 0:
-            g = self.gallery
-            for o in candidates[1:]:
-                if o.tile_id >= 0:
-                    rivals.append(gates.Rival(
-                        tile_distance_m=float(np.linalg.norm(g.centres[o.tile_id] - g.centres[best.tile_id])),
-                        tile_size_m=g.levels[int(g.level_of[o.tile_id])].size_m,
-                        pose_distance_m=None if o.pose is None else float(np.linalg.norm(o.pose.C[:2] - C[:2])),
-                        score=o.floor_score))
-        return gates.GateInputs(
-            limits=self.cfg.gates, n_inliers=best.n_inliers, n_matches=best.n_matches, reproj_rms=best.reproj_rms,
-            position=C, map_bounds=tuple(self.refmap.bounds), height_agl_m=h, altitude_error_m=alt_err,
-            sigma_xy_m=res.sigma_xy, attitude_error_deg=att, heading_error_deg=heading,
-            heading_tolerance_deg=heading_tol, search_heading_error_deg=search_heading,
-            search_heading_tolerance_deg=heading_search.search_heading_tolerance_deg(self.cfg),
-            implied_speed_mps=speed, since_last_fix_s=dt,
-            jump_rejections=self._jump_rejections, best_score=best.primary_inliers or best.n_inliers,
-            rivals=tuple(rivals))

@@ -20,15 +20,27 @@ from anyvisloc_ros.core.result import Prior
 
 
 @dataclass(frozen=True)
+class Shortlist:
+    """A hypothesis' retrieved tiles, best first, their descriptor similarities, and the screen's
+    2D agreement of the first ones (None: not screened)."""
+
+    ranked: np.ndarray
+    similarity: np.ndarray
+    agreement: np.ndarray | None
+
+
+@dataclass
 class Hypothesis:
     """One attitude tried for the frame: its query view and the view's features;
     ``heading_offset_deg`` the turn from the prior's heading when it is one of a heading search
-    (None: not searched)."""
+    (None: not searched); ``shortlist`` once retrieval has run for it (the heading search and the
+    candidate stage share it)."""
 
     view: QueryView
     feats: Features
     R_wc: np.ndarray | None
     heading_offset_deg: float | None = None
+    shortlist: Shortlist | None = None
 
 
 def height_agl(prior: Prior, refmap: ReferenceMap, ground_median: float) -> float:

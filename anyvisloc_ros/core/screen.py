@@ -2,7 +2,7 @@
 
 A 2D similarity between the rectified view and a tile is cheap (RANSAC, about 1 ms) and tells
 a hopeless tile from a promising one.  It re-orders the retrieval shortlist
-(:func:`shortlist_order`), keeps PnP off candidates whose matches agree on nothing, and, for
+(:func:`shortlist_scores`), keeps PnP off candidates whose matches agree on nothing, and, for
 the others, turns matches into 2D-3D correspondences against the DSM (:func:`correspondences`).
 """
 from __future__ import annotations
@@ -61,18 +61,14 @@ def screens(cfg: LocalizerConfig, uses_cached: bool, gallery: Gallery) -> bool:
             and gallery.local_desc.dtype != np.uint8)
 
 
-def shortlist_order(feats: Features, gallery: Gallery, tile_ids: np.ndarray, n_keypoints: int) -> np.ndarray:
-    """Retrieval ranks of ``tile_ids`` re-ordered by 2D agreement on their strongest keypoints.
+def shortlist_scores(feats: Features, gallery: Gallery, tile_ids: np.ndarray, n_keypoints: int) -> np.ndarray:
+    """Each tile's 2D agreement with the view on the strongest ``n_keypoints`` of both; the
+    localizer re-orders the retrieval shortlist by it (ties keep the retrieval order).
 
     The ImageNet-trained global descriptor often ranks the right tile far down (80 dev views
     of Autzen: R@5 0.63, R@50 0.84, R@100 0.87); a north-up, GSD-matched rectified view lets a
     2D similarity on MNN matches of the strongest keypoints (about 0.5 ms a tile) find it
-    there.  Ties keep the retrieval order."""
-    return np.argsort(-shortlist_scores(feats, gallery, tile_ids, n_keypoints), kind='stable')
-
-
-def shortlist_scores(feats: Features, gallery: Gallery, tile_ids: np.ndarray, n_keypoints: int) -> np.ndarray:
-    """Each tile's 2D agreement with the view on the strongest ``n_keypoints`` of both."""
+    there."""
     qf = feats.top(n_keypoints)
     # Slices of the cache's arrays, not Features: building and checking a hundred of those per
     # frame cost as much as the screen's matching (docs/design.md, Shortlist screen).
