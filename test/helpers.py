@@ -78,3 +78,10 @@ def town_bag(root):
     bag = root / 'bag'
     replay([samples], bag, ReplayOptions(jpeg_quality=90, progress=False))
     return root, scene, bag, views
+
+
+def descriptor_features(desc, kind: str = 'xfeat'):
+    """Features with the given descriptors at dummy keypoints: for tests of the matchers alone."""
+    from anyvisloc_ros.core.features import Features
+    n = len(desc)
+    return Features(np.zeros((n, 2)), np.ones(n), desc, (100, 100), kind)
