@@ -25,7 +25,7 @@ EXTRACTORS: tuple[str, ...] = ('xfeat', 'aliked_n16rot', 'aliked_t16', 'sift', '
 
 #: Extractors whose descriptors do not change with an in-plane rotation: a view rectified at a
 #: wrong heading still matches, so a heading search is pointless for them (docs/design.md,
-#: Heading search).
+#: Attitude search).
 ROTATION_INVARIANT: tuple[str, ...] = ('aliked_n16rot', 'sift', 'orb')
 
 #: Prefixes of further manifest extractor models that may be named directly (e.g. ``xfeat_2048``).

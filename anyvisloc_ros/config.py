@@ -68,9 +68,9 @@ class GateConfig:
                                 lo=0.0, hi=1.0)
     ambiguity_distance_m: float = _f(20.0, "Runner-ups closer than this to the best are not ambiguous.", lo=0.0)
     max_sigma_m: float = _f(15.0, "Largest 1-sigma horizontal uncertainty for a FIX.", lo=0.01)
-    heading_sigmas: float = _f(2.0, "Split attitude gate (heading_sigma_deg > 0): the heading may differ by "
-                               "max_attitude_error_deg plus this many sigmas of the prior's heading uncertainty.",
-                               lo=0.0, hi=5.0)
+    prior_sigmas: float = _f(3.0, "Split attitude gate (heading_sigma_deg or tilt_sigma_deg > 0): the heading "
+                             "and the tilt may each differ by max_attitude_error_deg plus this many sigmas of the "
+                             "prior's declared heading or tilt uncertainty.", lo=0.0, hi=5.0)
 
 
 @dataclass
@@ -82,6 +82,9 @@ class TrackingConfig:
                             lo=1.0)
     confirm_fixes: int = _f(3, "Fixes in a row, the first from a global search, before a track is 'tracking'.",
                             lo=1, hi=100)
+    jump_sigmas: float = _f(5.0, "A fix further than this many sigmas from the track's prediction (both covariances) "
+                            "loses the track and starts a new one at it: a kidnap is reported as a loss (0 = "
+                            "never).", lo=0.0)
     speed_sigma_mps: float = _f(15.0, "1-sigma of the speed before a track has measured it.", lo=0.1)
     accel_sigma_mps2: float = _f(2.0, "1-sigma of the acceleration the constant-velocity model allows.", lo=0.0)
     estimate_heading_bias: bool = _f(True, "Estimate the attitude prior's heading bias from the fixes and "
@@ -151,7 +154,22 @@ class LocalizerConfig:
                                          "docs).", lo=0.0, hi=90.0)
     heading_search_step_deg: float = _f(30.0, "Heading step between searched hypotheses (the matchers hold about "
                                         "+-45 deg of in-plane rotation).", lo=5.0, hi=90.0)
-    heading_search_keep: int = _f(2, "Searched heading hypotheses kept for full matching and PnP.", lo=1, hi=12)
+    tilt_sigma_deg: float = _f(0.0, "Declared 1-sigma of the attitude prior's tilt (a gimbal angle that is not "
+                               "reported, a badly levelled AHRS); > 0 splits the attitude gate and lets the tilt "
+                               "check allow for it, weakens the tilt-prior refit to it, and from "
+                               "tilt_search_sigma_deg on searches tilt hypotheses (0 = the tilt is good to a few "
+                               "degrees).", lo=0.0, hi=45.0)
+    tilt_search_sigma_deg: float = _f(5.0, "With a tilt 1-sigma (tilt_sigma_deg) of at least this, the query is "
+                                      "also rectified at tilts tilt_search_step_deg apart out to the tilt check's "
+                                      "tolerance, ranked with the heading hypotheses by the shortlist screen "
+                                      "(0 = never; docs).", lo=0.0, hi=45.0)
+    tilt_search_step_deg: float = _f(20.0, "Tilt step between searched hypotheses (XFeat + MNN found right poses "
+                                     "from views rectified 10-25 deg off in tilt, docs).", lo=5.0, hi=45.0)
+    search_sigmas: float = _f(2.0, "Searched heading and tilt hypotheses span max_attitude_error_deg plus this many "
+                              "sigmas of the declared uncertainty (never more than gates.prior_sigmas: the search "
+                              "never tries what the gate would refuse).", lo=0.0, hi=5.0)
+    heading_search_keep: int = _f(2, "Searched attitude hypotheses (heading and tilt) kept for full matching and "
+                                  "PnP.", lo=1, hi=12)
     rerectify_deg: float = _f(0.0, "Re-rectify the query with the best candidate's PnP attitude when that is this "
                               "far from the attitude its view was rectified with, and match its tile again; kept "
                               "only when the inliers grow (0 = never; 5 measured no change on the dev town, docs).",

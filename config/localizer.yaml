@@ -201,8 +201,24 @@
     # Heading step between searched hypotheses (the matchers hold about +-45 deg of in-plane
     # rotation).
     localizer.heading_search_step_deg: 30.0
-    # Searched heading hypotheses kept for full matching and PnP.
+    # Searched heading and tilt hypotheses span max_attitude_error_deg plus this many sigmas of
+    # the declared uncertainty (never more than gates.prior_sigmas: the search never tries what
+    # the gate would refuse).
+    localizer.search_sigmas: 2.0
+    # Searched attitude hypotheses (heading and tilt) kept for full matching and PnP.
     localizer.heading_search_keep: 2
+    # Declared 1-sigma of the attitude prior's tilt (a gimbal angle that is not reported, a
+    # badly levelled AHRS); > 0 splits the attitude gate and lets the tilt check allow for it,
+    # weakens the tilt-prior refit to it, and from tilt_search_sigma_deg on searches tilt
+    # hypotheses (0 = the tilt is good to a few degrees).
+    localizer.tilt_sigma_deg: 0.0
+    # With a tilt 1-sigma (tilt_sigma_deg) of at least this, the query is also rectified at
+    # tilts tilt_search_step_deg apart out to the tilt check's tolerance, ranked with the
+    # heading hypotheses by the shortlist screen (0 = never; docs).
+    localizer.tilt_search_sigma_deg: 5.0
+    # Tilt step between searched hypotheses (XFeat + MNN found right poses from views rectified
+    # 10-25 deg off in tilt, docs).
+    localizer.tilt_search_step_deg: 20.0
     # Re-rectify the query with the best candidate's PnP attitude when that is this far from the
     # attitude its view was rectified with, and match its tile again; kept only when the inliers grow
     # (0 = never; 5 measured no change on the dev town, docs).
@@ -225,9 +241,10 @@
     localizer.gates.ambiguity_distance_m: 20.0
     # Largest 1-sigma horizontal uncertainty for a FIX.
     localizer.gates.max_sigma_m: 15.0
-    # Split attitude gate (heading_sigma_deg > 0): the heading may differ by max_attitude_error_deg
-    # plus this many sigmas of the prior's heading uncertainty.
-    localizer.gates.heading_sigmas: 2.0
+    # Split attitude gate (heading_sigma_deg or tilt_sigma_deg > 0): the heading and the tilt
+    # may each differ by max_attitude_error_deg plus this many sigmas of the prior's declared
+    # heading or tilt uncertainty.
+    localizer.gates.prior_sigmas: 3.0
     # Track the fixes: search near the predicted position (constant velocity, or the odometry prior),
     # globally when the track is lost; estimate the heading bias.
     localizer.tracking.enabled: false
@@ -237,6 +254,9 @@
     localizer.tracking.max_sigma_m: 100.0
     # Fixes in a row, the first from a global search, before a track is 'tracking'.
     localizer.tracking.confirm_fixes: 3
+    # A fix further than this many sigmas from the track's prediction (both covariances) loses
+    # the track and starts a new one at it: a kidnap is reported as a loss (0 = never).
+    localizer.tracking.jump_sigmas: 5.0
     # 1-sigma of the speed before a track has measured it.
     localizer.tracking.speed_sigma_mps: 15.0
     # 1-sigma of the acceleration the constant-velocity model allows.

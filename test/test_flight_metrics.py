@@ -7,7 +7,7 @@ import math
 import pytest
 
 from anyvisloc_ros.data.synthetic.flight import Segment
-from anyvisloc_ros.tools.flight_metrics import FrameResult, Relocalization, flight_metrics
+from anyvisloc_ros.tools.flight_metrics import FrameResult, Relocalization, TrackReport, flight_metrics
 from anyvisloc_ros.tools.flight_report import flight_frames, flight_lines, flight_segments, write_flight_report
 from anyvisloc_ros.tools.report import SampleRecord
 
@@ -51,6 +51,23 @@ def test_metrics_on_a_hand_made_flight():
     assert m.latency_p95_ms == pytest.approx(300.0)
 
 
+def test_track_reports_say_when_the_track_knew_it_was_lost():
+    """The kidnap at 8 s: the report at 8.6 s still says tracking (no new loss), the one at 9.2 s
+    counts the loss; the state shares are over all reports."""
+    frames, segs = sequence()
+    track = [TrackReport(t, 'tracking', 0) for t in (0.2, 1.2, 6.2, 7.2, 8.6)]
+    track += [TrackReport(9.2, 'relocalizing', 1), TrackReport(9.8, 'tracking', 1)]
+    m = flight_metrics(frames, 10.0, segs, track=track)
+    kidnap = m.relocalizations[1]
+    assert kidnap.kind == 'kidnap' and kidnap.lost_after_s == pytest.approx(1.2)
+    assert m.relocalizations[0].lost_after_s is None          # outages are not asked
+    assert m.track_state_share == pytest.approx({'relocalizing': 1 / 7, 'tracking': 6 / 7})
+    assert m.track_losses == 1
+    assert any('declared itself lost 1.2 s' in line for line in flight_lines(m))
+    untracked = flight_metrics(frames, 10.0, segs)
+    assert untracked.track_state_share is None and untracked.relocalizations[1].lost_after_s is None
+
+
 def test_an_outage_never_recovered_and_a_flight_without_fixes():
     frames = [fix(0.0, 1.0), nofix(1.0), nofix(2.0)]
     m = flight_metrics(frames, 3.0, [Segment('horizon', 0.5, 1.5), Segment('water', 2.0, 2.5)])
@@ -83,7 +100,8 @@ def test_report_from_stamped_records_writes_json_and_plots(tmp_path):
     assert [p.name for p in paths] == ['flight_metrics.json', 'flight_path.png', 'flight_error.png']
     assert all(p.stat().st_size > 1000 for p in paths[1:])
     body = json.loads(paths[0].read_text())
-    assert body['availability'] == 0.5 and body['relocalizations'] == [{'kind': 'kidnap', 't_s': 1.0, 'after_s': None}]
+    assert body['availability'] == 0.5
+    assert body['relocalizations'] == [{'kind': 'kidnap', 't_s': 1.0, 'after_s': None, 'lost_after_s': None}]
     lines = flight_lines(m)
     assert lines[0] == 'flight: 2 s, 2 frames, 1 FIX (0.50 Hz)'
     assert lines[-1] == '  re-localized never after the kidnap at 1 s'

@@ -294,7 +294,8 @@ def test_corrupt_cache_is_detected_and_rebuilt(refmap, feature_gallery, tmp_path
 def test_save_is_atomic_and_leaves_no_temp_files(refmap, tmp_path):
     g = build_gallery(refmap, gallery_cfg(), ThumbnailDescriptor(), cache_path=tmp_path / 'a.npz', progress=False)
     g.save(tmp_path / 'sub' / 'b.npz')
-    assert sorted(p.name for p in tmp_path.rglob('*') if p.is_file()) == ['a.npz', 'b.npz']
+    # a.npz.lock: the build lock beside a built cache (docs/design.md, Gallery cache)
+    assert sorted(p.name for p in tmp_path.rglob('*') if p.is_file()) == ['a.npz', 'a.npz.lock', 'b.npz']
     assert zipfile.is_zipfile(tmp_path / 'sub' / 'b.npz')
 
 

@@ -117,3 +117,41 @@ def test_a_partial_build_of_another_key_is_discarded(refmap, tmp_path, caplog):
     assert ext.calls == len(g), "chunks of another key were kept"
     assert 'discarding a partial build of another key or tiling' in caplog.text
     assert not partial.exists()
+
+
+class SlowExtractor(CountingExtractor):
+    def extract(self, image):
+        import time
+        time.sleep(0.01)
+        return super().extract(image)
+
+
+def test_two_builders_of_one_cache_build_it_once(refmap, fresh, tmp_path, caplog):
+    """A second builder of the same cache file (another node or evaluation sharing the folder)
+    waits for the first and loads what it wrote, instead of resuming from its chunks and
+    removing them under it."""
+    import threading
+    import time
+    path = tmp_path / 'g.npz'
+    first, second = SlowExtractor(), CountingExtractor()
+    out: dict = {}
+
+    def build(name, ext):
+        out[name] = build_gallery(refmap, gallery_cfg(cache_local_features=True), ThumbnailDescriptor(), ext,
+                                  cache_path=path, progress=False, chunk_tiles=CHUNK)
+
+    with caplog.at_level(logging.INFO, logger='anyvisloc_ros.core'):
+        a = threading.Thread(target=build, args=('first', first))
+        a.start()
+        partial = path.with_name(path.name + '.partial')
+        deadline = time.monotonic() + 60
+        while not partial.exists() and time.monotonic() < deadline:
+            time.sleep(0.005)
+        assert partial.exists() and a.is_alive(), "the first build should still be running"
+        build('second', second)
+        a.join()
+    assert first.calls == len(fresh) and second.calls == 0, "the cache was built twice"
+    assert 'another process is building it; waiting' in caplog.text
+    assert not partial.exists()
+    assert_same_gallery(fresh, out['first'])
+    assert_same_gallery(fresh, out['second'])

@@ -16,7 +16,7 @@ from anyvisloc_ros.core.heading import (HeadingBias, heading_offset_deg, split_a
                                         wrap_deg)
 from anyvisloc_ros.core.result import Prior, Reason
 
-LIMITS = GateConfig()     # max_attitude_error_deg 10, heading_sigmas 2
+LIMITS = GateConfig(prior_sigmas=2.0)     # max_attitude_error_deg 10; 2 sigmas keep the arithmetic below plain
 
 
 def test_wrap():
@@ -116,12 +116,13 @@ def test_drift_grows_the_sigma_and_reset_forgets():
 
 # -- the split attitude gate -------------------------------------------------------------------
 
-def _verdict(R_pnp, R_prior, sigma, mode='yp'):
-    att, heading, tol = gates.attitude_errors(R_pnp, R_prior, mode, sigma, LIMITS)
+def _verdict(R_pnp, R_prior, sigma, mode='yp', tilt_sigma=0.0):
+    att = gates.attitude_errors(R_pnp, R_prior, mode, sigma, tilt_sigma, LIMITS)
     v = gates.GateInputs(limits=LIMITS, n_inliers=100, n_matches=200, reproj_rms=1.0,
                          position=np.array([50.0, -50.0, 130.0]), map_bounds=(0.0, -100.0, 100.0, 0.0),
-                         height_agl_m=100.0, altitude_error_m=1.0, sigma_xy_m=2.0, attitude_error_deg=att,
-                         heading_error_deg=heading, heading_tolerance_deg=tol)
+                         height_agl_m=100.0, altitude_error_m=1.0, sigma_xy_m=2.0, attitude_error_deg=att.error,
+                         attitude_tolerance_deg=att.tolerance, heading_error_deg=att.heading,
+                         heading_tolerance_deg=att.heading_tolerance)
     return gates.judge(v)
 
 
@@ -143,25 +144,41 @@ def test_split_gate_takes_a_declared_heading_error_and_still_rejects_tilt():
     assert _verdict(attitude_to_R(0.0, 30.0, 125.0), R_imu, 5.0).reason is Reason.ATTITUDE_MISMATCH   # 25 > 20
 
 
+def test_a_declared_tilt_sigma_widens_the_tilt_check_only():
+    """tilt_sigma_deg 10: the tilt may be 10 + 2 x 10 = 30 deg off; the heading stays at 10."""
+    R_imu = attitude_to_R(0.0, 30.0, 100.0)
+    tilted = attitude_to_R(0.0, 55.0, 100.0)                            # 25 deg of tilt
+    assert _verdict(tilted, R_imu, 0.0).reason is Reason.ATTITUDE_MISMATCH
+    ok = _verdict(tilted, R_imu, 0.0, tilt_sigma=10.0)
+    assert ok.reason is None and ok.values['attitude_error_deg'] == pytest.approx(25.0, abs=0.5)
+    far = _verdict(attitude_to_R(0.0, 65.0, 100.0), R_imu, 0.0, tilt_sigma=10.0)   # 35 > 30
+    assert far.reason is Reason.ATTITUDE_MISMATCH and 'tolerance 30.0' in far.detail
+    turned = _verdict(attitude_to_R(0.0, 30.0, 115.0), R_imu, 0.0, tilt_sigma=10.0)  # 15 deg heading, none declared
+    assert turned.reason is Reason.ATTITUDE_MISMATCH and 'heading' in turned.detail
+
+
 def test_split_gate_needs_a_yaw_prior():
-    """Prior mode 'p' compares the tilt only, as before, whatever the heading sigma."""
+    """Prior mode 'p' compares the tilt only, as before, whatever the heading sigma; a declared
+    tilt sigma widens it."""
     R_pnp, R_prior = attitude_to_R(0.0, 30.0, 100.0), attitude_to_R(0.0, 34.0, 10.0)
-    assert gates.attitude_errors(R_pnp, R_prior, 'p', 10.0, LIMITS) == \
-        (gates.attitude_error_deg(R_pnp, R_prior, 'p'), None, math.inf)
+    assert gates.attitude_errors(R_pnp, R_prior, 'p', 10.0, 0.0, LIMITS) == \
+        gates.AttitudeErrors(gates.attitude_error_deg(R_pnp, R_prior, 'p'), LIMITS.max_attitude_error_deg)
+    assert gates.attitude_errors(R_pnp, R_prior, 'p', 0.0, 5.0, LIMITS).tolerance == pytest.approx(20.0)
 
 
 def test_default_config_keeps_the_combined_gate():
     """At the defaults (heading_sigma_deg 0, tracking off) the attitude decision is today's:
     the combined angle, no heading check, over random attitude pairs and both prior modes."""
     cfg = build_config().localizer
-    assert cfg.heading_sigma_deg == 0.0 and cfg.tracking.enabled is False and Prior(None, 1.0).heading_sigma_deg is None
+    assert cfg.heading_sigma_deg == 0.0 and cfg.tilt_sigma_deg == 0.0 and cfg.tracking.enabled is False
+    assert Prior(None, 1.0).heading_sigma_deg is None
     rng = np.random.default_rng(3)
     for _ in range(200):
         a, b = rng.uniform([-10, 0, 0], [10, 60, 360]), rng.uniform([-10, 0, 0], [10, 60, 360])
         Ra, Rb = attitude_to_R(*a), attitude_to_R(*b)
         for mode in ('yp', 'p'):
-            assert gates.attitude_errors(Ra, Rb, mode, cfg.heading_sigma_deg, cfg.gates) == \
-                (gates.attitude_error_deg(Ra, Rb, mode), None, math.inf)
+            assert gates.attitude_errors(Ra, Rb, mode, cfg.heading_sigma_deg, cfg.tilt_sigma_deg, cfg.gates) == \
+                gates.AttitudeErrors(gates.attitude_error_deg(Ra, Rb, mode), cfg.gates.max_attitude_error_deg)
 
 
 @pytest.mark.parametrize('bad', [float('nan'), float('inf'), -1.0])

@@ -6,6 +6,8 @@ search restricted to the prediction's tiles and global again once the track is l
 real localizer node (over DDS) with tracking on publishes its tracking status."""
 from __future__ import annotations
 
+import dataclasses
+
 import json
 import logging
 import math
@@ -70,6 +72,24 @@ def test_state_machine_tracking_lost_relocalizing_tracking():
     assert tr.state is TrackState.RELOCALIZING
     tr.fix(12.0, (120.0, 0.0), FIX_COV)
     assert tr.state is TrackState.TRACKING and tr.losses == 1
+
+
+def test_a_fix_the_track_cannot_explain_is_a_loss_and_a_new_track():
+    """A kidnap 150 m away (the localizer's search around the prediction still reached it): the
+    track reports a loss and starts again there, instead of bending its velocity to the jump."""
+    tr = Track(CFG)
+    _fly(tr, 0.0, 5)                                   # tracking at 10 m/s east, at (40, 0) at t = 4
+    assert tr.state is TrackState.TRACKING and tr.losses == 0
+    assert tr.filter.innovation_m2(5.0, (50.0, 0.0), FIX_COV) < 1.0
+    tr.fix(5.0, (52.0, 1.0), FIX_COV)                  # within the prediction: fused
+    assert tr.state is TrackState.TRACKING and tr.losses == 0
+    tr.fix(6.0, (60.0, 150.0), FIX_COV)                # the kidnap
+    assert tr.state is TrackState.RELOCALIZING and tr.losses == 1 and tr.fixes == 1
+    np.testing.assert_allclose(tr.filter.x, [60.0, 150.0, 0.0, 0.0])    # a new track, unknown velocity
+    off = Track(dataclasses.replace(CFG, jump_sigmas=0.0))
+    _fly(off, 0.0, 5)
+    off.fix(5.0, (50.0, 150.0), FIX_COV)
+    assert off.state is TrackState.TRACKING and off.losses == 0        # 0: fused whatever it is
 
 
 def test_losing_a_relocalizing_track_or_failing_global_searches_is_trouble():

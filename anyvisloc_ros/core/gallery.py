@@ -21,7 +21,7 @@ import numpy as np
 
 from anyvisloc_ros.config import GalleryConfig
 from anyvisloc_ros.core.features import Features
-from anyvisloc_ros.core.gallery_chunks import CHUNK_TILES, ChunkArrays, PartialBuild
+from anyvisloc_ros.core.gallery_chunks import CHUNK_TILES, ChunkArrays, PartialBuild, build_lock
 from anyvisloc_ros.core.gallery_file import MMAP_MIN_BYTES, read_cache_arrays, read_cache_key
 from anyvisloc_ros.core.npz import write_npz
 from anyvisloc_ros.core.raster import dir_writable  # one writability rule for the map and gallery caches
@@ -309,15 +309,32 @@ def build_gallery(refmap: ReferenceMap, cfg: GalleryConfig, descriptor, extracto
                      extractor_id=_extractor_id(extractor) if want_features else '',
                      tiling=tiling_hash(cfg, levels))
     path = Path(cache_path) if cache_path else default_cache_path(refmap, cfg, key)
-    if path.exists():
-        try:
-            g = Gallery.load(path, expected=key)
-            _restore_codebook(descriptor, g)
-            log.info("gallery cache %s: %d tiles, loaded", path, len(g))
-            return g
-        except GalleryCacheError as e:
-            log.warning("%s; rebuilding", e)
+    g = _load_cached(path, key, descriptor)
+    if g is not None:
+        return g
+    with build_lock(path):
+        # another process may have built it while this one waited for the lock
+        g = _load_cached(path, key, descriptor, quiet=True)
+        return g if g is not None else _build(refmap, cfg, levels, key, path, descriptor, extractor, want_features,
+                                              progress, batch, chunk_tiles)
 
+
+def _load_cached(path: Path, key: GalleryKey, descriptor, quiet: bool = False) -> Gallery | None:
+    if not path.exists():
+        return None
+    try:
+        g = Gallery.load(path, expected=key)
+    except GalleryCacheError as e:
+        if not quiet:
+            log.warning("%s; rebuilding", e)
+        return None
+    _restore_codebook(descriptor, g)
+    log.info("gallery cache %s: %d tiles, loaded", path, len(g))
+    return g
+
+
+def _build(refmap, cfg: GalleryConfig, levels, key: GalleryKey, path: Path, descriptor, extractor,
+           want_features: bool, progress: bool, batch: int, chunk_tiles: int) -> Gallery:
     t0 = time.perf_counter()
     centres, level_of = _tile_plan(refmap, levels)
     n = len(centres)

@@ -10,6 +10,8 @@ folder is removed.
 """
 from __future__ import annotations
 
+import contextlib
+import fcntl
 import json
 import logging
 import shutil
@@ -21,7 +23,7 @@ import numpy as np
 from anyvisloc_ros.core.npz import StreamedArray, load_npz, write_npz
 from anyvisloc_ros.errors import GalleryCacheError
 
-__all__ = ['CHUNK_TILES', 'ChunkArrays', 'PartialBuild']
+__all__ = ['CHUNK_TILES', 'ChunkArrays', 'PartialBuild', 'build_lock']
 
 log = logging.getLogger(__name__)
 
@@ -41,6 +43,26 @@ class ChunkArrays:
     scores: np.ndarray | None = None
     local_desc: np.ndarray | None = None
     feature_kind: str = ''
+
+
+@contextlib.contextmanager
+def build_lock(cache_path):
+    """Hold the build of one cache file for this process: two builders of the same file (a gallery
+    node and an evaluation sharing a cache folder) would resume from each other's chunks and
+    remove them under each other.  A second one waits here; the lock file ``<cache>.lock``
+    stays beside the cache (an advisory ``flock``, released when the process dies)."""
+    lock_path = Path(cache_path).with_name(Path(cache_path).name + '.lock')
+    lock_path.parent.mkdir(parents=True, exist_ok=True)
+    with open(lock_path, 'a+') as fh:
+        try:
+            fcntl.flock(fh, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            log.info("gallery cache %s: another process is building it; waiting", cache_path)
+            fcntl.flock(fh, fcntl.LOCK_EX)
+        try:
+            yield
+        finally:
+            fcntl.flock(fh, fcntl.LOCK_UN)
 
 
 class PartialBuild:

@@ -8,8 +8,9 @@ import math
 import numpy as np
 
 from anyvisloc_ros.config import LocalizerConfig
-from anyvisloc_ros.core import gates, heading_search
+from anyvisloc_ros.core import attitude_search, gates
 from anyvisloc_ros.core.gallery import Gallery
+from anyvisloc_ros.core.heading import split_attitude_error_deg
 from anyvisloc_ros.core.query import Hypothesis
 from anyvisloc_ros.core.refmap import ReferenceMap
 from anyvisloc_ros.core.result import Candidate, Prior, Result
@@ -31,14 +32,15 @@ def gate_inputs(cfg: LocalizerConfig, refmap: ReferenceMap, gallery: Gallery, gr
         alt_err = abs((C[2] - ground) - h)
     else:
         alt_err = abs(C[2] - prior.altitude)
-    att, heading, heading_tol = None, None, math.inf
+    att = None
     if prior.camera_R is not None and cfg.prior != 'unknown':
-        att, heading, heading_tol = gates.attitude_errors(best.pose.R, prior.camera_R, cfg.prior,
-                                                          heading_search.heading_sigma_deg(cfg, prior),
-                                                          cfg.gates)
-    search_heading = None
+        att = gates.attitude_errors(best.pose.R, prior.camera_R, cfg.prior,
+                                    attitude_search.heading_sigma_deg(cfg, prior), cfg.tilt_sigma_deg, cfg.gates)
+    search_heading = search_tilt = None
     if hy.heading_offset_deg is not None:
         search_heading = gates.heading_error_deg(best.pose.R, hy.R_wc)
+    if hy.tilt_offset_deg is not None:
+        search_tilt = split_attitude_error_deg(best.pose.R, hy.R_wc)[0]
     speed, dt = None, float('inf')
     if last_fix is not None and stamp > last_fix[0]:
         dt = stamp - last_fix[0]
@@ -58,9 +60,13 @@ def gate_inputs(cfg: LocalizerConfig, refmap: ReferenceMap, gallery: Gallery, gr
     return gates.GateInputs(
         limits=cfg.gates, n_inliers=best.n_inliers, n_matches=best.n_matches, reproj_rms=best.reproj_rms,
         position=C, map_bounds=tuple(refmap.bounds), height_agl_m=h, altitude_error_m=alt_err,
-        sigma_xy_m=res.sigma_xy, attitude_error_deg=att, heading_error_deg=heading,
-        heading_tolerance_deg=heading_tol, search_heading_error_deg=search_heading,
-        search_heading_tolerance_deg=heading_search.search_heading_tolerance_deg(cfg),
+        sigma_xy_m=res.sigma_xy, attitude_error_deg=None if att is None else att.error,
+        attitude_tolerance_deg=None if att is None else att.tolerance,
+        heading_error_deg=None if att is None else att.heading,
+        heading_tolerance_deg=math.inf if att is None else att.heading_tolerance,
+        search_heading_error_deg=search_heading,
+        search_heading_tolerance_deg=attitude_search.search_heading_tolerance_deg(cfg),
+        search_tilt_error_deg=search_tilt, search_tilt_tolerance_deg=attitude_search.search_tilt_tolerance_deg(cfg),
         implied_speed_mps=speed, since_last_fix_s=dt,
         jump_rejections=jump_rejections, best_score=best.primary_inliers or best.n_inliers,
         rivals=tuple(rivals))

@@ -45,10 +45,13 @@ class GateInputs:
     altitude_error_m: float                # |PnP height - prior height|
     sigma_xy_m: float                      # 1-sigma of the calibrated horizontal covariance
     attitude_error_deg: float | None = None    # None: no attitude prior is used; tilt only when split
+    attitude_tolerance_deg: float | None = None  # None: limits.max_attitude_error_deg
     heading_error_deg: float | None = None     # split attitude gate only (None: one combined gate)
     heading_tolerance_deg: float = math.inf
     search_heading_error_deg: float | None = None  # heading search: PnP heading vs the hypothesis' (None: off)
     search_heading_tolerance_deg: float = math.inf
+    search_tilt_error_deg: float | None = None  # tilt search: PnP tilt vs the hypothesis' (None: off)
+    search_tilt_tolerance_deg: float = math.inf
     implied_speed_mps: float | None = None     # from the last fix (None: none, or not earlier)
     since_last_fix_s: float = math.inf
     jump_rejections: int = 0               # JUMPs in a row just before this frame
@@ -98,29 +101,34 @@ def map_gate(v: GateInputs) -> Outcome:
     return None
 
 
-def attitude_gate(v: GateInputs) -> Outcome:
-    if v.attitude_error_deg is not None and v.attitude_error_deg > v.limits.max_attitude_error_deg:
-        return Reason.ATTITUDE_MISMATCH, f"PnP attitude is {v.attitude_error_deg:.1f} deg from the IMU's"
+def _angle_within(error: float | None, tolerance: float, what: str, reference: str) -> Outcome:
+    if error is not None and error > tolerance:
+        return Reason.ATTITUDE_MISMATCH, (f"PnP {what} is {error:.1f} deg from {reference} "
+                                          f"(tolerance {tolerance:.1f} deg)")
     return None
+
+
+def attitude_gate(v: GateInputs) -> Outcome:
+    tol = v.limits.max_attitude_error_deg if v.attitude_tolerance_deg is None else v.attitude_tolerance_deg
+    return _angle_within(v.attitude_error_deg, tol, 'attitude', "the IMU's")
 
 
 def heading_gate(v: GateInputs) -> Outcome:
     # The split gate's heading half: its tolerance grows with the prior's declared heading
     # uncertainty, while the tilt (attitude_gate) stays tight (docs/design.md, Tracking and heading bias).
-    if v.heading_error_deg is not None and v.heading_error_deg > v.heading_tolerance_deg:
-        return Reason.ATTITUDE_MISMATCH, (f"PnP heading is {v.heading_error_deg:.1f} deg from the prior's "
-                                          f"(tolerance {v.heading_tolerance_deg:.1f} deg)")
-    return None
+    return _angle_within(v.heading_error_deg, v.heading_tolerance_deg, 'heading', "the prior's")
 
 
+# A searched hypothesis vouches only for attitudes near its own: a wrong tile whose PnP heading or
+# tilt some other hypothesis would have allowed is not a fix (docs/design.md, Attitude search).
 def search_heading_gate(v: GateInputs) -> Outcome:
-    # A searched heading hypothesis vouches only for headings near its own: a wrong tile whose PnP
-    # heading some other turn would have allowed is not a fix (docs/design.md, Heading search).
-    if v.search_heading_error_deg is not None and v.search_heading_error_deg > v.search_heading_tolerance_deg:
-        return Reason.ATTITUDE_MISMATCH, (f"PnP heading is {v.search_heading_error_deg:.1f} deg from the searched "
-                                          f"hypothesis it was found at (tolerance "
-                                          f"{v.search_heading_tolerance_deg:.1f} deg)")
-    return None
+    return _angle_within(v.search_heading_error_deg, v.search_heading_tolerance_deg, 'heading',
+                         'the searched hypothesis it was found at')
+
+
+def search_tilt_gate(v: GateInputs) -> Outcome:
+    return _angle_within(v.search_tilt_error_deg, v.search_tilt_tolerance_deg, 'tilt',
+                         'the searched hypothesis it was found at')
 
 
 def altitude_gate(v: GateInputs) -> Outcome:
@@ -165,6 +173,7 @@ GATES: tuple[tuple[Callable[[GateInputs], Outcome], str | None], ...] = (
     (attitude_gate, 'attitude_error_deg'),
     (heading_gate, 'heading_error_deg'),
     (search_heading_gate, 'search_heading_error_deg'),
+    (search_tilt_gate, 'search_tilt_error_deg'),
     (altitude_gate, 'altitude_error_m'),
     (jump_gate, 'implied_speed_mps'),
     (ambiguity_gate, 'runner_up_score'),
@@ -204,15 +213,30 @@ def heading_error_deg(R_pnp: np.ndarray, R_ref: np.ndarray) -> float:
     return abs(heading_offset_deg(R_pnp, R_ref))
 
 
+@dataclass(frozen=True)
+class AttitudeErrors:
+    """What the attitude gates compare: ``error`` within ``tolerance``, and when the gate is split
+    the heading turn ``heading`` within ``heading_tolerance`` (``error`` then the tilt left)."""
+
+    error: float
+    tolerance: float
+    heading: float | None = None
+    heading_tolerance: float = math.inf
+
+
 def attitude_errors(R_pnp: np.ndarray, R_prior: np.ndarray, mode: str, heading_sigma_deg: float,
-                    limits: GateConfig) -> tuple[float, float | None, float]:
-    """(attitude error, heading error, heading tolerance) for the gates.  With a heading
-    uncertainty (> 0) and a yaw prior the gate is split: the first is the tilt error left after
-    the best heading turn, the second that turn.  Otherwise the combined error, None and inf."""
-    if mode == 'yp' and heading_sigma_deg > 0:
+                    tilt_sigma_deg: float, limits: GateConfig) -> AttitudeErrors:
+    """The attitude gates' inputs.  With a declared heading or tilt uncertainty (> 0) and a yaw
+    prior the gate is split: the tilt error left after the best heading turn, and that turn, each
+    allowed max_attitude_error_deg plus ``prior_sigmas`` of its sigma.  Otherwise one combined
+    error within max_attitude_error_deg (the tilt alone for prior 'p', allowing for its sigma)."""
+    tilt_tol = limits.max_attitude_error_deg + limits.prior_sigmas * tilt_sigma_deg
+    if mode == 'yp' and (heading_sigma_deg > 0 or tilt_sigma_deg > 0):
         tilt, heading = split_attitude_error_deg(R_pnp, R_prior)
-        return tilt, heading, limits.max_attitude_error_deg + limits.heading_sigmas * heading_sigma_deg
-    return attitude_error_deg(R_pnp, R_prior, mode), None, math.inf
+        return AttitudeErrors(tilt, tilt_tol, heading,
+                              limits.max_attitude_error_deg + limits.prior_sigmas * heading_sigma_deg)
+    return AttitudeErrors(attitude_error_deg(R_pnp, R_prior, mode), tilt_tol if mode == 'p' else
+                          limits.max_attitude_error_deg)
 
 
 def unsolved(best: Candidate, candidates: list[Candidate], min_agreement: int) -> tuple[Reason, str]:

@@ -16,7 +16,7 @@ from collections import OrderedDict
 import numpy as np
 
 from anyvisloc_ros.config import LocalizerConfig
-from anyvisloc_ros.core import gates, heading_search, pnp, query, screen
+from anyvisloc_ros.core import attitude_search, gates, pnp, query, screen
 from anyvisloc_ros.core.camera import Camera
 from anyvisloc_ros.core.covariance import fix_covariance, query_gsd_m
 from anyvisloc_ros.core.features import Extractor, Features, Matcher, match_each, validate_image
@@ -108,16 +108,17 @@ class Localizer:
         if not h > 1.0:
             return _no_fix(Reason.BAD_PRIOR, f"height above ground {h:.1f} m is not usable")
         try:
-            hyps, level = self._hypotheses(image, frame.camera, prior, h, timer)
+            hyps = self._hypotheses(image, frame.camera, prior, h, timer)
         except QueryGeometryError as e:
             return _no_fix(Reason.NO_GROUND, str(e))
+        level = hyps[0].level
         if all(len(hy.feats) < cfg.gates.min_inliers for hy in hyps):
             return _no_fix(Reason.FEW_MATCHES, f"only {max(len(hy.feats) for hy in hyps)} keypoints in the view "
                            f"(sky, water or blur?)", level=level)
         if cfg.strategy == 'none':
-            candidates, retrieved = self._region_candidates(hyps, level, prior, frame.camera, timer), []
+            candidates, retrieved = self._region_candidates(hyps, prior, frame.camera, timer), []
         else:
-            candidates, retrieved = self._tile_candidates(hyps, level, prior, frame.camera, timer)
+            candidates, retrieved = self._tile_candidates(hyps, prior, frame.camera, timer)
         if not candidates:
             return _no_fix(Reason.OFF_MAP, "no gallery tiles in the search region", level=level)
         candidates.sort(key=lambda c: c.n_inliers, reverse=True)
@@ -126,15 +127,16 @@ class Localizer:
             timer.lap('refine')
             candidates.sort(key=lambda c: c.n_inliers, reverse=True)
         best = candidates[0]
-        if best.solution is not None and heading_search.rerectifies(cfg, best.pose.R, hyps[best.hypothesis].R_wc):
+        if best.solution is not None and attitude_search.rerectifies(cfg, best.pose.R, hyps[best.hypothesis].R_wc):
             self._rerectify(best, image, frame.camera, h, timer)
+        level = hyps[best.hypothesis].level
         res = Result(Status.NO_FIX, None, candidates=candidates, retrieved=retrieved, level=level,
                      n_matches=best.n_matches, n_inliers=best.n_inliers, reproj_rms=best.reproj_rms)
         if best.solution is None:
             res.reason, res.detail = gates.unsolved(best, candidates, screen.min_agreement(cfg))
             return res
         view = hyps[best.hypothesis].view
-        if cfg.tilt_prior_sigma_deg > 0 and prior.camera_R is not None and cfg.prior != 'unknown':
+        if attitude_search.tilt_prior_sigma_deg(cfg) > 0 and prior.camera_R is not None and cfg.prior != 'unknown':
             self._refit_tilt(best, frame.camera, prior.camera_R)
             res.reproj_rms = best.reproj_rms
         res.pose = best.pose
@@ -170,33 +172,47 @@ class Localizer:
             return _no_fix(Reason.BAD_PRIOR, str(e))
         return image
 
-    def _hypotheses(self, image, camera: Camera, prior: Prior, h: float, timer: _Timer) -> tuple[list[Hypothesis], int]:
-        offsets = heading_search.heading_offsets(heading_search.heading_sigma_deg(self.cfg, prior), self.cfg)
-        searched = len(offsets) > 1
-        hyps, level = [], -1
-        for d, R in zip(offsets, query.attitude_hypotheses(prior, self.cfg.prior, offsets)):
-            view, level = query.make_view(image, camera, R, h, self.gallery, self.cfg)
+    def _hypotheses(self, image, camera: Camera, prior: Prior, h: float, timer: _Timer) -> list[Hypothesis]:
+        """The query views to match: the prior's attitude, and with an uncertain one the searched
+        turns and tilts the screen ranks best (docs/design.md, Attitude search).  Raises
+        QueryGeometryError when no attitude tried sees the ground."""
+        offsets = attitude_search.attitude_offsets(self.cfg, prior)
+        turned = len({d for d, _ in offsets}) > 1
+        tilted = len({t for _, t in offsets}) > 1
+        hyps: list[Hypothesis] = []
+        first_error = None
+        for (d, t), R in zip(offsets, query.attitude_hypotheses(prior, self.cfg.prior, offsets)):
+            try:
+                view, level = query.make_view(image, camera, R, h, self.gallery, self.cfg)
+            except QueryGeometryError as e:
+                # a searched tilt may look past the horizon; the prior's own failing is the answer
+                first_error = first_error or e
+                if not tilted:
+                    raise
+                continue
             timer.lap('rectify')
             feats = query.view_features(self.extractor, view)
             timer.lap('extract')
-            hyps.append(Hypothesis(view=view, feats=feats, R_wc=R, heading_offset_deg=d if searched else None))
-        if searched:
-            lists = [self._shortlist(hy, level, prior, timer, 'heading_search') for hy in hyps]
+            hyps.append(Hypothesis(view=view, feats=feats, R_wc=R, level=level,
+                                   heading_offset_deg=d if turned else None, tilt_offset_deg=t if tilted else None))
+        if not hyps:
+            raise first_error
+        if len(hyps) > 1 and (turned or tilted):
+            lists = [self._shortlist(hy, prior, timer, 'attitude_search') for hy in hyps]
             if all(sl is None or sl.agreement is not None for sl in lists):
                 # ranked by each view's best screen agreement; without the screen every one goes on
                 scores = [0 if sl is None else int(sl.agreement.max(initial=0)) for sl in lists]
-                hyps = [hyps[i] for i in heading_search.keep_best(np.asarray(scores), self.cfg.heading_search_keep)]
-        return hyps, level
+                hyps = [hyps[i] for i in attitude_search.keep_best(np.asarray(scores), self.cfg.heading_search_keep)]
+        return hyps
 
-    def _shortlist(self, hy: Hypothesis, level: int, prior: Prior, timer: _Timer,
-                   lap: str | None = None) -> Shortlist | None:
+    def _shortlist(self, hy: Hypothesis, prior: Prior, timer: _Timer, lap: str | None = None) -> Shortlist | None:
         """Retrieval and, where it applies, the screen for one hypothesis; computed once, whether
         the heading search or the candidate stage asks first (None: no tiles in the search region).
         ``lap``: one timer name for all of it (the heading search's), else one per stage."""
         if hy.shortlist is not None:
             return hy.shortlist
         cfg = self.cfg
-        pool = self._search_pool(level, hy.view, prior)
+        pool = self._search_pool(hy.level, hy.view, prior)
         if len(pool) == 0:
             return None
         qd = self.descriptor.describe(hy.view.image)
@@ -217,12 +233,12 @@ class Localizer:
     def _n_take(self, pool_size: int) -> int:
         return {'top1': 1, 'topn': self.cfg.top_n, 'all': pool_size}[self.cfg.strategy]
 
-    def _region_candidates(self, hyps: list[Hypothesis], level: int, prior: Prior, camera: Camera,
+    def _region_candidates(self, hyps: list[Hypothesis], prior: Prior, camera: Camera,
                            timer: _Timer) -> list[Candidate]:
         """Strategy 'none': match against the whole search region read as one image."""
-        lv = self.gallery.levels[level]
         out = []
         for k, hy in enumerate(hyps):
+            lv = self.gallery.levels[hy.level]
             xmin, ymin, xmax, ymax = self.refmap.bounds
             if prior.position is not None:
                 c = np.asarray(prior.position) + hy.view.centre_ground()
@@ -242,14 +258,14 @@ class Localizer:
             out.append(cand)
         return out
 
-    def _tile_candidates(self, hyps: list[Hypothesis], level: int, prior: Prior, camera: Camera,
+    def _tile_candidates(self, hyps: list[Hypothesis], prior: Prior, camera: Camera,
                          timer: _Timer) -> tuple[list[Candidate], list[int]]:
         """Retrieval (and the screen) pick tiles for each hypothesis; those worth it get PnP."""
         cfg = self.cfg
         pending: list[tuple[Candidate, Correspondences]] = []
         retrieved: list[int] = []
         for k, hy in enumerate(hyps):
-            sl = self._shortlist(hy, level, prior, timer)
+            sl = self._shortlist(hy, prior, timer)
             if sl is None:
                 continue
             ranked, sim = sl.ranked, sl.similarity
@@ -349,7 +365,7 @@ class Localizer:
 
     def _refit_tilt(self, best: Candidate, camera: Camera, R_prior: np.ndarray) -> None:
         fit = refit_with_tilt_prior(best.pose, camera, best.inlier_uv, best.inlier_xyz, R_prior,
-                                    self.cfg.tilt_prior_sigma_deg, self.cfg.tilt_prior_n_eff)
+                                    attitude_search.tilt_prior_sigma_deg(self.cfg), self.cfg.tilt_prior_n_eff)
         if fit.applied:
             best.pose = fit.pose
             err = pnp.reprojection_errors(fit.pose, camera, best.inlier_uv, best.inlier_xyz)
@@ -357,7 +373,7 @@ class Localizer:
 
     def _rerectify(self, best: Candidate, image: np.ndarray, camera: Camera, h: float, timer: _Timer) -> None:
         """The best candidate's tile matched again from a view rectified with its PnP attitude; the
-        new solution replaces the old only with more inliers (docs/design.md, Heading search)."""
+        new solution replaces the old only with more inliers (docs/design.md, Attitude search)."""
         tid = best.tile_id
         if tid < 0:
             return
@@ -370,12 +386,7 @@ class Localizer:
         tf = self._tile_features(tid)
         corr = screen.correspondences((self.refine_matcher or self.matcher).match(feats, tf), feats, view, tf,
                                       self.gallery.tile_grid(tid), self.refmap, self.cfg)
-        trial = Candidate(tile_id=tid, rank=best.rank, similarity=best.similarity, hypothesis=best.hypothesis,
-                          n_matches=corr.n_matches)
-        self._solve(trial, corr, camera)
-        if trial.n_inliers > best.n_inliers:
-            for f in ('n_matches', 'n_inliers', 'reproj_rms', 'pose', 'solution', 'inlier_uv', 'inlier_xyz'):
-                setattr(best, f, getattr(trial, f))
+        self._solve_again(best, corr, camera)
         timer.lap('rerectify')
 
     def _refine(self, cands: list[Candidate], hyps: list[Hypothesis], camera: Camera):
@@ -387,9 +398,14 @@ class Localizer:
             tf = self._tile_features(cand.tile_id)
             corr = screen.correspondences(self.refine_matcher.match(hy.feats, tf), hy.feats, hy.view, tf,
                                           self.gallery.tile_grid(cand.tile_id), self.refmap, self.cfg)
-            trial = Candidate(tile_id=cand.tile_id, rank=cand.rank, similarity=cand.similarity,
-                              hypothesis=cand.hypothesis, n_matches=corr.n_matches)
-            self._solve(trial, corr, camera)
-            if trial.n_inliers > cand.n_inliers:
-                for f in ('n_matches', 'n_inliers', 'reproj_rms', 'pose', 'solution', 'inlier_uv', 'inlier_xyz'):
-                    setattr(cand, f, getattr(trial, f))
+            self._solve_again(cand, corr, camera)
+
+    def _solve_again(self, cand: Candidate, corr: Correspondences, camera: Camera) -> None:
+        """PnP on new correspondences for ``cand``'s tile; their solution replaces its own only
+        with more inliers (its primary inlier count, which the ambiguity gate compares, stays)."""
+        trial = Candidate(tile_id=cand.tile_id, rank=cand.rank, similarity=cand.similarity,
+                          hypothesis=cand.hypothesis, n_matches=corr.n_matches)
+        self._solve(trial, corr, camera)
+        if trial.n_inliers > cand.n_inliers:
+            for f in ('n_matches', 'n_inliers', 'reproj_rms', 'pose', 'solution', 'inlier_uv', 'inlier_xyz'):
+                setattr(cand, f, getattr(trial, f))

@@ -10,7 +10,7 @@ import cv2
 import numpy as np
 
 from anyvisloc_ros.config import LocalizerConfig
-from anyvisloc_ros.core.camera import Camera, R_to_attitude, attitude_to_R
+from anyvisloc_ros.core.camera import Camera, R_to_attitude, attitude_to_R, perturb_attitude
 from anyvisloc_ros.core.features import Extractor, Features
 from anyvisloc_ros.core.gallery import Gallery
 from anyvisloc_ros.core.heading import turn_heading
@@ -31,15 +31,17 @@ class Shortlist:
 
 @dataclass
 class Hypothesis:
-    """One attitude tried for the frame: its query view and the view's features;
-    ``heading_offset_deg`` the turn from the prior's heading when it is one of a heading search
-    (None: not searched); ``shortlist`` once retrieval has run for it (the heading search and the
-    candidate stage share it)."""
+    """One attitude tried for the frame: its query view, the gallery level it is compared with and
+    the view's features; ``heading_offset_deg`` / ``tilt_offset_deg`` the change from the prior's
+    heading / tilt when it is one of an attitude search (None: that axis is not searched);
+    ``shortlist`` once retrieval has run for it (the search and the candidate stage share it)."""
 
     view: QueryView
     feats: Features
     R_wc: np.ndarray | None
+    level: int = 0
     heading_offset_deg: float | None = None
+    tilt_offset_deg: float | None = None
     shortlist: Shortlist | None = None
 
 
@@ -56,12 +58,14 @@ def height_agl(prior: Prior, refmap: ReferenceMap, ground_median: float) -> floa
     return float(prior.altitude) - ground
 
 
-def attitude_hypotheses(prior: Prior, mode: str, heading_offsets: tuple[float, ...] = (0.0,)) -> list[np.ndarray]:
-    """Camera attitudes to try: the prior's own turned by each of ``heading_offsets`` ('yp'), or
-    four yaws at its tilt ('p') or at nadir."""
+def attitude_hypotheses(prior: Prior, mode: str,
+                        offsets: tuple[tuple[float, float], ...] = ((0.0, 0.0),)) -> list[np.ndarray]:
+    """Camera attitudes to try: the prior's own turned and tilted by each (heading, tilt) of
+    ``offsets`` ('yp'), or four yaws at its tilt ('p') or at nadir."""
     R = prior.camera_R
     if mode == 'yp' and R is not None:
-        return [R if d == 0 else turn_heading(R, d) for d in heading_offsets]
+        return [R if (d, t) == (0, 0) else turn_heading(R, d) if t == 0 else perturb_attitude(R, d, t)
+                for d, t in offsets]
     if mode == 'p' and R is not None:
         roll, tilt, _ = R_to_attitude(R)
     else:

@@ -104,6 +104,14 @@ class ConstantVelocity:
         x, P = self._propagated(t)
         return Prediction(x[:2].copy(), 0.5 * (P[:2, :2] + P[:2, :2].T), Source.CONSTANT_VELOCITY)
 
+    def innovation_m2(self, t: float, xy, cov) -> float:
+        """Squared Mahalanobis distance of the fix ``xy`` (covariance ``cov``) from the prediction
+        at ``t``, under both covariances."""
+        pred = self.predict(t)
+        d = np.asarray(xy, dtype=np.float64) - pred.position
+        S = pred.cov + np.asarray(cov, dtype=np.float64)
+        return float(d @ np.linalg.solve(S, d))
+
     def update(self, t: float, xy, cov):
         """Fuse the fix ``xy`` (covariance ``cov``) made at ``t``."""
         if self.t is None:
@@ -151,8 +159,13 @@ class Track:
         return pred
 
     def fix(self, t: float, xy, cov):
-        """A FIX at ``t``: position ``xy`` with its 2x2 covariance."""
+        """A FIX at ``t``: position ``xy`` with its 2x2 covariance.  One the track cannot explain
+        (past ``jump_sigmas`` from its prediction: a kidnap, or the drone was never where the track
+        said) loses the track and starts a new one there, so the loss is reported, not smoothed over."""
         self.trouble = False
+        if self.state is not TrackState.LOST and self.cfg.jump_sigmas > 0 and self.filter.t is not None \
+                and not self.filter.innovation_m2(t, xy, cov) <= self.cfg.jump_sigmas ** 2:
+            self._lose()
         if self.state is TrackState.LOST:
             self.filter.start(t, xy, cov)
             self.state, self.fixes = TrackState.RELOCALIZING, 0

@@ -4,6 +4,7 @@ DDS (:mod:`anyvisloc_ros.tools.dds_eval`), reported like the offline evaluation.
 (:mod:`~anyvisloc_ros.tools.flight_metrics`, :mod:`~anyvisloc_ros.tools.flight_report`)."""
 from __future__ import annotations
 
+import dataclasses
 import sys
 import time
 from pathlib import Path
@@ -43,9 +44,9 @@ def run(args) -> int:
             print(f"anyvisloc evaluate --bag: {b} names no reference scene; pass --map", file=sys.stderr)
             return 2
         sub = out / name if len(runs) > 1 else out
-        stamped = []
+        stamped, track = [], []
         s = evaluate_bag(b, c, sub, map_path=map_path, mode=args.mode, rate=args.rate, progress=not args.no_progress,
-                         stamped_records=stamped)
+                         stamped_records=stamped, track_log=track)
         s['name'] = name
         print_summary(s)
         if s.get('latency_dds_ms'):
@@ -53,7 +54,7 @@ def run(args) -> int:
                   f"ms, p95 {s['latency_dds_ms']['p95']:.0f} ms")
         flight = _flight_info(b)
         if flight is not None:
-            s['flight'] = _flight_report(sub, flight, stamped, map_path, args.mode)
+            s['flight'] = _flight_report(sub, flight, stamped, map_path, args.mode, track)
         summaries.append(s)
     if len(summaries) == 2:
         table = compare_table(*summaries)
@@ -70,12 +71,15 @@ def _flight_info(bag: Path) -> dict | None:
         return None
 
 
-def _flight_report(out: Path, flight: dict, stamped: list, map_path, mode: str) -> dict:
+def _flight_report(out: Path, flight: dict, stamped: list, map_path, mode: str, track: list) -> dict:
     """The flight metrics of one evaluated bag: printed, and written beside its report."""
     from anyvisloc_ros.data.maps import open_map
     frames = flight_frames(stamped, int(flight['start_time_ns']))
     segments = flight_segments(flight)
-    m = flight_metrics(frames, float(flight['duration_s']), segments)
+    # the track log counts from the first frame sent; the flight's clock from its start
+    first = (min(int(st) for st, _ in stamped) - int(flight['start_time_ns'])) / 1e9 if stamped else 0.0
+    track = [dataclasses.replace(r, t_s=r.t_s + first) for r in track]
+    m = flight_metrics(frames, float(flight['duration_s']), segments, track=track)
     for line in flight_lines(m):
         print(line)
     refmap = None

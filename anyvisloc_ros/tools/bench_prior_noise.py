@@ -37,9 +37,9 @@ def configure(p):
     p.add_argument('--pitch', type=float, nargs='*', default=list(PITCH_SIGMAS))
     p.add_argument('--out', default='runs/prior-noise')
     p.add_argument('--declare-sigma', action='store_true',
-                   help="declare each yaw row's noise sigma as the prior's heading sigma "
-                        "(localizer.heading_sigma_deg), as an honest AHRS would: the split attitude gate and the "
-                        "heading search use it")
+                   help="declare each row's noise sigma as the prior's heading sigma "
+                        "(localizer.heading_sigma_deg, yaw rows) or tilt sigma (localizer.tilt_sigma_deg, pitch "
+                        "rows), as an honest AHRS would: the split attitude gate and the attitude search use it")
     p.add_argument('--no-progress', action='store_true')
 
 
@@ -53,7 +53,7 @@ def run(args) -> int:
     grid = [('yaw', s, (s, 0.0, 0.0)) for s in args.yaw] + [('pitch', s, (0.0, s, 0.0)) for s in args.pitch if s]
     t0 = time.perf_counter()
     for axis, sigma, noise in grid:
-        row_cfg = _declared(cfg, noise[0]) if args.declare_sigma else cfg
+        row_cfg = _declared(cfg, noise[0], noise[1]) if args.declare_sigma else cfg
         for _, loc in localizers.values():   # the cached localizers keep their config: give them this row's
             loc.cfg = row_cfg.localizer
         records, summary, bad, refmap = run_config(
@@ -88,6 +88,7 @@ def run(args) -> int:
     return 0
 
 
-def _declared(cfg, yaw_sigma_deg: float):
-    """``cfg`` with the yaw noise declared as the heading's 1-sigma."""
-    return dataclasses.replace(cfg, localizer=dataclasses.replace(cfg.localizer, heading_sigma_deg=yaw_sigma_deg))
+def _declared(cfg, yaw_sigma_deg: float, pitch_sigma_deg: float):
+    """``cfg`` with the yaw and pitch noise declared as the heading's and the tilt's 1-sigma."""
+    return dataclasses.replace(cfg, localizer=dataclasses.replace(cfg.localizer, heading_sigma_deg=yaw_sigma_deg,
+                                                                  tilt_sigma_deg=pitch_sigma_deg))

@@ -127,9 +127,12 @@ def bag_anchor(bag: Path, refmap):
 
 def evaluate_bag(bag: Path, cfg: Config, out: Path, *, map_path: str, mode: str = 'aerial', rate: str = 'max',
                  answer_timeout_s: float = 60.0, startup_timeout_s: float = 600.0, progress: bool = True,
-                 independent_samples: bool | None = None, stamped_records: list | None = None) -> dict:
+                 independent_samples: bool | None = None, stamped_records: list | None = None,
+                 track_log: list | None = None) -> dict:
     """``stamped_records``, if given, receives ``(header stamp ns, SampleRecord)`` per frame (the
-    flight metrics need the times)."""
+    flight metrics need the times); ``track_log`` the localizer's "tracking" diagnostics as
+    :class:`~anyvisloc_ros.tools.flight_metrics.TrackReport` in seconds since the first frame
+    was sent (none without tracking)."""
     import rclpy
     from rclpy.node import Node
     from rclpy.qos import QoSProfile, ReliabilityPolicy
@@ -179,10 +182,16 @@ def evaluate_bag(bag: Path, cfg: Config, out: Path, *, map_path: str, mode: str 
             poses[st] = msg
             recorded.append(('/localizer/pose', time.time_ns(), serialize_message(msg)))
 
+    track_raw: list[tuple[float, str, int]] = []
+
     def on_diag(msg):
         with lock:
             recorded.append(('/diagnostics', time.time_ns(), serialize_message(msg)))
         for s in msg.status:
+            if s.name.endswith(': tracking'):
+                kv = {v.key: v.value for v in s.values}
+                with lock:
+                    track_raw.append((time.perf_counter(), kv.get('state', ''), int(kv.get('track_losses', 0))))
             if s.name.startswith('localizer') and any(kv.key == 'gallery' and kv.value == 'ok' for kv in s.values):
                 diag_ok.set()
 
@@ -268,6 +277,10 @@ def evaluate_bag(bag: Path, cfg: Config, out: Path, *, map_path: str, mode: str 
             mahalanobis2=m2, level=-1, timings_ms={'total': latency}))
     if stamped_records is not None:
         stamped_records.extend(zip([s.stamp_ns for s in samples], records))
+    if track_log is not None:
+        from anyvisloc_ros.tools.flight_metrics import TrackReport
+        track_log.extend(TrackReport(pc - start_wall, state, losses) for pc, state, losses in track_raw
+                         if pc >= start_wall)
     summary = summarize(records, cfg, {'name': 'bag', 'bag': str(bag), 'transport': 'DDS (real nodes)',
                                        'rate': rate, 'map': str(map_path), 'map_mode': mode})
     summary['latency_dds_ms'] = ({'p50': float(np.percentile(lat, 50)), 'p95': float(np.percentile(lat, 95))}

@@ -9,7 +9,10 @@ flight bag; docs/design.md, Flights).  ROS-free: plain numbers in, plain numbers
 * ``fixes_over_20m``: FIXes more than 20 m off (what would mislead an autopilot);
 * ``within_2sigma``: share of FIXes inside their 2-sigma ellipse (the report's ``CHI2_2DOF_2SIGMA``);
 * ``output_rate_hz``: FIXes per second of flight; ``latency_p50_ms`` / ``latency_p95_ms``: image
-  published -> answer received, over the frames that were answered.
+  published -> answer received, over the frames that were answered;
+* with tracking on, from the localizer's "tracking" diagnostics status (about 1 Hz): the share of
+  reports in each track state, the track losses it counted, and per kidnap how long the track
+  took to declare itself lost (``Relocalization.lost_after_s``).
 """
 from __future__ import annotations
 
@@ -42,10 +45,20 @@ class FrameResult:
 
 
 @dataclass(frozen=True)
+class TrackReport:
+    """One "tracking" diagnostics status as the evaluator received it."""
+
+    t_s: float                  # since the flight's start
+    state: str                  # tracking / lost / relocalizing
+    losses: int                 # track losses so far
+
+
+@dataclass(frozen=True)
 class Relocalization:
     kind: str                   # kidnap, camera_loss, horizon, water
     t_s: float                  # the kidnap's instant, or the outage's end
     after_s: float | None       # to the next good fix; None: none came
+    lost_after_s: float | None = None   # kidnap with tracking: to the report counting a new loss
 
 
 @dataclass(frozen=True)
@@ -62,6 +75,8 @@ class FlightMetrics:
     output_rate_hz: float
     latency_p50_ms: float | None
     latency_p95_ms: float | None
+    track_state_share: dict[str, float] | None = None   # None: no tracking reports
+    track_losses: int | None = None
 
     def to_json(self) -> dict:
         d = asdict(self)
@@ -70,7 +85,8 @@ class FlightMetrics:
 
 
 def flight_metrics(frames: Sequence[FrameResult], duration_s: float, segments: Sequence[Segment] = (),
-                   good_m: float = GOOD_FIX_M, bad_m: float = BAD_FIX_M, window_s: float = WINDOW_S) -> FlightMetrics:
+                   good_m: float = GOOD_FIX_M, bad_m: float = BAD_FIX_M, window_s: float = WINDOW_S,
+                   track: Sequence[TrackReport] = ()) -> FlightMetrics:
     if not (math.isfinite(duration_s) and duration_s > 0):
         raise ValueError(f"flight_metrics: duration_s must be > 0, got {duration_s!r}")
     t = np.array([f.t_s for f in frames], dtype=np.float64)
@@ -94,9 +110,21 @@ def flight_metrics(frames: Sequence[FrameResult], duration_s: float, segments: S
         k = int(np.searchsorted(t_good, after, side='left'))
         return float(t_good[k] - after) if k < len(t_good) else None
 
+    track = sorted(track, key=lambda r: r.t_s)
+
+    def lost_after(t0: float) -> float | None:
+        before = [r.losses for r in track if r.t_s <= t0]
+        base = before[-1] if before else 0
+        return next((r.t_s - t0 for r in track if r.t_s > t0 and r.losses > base), None)
+
     relocs = tuple(Relocalization(s.kind, s.t0 if s.kind == 'kidnap' else s.t1,
-                                  next_good(s.t0 if s.kind == 'kidnap' else s.t1))
+                                  next_good(s.t0 if s.kind == 'kidnap' else s.t1),
+                                  lost_after(s.t0) if s.kind == 'kidnap' and track else None)
                    for s in sorted(segments, key=lambda s: s.t0) if s.kind == 'kidnap' or s.kind in OUTAGES)
+    share = None
+    if track:
+        states = [r.state for r in track]
+        share = {st: states.count(st) / len(states) for st in sorted(set(states))}
     m2 = np.array([f.mahalanobis2 for f in frames], dtype=np.float64)[fixed]
     lat = np.array([f.latency_ms for f in frames], dtype=np.float64)
     lat = lat[np.isfinite(lat)]
@@ -108,8 +136,9 @@ def flight_metrics(frames: Sequence[FrameResult], duration_s: float, segments: S
         within_2sigma=float(np.mean(m2 <= CHI2_2DOF_2SIGMA)) if len(m2) else None,
         output_rate_hz=float(fixed.sum() / duration_s),
         latency_p50_ms=float(np.percentile(lat, 50)) if len(lat) else None,
-        latency_p95_ms=float(np.percentile(lat, 95)) if len(lat) else None)
+        latency_p95_ms=float(np.percentile(lat, 95)) if len(lat) else None,
+        track_state_share=share, track_losses=track[-1].losses if track else None)
 
 
 __all__ = ['BAD_FIX_M', 'GOOD_FIX_M', 'OUTAGES', 'WINDOW_S', 'FlightMetrics', 'FrameResult', 'Relocalization',
-           'flight_metrics']
+           'TrackReport', 'flight_metrics']

@@ -123,7 +123,11 @@ def flight_lines(m: FlightMetrics) -> list[str]:
              "  latency: " + ('-' if m.latency_p50_ms is None else
                               f"p50 {m.latency_p50_ms:.0f} ms, p95 {m.latency_p95_ms:.0f} ms")]
     for r in m.relocalizations:
-        lines.append(f"  re-localized {s(r.after_s)} after the {r.kind} at {r.t_s:g} s")
+        said = '' if r.lost_after_s is None else f" (the track declared itself lost {r.lost_after_s:.1f} s after it)"
+        lines.append(f"  re-localized {s(r.after_s)} after the {r.kind} at {r.t_s:g} s{said}")
+    if m.track_state_share is not None:
+        shares = ', '.join(f"{k} {v * 100:.0f}%" for k, v in m.track_state_share.items())
+        lines.append(f"  track (diagnostics reports): {shares}; lost {m.track_losses} times")
     return lines
 
 

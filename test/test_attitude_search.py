@@ -1,4 +1,4 @@
-"""Heading search and re-rectification (core/heading_search.py and its hooks in core/localizer.py).
+"""Heading and tilt search, and re-rectification (core/attitude_search.py and its hooks in core/localizer.py).
 
 The localizer cases use XFeat + MNN (real ONNX), whose descriptors are not rotation invariant: a
 view rectified 70 degrees off the true heading finds no tile, which is what the search is for.
@@ -12,7 +12,7 @@ from helpers import ThumbnailDescriptor
 from localizer_scene import CAMERA, GALLERY, MAX_ERR_M, make_map
 
 from anyvisloc_ros.config import GateConfig, LocalizerConfig, build_config
-from anyvisloc_ros.core import gates, heading_search
+from anyvisloc_ros.core import attitude_search, gates
 from anyvisloc_ros.core.camera import Pose, attitude_to_R, perturb_attitude
 from anyvisloc_ros.core.features import FeatureConfig, create_extractor, create_matcher
 from anyvisloc_ros.core.gallery import build_gallery
@@ -28,53 +28,77 @@ from test_gates import passing
 
 def test_offsets_span_the_heading_gate_and_no_further():
     cfg = LocalizerConfig()          # threshold 15, step 30; gate 10 + 2 sigma
-    assert heading_search.heading_offsets(0.0, cfg) == (0.0,)
-    assert heading_search.heading_offsets(14.9, cfg) == (0.0,)
+    assert attitude_search.heading_offsets(0.0, cfg) == (0.0,)
+    assert attitude_search.heading_offsets(14.9, cfg) == (0.0,)
     # sigma 15: the gate allows 40 deg, one step each way
-    assert heading_search.heading_offsets(15.0, cfg) == (0.0, 30.0, -30.0)
+    assert attitude_search.heading_offsets(15.0, cfg) == (0.0, 30.0, -30.0)
     # sigma 30: the gate allows 70 deg
-    assert heading_search.heading_offsets(30.0, cfg) == (0.0, 30.0, -30.0, 60.0, -60.0)
+    assert attitude_search.heading_offsets(30.0, cfg) == (0.0, 30.0, -30.0, 60.0, -60.0)
     # sigma 90: the whole circle, each heading once (+180 and -180 are one)
-    full = heading_search.heading_offsets(90.0, cfg)
+    full = attitude_search.heading_offsets(90.0, cfg)
     assert len(full) == 12 and 180.0 in full and -180.0 not in full
     assert sorted(d % 360.0 for d in full) == [30.0 * k for k in range(12)]
 
 
 def test_offsets_only_for_a_yaw_prior_and_an_enabled_search():
-    assert heading_search.heading_offsets(30.0, LocalizerConfig(prior='p')) == (0.0,)
-    assert heading_search.heading_offsets(30.0, LocalizerConfig(heading_search_sigma_deg=0.0)) == (0.0,)
-    cfg = LocalizerConfig(heading_search_step_deg=45.0, gates=GateConfig(heading_sigmas=3.0))
-    assert heading_search.heading_offsets(20.0, cfg) == (0.0, 45.0, -45.0)
+    assert attitude_search.heading_offsets(30.0, LocalizerConfig(prior='p')) == (0.0,)
+    assert attitude_search.heading_offsets(30.0, LocalizerConfig(heading_search_sigma_deg=0.0)) == (0.0,)
+    cfg = LocalizerConfig(heading_search_step_deg=45.0, gates=GateConfig(prior_sigmas=3.0))
+    assert attitude_search.heading_offsets(20.0, cfg) == (0.0, 45.0, -45.0)
 
 
 def test_heading_sigma_is_the_priors_own_first():
     R = attitude_to_R(0.0, 10.0, 40.0)
     cfg = LocalizerConfig(heading_sigma_deg=5.0)
-    assert heading_search.heading_sigma_deg(cfg, Prior(attitude=R, altitude=100.0)) == 5.0
-    assert heading_search.heading_sigma_deg(cfg, Prior(attitude=R, altitude=100.0, heading_sigma_deg=25.0)) == 25.0
+    assert attitude_search.heading_sigma_deg(cfg, Prior(attitude=R, altitude=100.0)) == 5.0
+    assert attitude_search.heading_sigma_deg(cfg, Prior(attitude=R, altitude=100.0, heading_sigma_deg=25.0)) == 25.0
+
+
+def test_tilt_offsets_span_the_tilt_check():
+    cfg = LocalizerConfig(tilt_sigma_deg=10.0)   # threshold 5, step 20; tilt check 10 + 2 sigma = 30
+    assert attitude_search.tilt_offsets(4.9, cfg) == (0.0,)
+    assert attitude_search.tilt_offsets(10.0, cfg) == (0.0, 20.0, -20.0)
+    assert attitude_search.tilt_offsets(30.0, cfg) == (0.0, 20.0, -20.0, 40.0, -40.0, 60.0, -60.0)
+    assert attitude_search.tilt_offsets(30.0, LocalizerConfig(prior='p')) == (0.0,)
+    assert attitude_search.tilt_offsets(30.0, LocalizerConfig(tilt_search_sigma_deg=0.0)) == (0.0,)
+
+
+def test_attitude_offsets_cross_headings_and_tilts_prior_first():
+    R = attitude_to_R(0.0, 30.0, 100.0)
+    prior = Prior(attitude=R, altitude=100.0)
+    assert attitude_search.attitude_offsets(LocalizerConfig(), prior) == ((0.0, 0.0),)
+    both = attitude_search.attitude_offsets(LocalizerConfig(heading_sigma_deg=15.0, tilt_sigma_deg=10.0), prior)
+    assert both[0] == (0.0, 0.0) and len(both) == 9 and len(set(both)) == 9
+    assert {t for _, t in both} == {0.0, 20.0, -20.0} and {d for d, _ in both} == {0.0, 30.0, -30.0}
+
+
+def test_the_refit_trusts_the_tilt_no_more_than_declared():
+    assert attitude_search.tilt_prior_sigma_deg(LocalizerConfig()) == 1.0
+    assert attitude_search.tilt_prior_sigma_deg(LocalizerConfig(tilt_sigma_deg=10.0)) == 10.0
+    assert attitude_search.tilt_prior_sigma_deg(LocalizerConfig(tilt_prior_sigma_deg=0.0, tilt_sigma_deg=10.0)) == 0.0
 
 
 def test_keep_best_prefers_the_smaller_turn_on_ties():
-    assert heading_search.keep_best(np.array([12, 40, 40, 3]), 2) == [1, 2]
-    assert heading_search.keep_best(np.array([30, 30, 8]), 1) == [0]
-    assert heading_search.keep_best(np.array([5, 9]), 0) == [1]
+    assert attitude_search.keep_best(np.array([12, 40, 40, 3]), 2) == [1, 2]
+    assert attitude_search.keep_best(np.array([30, 30, 8]), 1) == [0]
+    assert attitude_search.keep_best(np.array([5, 9]), 0) == [1]
 
 
 def test_rerectifies_past_its_threshold_only():
     cfg = LocalizerConfig(rerectify_deg=5.0)
     R = attitude_to_R(0.0, 30.0, 100.0)
-    assert not heading_search.rerectifies(LocalizerConfig(), perturb_attitude(R, 0.0, 30.0), R)   # off by default
-    assert not heading_search.rerectifies(cfg, perturb_attitude(R, 0.0, 4.0), R)
-    assert heading_search.rerectifies(cfg, perturb_attitude(R, 0.0, 6.0), R)
-    assert not heading_search.rerectifies(LocalizerConfig(rerectify_deg=0.0), perturb_attitude(R, 0.0, 30.0), R)
+    assert not attitude_search.rerectifies(LocalizerConfig(), perturb_attitude(R, 0.0, 30.0), R)   # off by default
+    assert not attitude_search.rerectifies(cfg, perturb_attitude(R, 0.0, 4.0), R)
+    assert attitude_search.rerectifies(cfg, perturb_attitude(R, 0.0, 6.0), R)
+    assert not attitude_search.rerectifies(LocalizerConfig(rerectify_deg=0.0), perturb_attitude(R, 0.0, 30.0), R)
     baseline = LocalizerConfig(geometry='baseline', rerectify_deg=5.0)
-    assert not heading_search.rerectifies(baseline, perturb_attitude(R, 0.0, 30.0), R)
-    assert not heading_search.rerectifies(cfg, R, None)
+    assert not attitude_search.rerectifies(baseline, perturb_attitude(R, 0.0, 30.0), R)
+    assert not attitude_search.rerectifies(cfg, R, None)
 
 
 def test_search_heading_gate():
     cfg = LocalizerConfig()
-    tol = heading_search.search_heading_tolerance_deg(cfg)
+    tol = attitude_search.search_heading_tolerance_deg(cfg)
     assert tol == 40.0
     R = attitude_to_R(0.0, 30.0, 100.0)
     err = gates.heading_error_deg(perturb_attitude(R, 20.0, 0.0), R)
@@ -134,7 +158,32 @@ def test_heading_search_recovers_a_heading_70_deg_off(xscene):
     assert abs(heading_offset_deg(res.pose.R, pose.R)) < 1.0
     assert res.gates['heading_error_deg'] == pytest.approx(70.0, abs=1.5)
     assert res.gates['search_heading_error_deg'] == pytest.approx(10.0, abs=1.5)
-    assert 'heading_search' in res.timings_ms
+    assert 'attitude_search' in res.timings_ms
+
+
+def test_tilt_search_recovers_a_tilt_50_deg_off(xscene):
+    """An oblique view (60 deg from nadir) whose prior says 10: rectified at the prior no
+    candidate agrees; with the tilt sigma declared (25: hypotheses out to 60 deg) the +40 and +60
+    tilts match and PnP finds the true tilt."""
+    pose = _pose(xscene[0], (300.0, -330.0), 60.0, 128.0)
+    R_prior = perturb_attitude(pose.R, 0.0, -50.0)
+    res = _localize(xscene, pose, R_prior, tilt_sigma_deg=25.0, tilt_search_sigma_deg=0.0)
+    assert res.status is Status.NO_FIX and res.pose is None
+    res = _localize(xscene, pose, R_prior, tilt_sigma_deg=25.0)
+    assert res.status is Status.FIX, f"{res.reason} {res.detail}"
+    assert float(np.linalg.norm(res.pose.C[:2] - pose.C[:2])) < MAX_ERR_M
+    assert gravity_angle_deg(res.pose.R, pose.R) < 2.0
+    assert res.gates['attitude_error_deg'] == pytest.approx(50.0, abs=2.0)   # the IMU is still the reference
+    assert res.gates['search_tilt_error_deg'] <= 10.5
+    assert 'attitude_search' in res.timings_ms
+
+
+def test_search_tilt_gate():
+    tol = attitude_search.search_tilt_tolerance_deg(LocalizerConfig())
+    assert tol == 30.0
+    assert gates.judge(passing(search_tilt_error_deg=29.0, search_tilt_tolerance_deg=tol)).reason is None
+    verdict = gates.judge(passing(search_tilt_error_deg=31.0, search_tilt_tolerance_deg=tol))
+    assert verdict.reason is Reason.ATTITUDE_MISMATCH and 'tilt' in verdict.detail
 
 
 def test_rerectification_corrects_a_tilt_error(xscene):

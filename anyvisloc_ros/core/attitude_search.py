@@ -1,18 +1,23 @@
-"""Heading hypotheses for an uncertain yaw prior, and re-rectification from a first PnP
-(docs/design.md, Heading search).
+"""Heading and tilt hypotheses for an uncertain attitude prior, and re-rectification from a first
+PnP (docs/design.md, Attitude search).
 
 Rectifying with a heading off by more than the matchers' in-plane tolerance (about 45 degrees
 for XFeat + MNN, 20-30 in practice) rotates the view away from the north-up tiles, and the frame
 is lost.  When the prior declares its heading uncertain, the query is rectified at a few heading
-turns as well (:func:`heading_offsets`), out to the heading gate's own tolerance and no further,
-so the search never tries a heading the gate would refuse.  The shortlist screen (2D agreement
+turns as well (:func:`heading_offsets`), out to 2 sigmas (``search_sigmas``) and never past the
+heading gate's tolerance, so the search never tries a heading the gate would refuse.  The shortlist screen (2D agreement
 of the strongest keypoints against the retrieved tiles) ranks them, and only the best few go
 on to full matching and PnP (:func:`keep_best`).  The heading a fix was found at then bounds
 its PnP heading (:func:`search_heading_tolerance_deg`): a wrong tile cannot pass merely because
 some hypothesis allowed its heading.
 
-A tilt (or heading) error of the prior distorts the rectified view the same way: after a first
-PnP the best candidate's view is rectified again with the PnP attitude and matched to its tile
+A tilt error distorts the rectified view instead of turning it: a view rectified 10-25 degrees
+off in tilt still matched, one 30-60 degrees off did not, or looked past the horizon.  With a
+declared tilt uncertainty the query is also rectified at a few tilts (:func:`tilt_offsets`),
+and the screen ranks them together with the heading turns (:func:`attitude_offsets`).
+
+For a smaller tilt (or heading) error, re-rectification (off by default): after a first PnP
+the best candidate's view is rectified again with the PnP attitude and matched to its tile
 once more (:func:`rerectifies`); the new solution is kept only when it has more inliers.
 """
 from __future__ import annotations
@@ -26,7 +31,8 @@ from anyvisloc_ros.config import LocalizerConfig
 from anyvisloc_ros.core.camera import angle_between_rotations_deg
 from anyvisloc_ros.core.result import Prior
 
-__all__ = ['heading_offsets', 'heading_sigma_deg', 'keep_best', 'rerectifies', 'search_heading_tolerance_deg']
+__all__ = ['attitude_offsets', 'heading_offsets', 'heading_sigma_deg', 'keep_best', 'rerectifies',
+           'search_heading_tolerance_deg', 'search_tilt_tolerance_deg', 'tilt_offsets', 'tilt_prior_sigma_deg']
 
 
 def heading_sigma_deg(cfg: LocalizerConfig, prior: Prior) -> float:
@@ -34,17 +40,25 @@ def heading_sigma_deg(cfg: LocalizerConfig, prior: Prior) -> float:
     return cfg.heading_sigma_deg if prior.heading_sigma_deg is None else float(prior.heading_sigma_deg)
 
 
+def tilt_prior_sigma_deg(cfg: LocalizerConfig) -> float:
+    """The tilt 1-sigma of the refit's IMU prior: ``tilt_prior_sigma_deg``, or the declared tilt
+    uncertainty when that is larger (0: no refit)."""
+    if cfg.tilt_prior_sigma_deg <= 0:
+        return 0.0
+    return max(cfg.tilt_prior_sigma_deg, cfg.tilt_sigma_deg)
+
+
 def heading_offsets(sigma_deg: float, cfg: LocalizerConfig) -> tuple[float, ...]:
     """Heading turns (degrees, clockwise) to rectify the query at: 0 first, then +-step, +-2 step ...
-    out to the heading gate's tolerance (max_attitude_error_deg + heading_sigmas x sigma, at most
-    the full circle).  Just (0,) without a yaw prior, when ``sigma_deg`` is below the search
+    out to max_attitude_error_deg + search_sigmas x sigma (never past the heading gate's
+    tolerance; at most the full circle).  Just (0,) without a yaw prior, when ``sigma_deg`` is below the search
     threshold, or for a rotation-invariant extractor (its matches do not need the turn, and the
     search-heading gate would refuse its right fixes found at a neighbouring turn)."""
     threshold = cfg.heading_search_sigma_deg
     if cfg.prior != 'yp' or threshold <= 0 or not sigma_deg >= threshold or cfg.extractor in ROTATION_INVARIANT:
         return (0.0,)
     step = cfg.heading_search_step_deg
-    span = min(cfg.gates.max_attitude_error_deg + cfg.gates.heading_sigmas * sigma_deg, 180.0)
+    span = min(cfg.gates.max_attitude_error_deg + _search_sigmas(cfg) * sigma_deg, 180.0)
     out = [0.0]
     for k in range(1, int(span // step) + 1):
         for d in (k * step, -k * step):
@@ -52,6 +66,34 @@ def heading_offsets(sigma_deg: float, cfg: LocalizerConfig) -> tuple[float, ...]
             if all(abs((d - o + 180.0) % 360.0 - 180.0) > 1e-6 for o in out):
                 out.append(float(d))
     return tuple(out)
+
+
+def tilt_offsets(sigma_deg: float, cfg: LocalizerConfig) -> tuple[float, ...]:
+    """Tilt changes (degrees, away from nadir positive) to rectify the query at: 0 first, then
+    +-step, +-2 step ... out to max_attitude_error_deg + search_sigmas x sigma (never past the tilt
+    check's tolerance); just (0,) below ``tilt_search_sigma_deg`` or without a yaw prior."""
+    threshold = cfg.tilt_search_sigma_deg
+    if cfg.prior != 'yp' or threshold <= 0 or not sigma_deg >= threshold:
+        return (0.0,)
+    step = cfg.tilt_search_step_deg
+    span = min(cfg.gates.max_attitude_error_deg + _search_sigmas(cfg) * sigma_deg, 90.0)
+    out = [0.0]
+    for k in range(1, int(span // step) + 1):
+        out += [float(k * step), float(-k * step)]
+    return tuple(out)
+
+
+def _search_sigmas(cfg: LocalizerConfig) -> float:
+    # a hypothesis the gate would refuse is never tried
+    return min(cfg.search_sigmas, cfg.gates.prior_sigmas)
+
+
+def attitude_offsets(cfg: LocalizerConfig, prior: Prior) -> tuple[tuple[float, float], ...]:
+    """(heading turn, tilt change) pairs to rectify the query at, the prior's own (0, 0) first;
+    every heading turn at every tilt."""
+    headings = heading_offsets(heading_sigma_deg(cfg, prior), cfg)
+    tilts = tilt_offsets(cfg.tilt_sigma_deg, cfg)
+    return tuple((h, t) for t in tilts for h in headings)
 
 
 def keep_best(scores: np.ndarray, keep: int) -> list[int]:
@@ -67,6 +109,12 @@ def search_heading_tolerance_deg(cfg: LocalizerConfig) -> float:
     nearest hypothesis) was too tight: on the dev town at yaw sigma 10, 3 of 30 right fixes
     (0.3-0.4 m off) were found at the neighbouring hypothesis, 26-29 deg from their heading."""
     return cfg.gates.max_attitude_error_deg + cfg.heading_search_step_deg
+
+
+def search_tilt_tolerance_deg(cfg: LocalizerConfig) -> float:
+    """How far a fix's PnP tilt may be from the searched tilt hypothesis it was found at: the
+    attitude gate's limit plus one step, as for the heading."""
+    return cfg.gates.max_attitude_error_deg + cfg.tilt_search_step_deg
 
 
 def rerectifies(cfg: LocalizerConfig, R_pnp: np.ndarray, R_view: np.ndarray | None) -> bool:
