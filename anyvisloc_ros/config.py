@@ -168,6 +168,9 @@ class LocalizerConfig:
     search_sigmas: float = _f(2.0, "Searched heading and tilt hypotheses span max_attitude_error_deg plus this many "
                               "sigmas of the declared uncertainty (never more than gates.prior_sigmas: the search "
                               "never tries what the gate would refuse).", lo=0.0, hi=5.0)
+    search_max_hypotheses: int = _f(16, "Most attitude hypotheses searched in a frame (heading turns crossed with "
+                                    "tilts, the nearest kept; one axis alone never needs more than 12).", lo=1,
+                                    hi=100)
     heading_search_keep: int = _f(2, "Searched attitude hypotheses (heading and tilt) kept for full matching and "
                                   "PnP.", lo=1, hi=12)
     rerectify_deg: float = _f(0.0, "Re-rectify the query with the best candidate's PnP attitude when that is this "

@@ -205,6 +205,9 @@
     # the declared uncertainty (never more than gates.prior_sigmas: the search never tries what
     # the gate would refuse).
     localizer.search_sigmas: 2.0
+    # Most attitude hypotheses searched in a frame (heading turns crossed with tilts, the
+    # nearest kept; one axis alone never needs more than 12).
+    localizer.search_max_hypotheses: 16
     # Searched attitude hypotheses (heading and tilt) kept for full matching and PnP.
     localizer.heading_search_keep: 2
     # Declared 1-sigma of the attitude prior's tilt (a gimbal angle that is not reported, a

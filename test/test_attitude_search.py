@@ -70,6 +70,11 @@ def test_attitude_offsets_cross_headings_and_tilts_prior_first():
     both = attitude_search.attitude_offsets(LocalizerConfig(heading_sigma_deg=15.0, tilt_sigma_deg=10.0), prior)
     assert both[0] == (0.0, 0.0) and len(both) == 9 and len(set(both)) == 9
     assert {t for _, t in both} == {0.0, 20.0, -20.0} and {d for d, _ in both} == {0.0, 30.0, -30.0}
+    # yaw sigma 60 and tilt sigma 30 cross 9 x 7: the 16 nearest are kept, the prior's own first
+    wide = attitude_search.attitude_offsets(LocalizerConfig(heading_sigma_deg=60.0, tilt_sigma_deg=30.0), prior)
+    assert len(wide) == 16 and wide[0] == (0.0, 0.0)
+    assert {(30.0, 0.0), (-30.0, 0.0), (0.0, 20.0), (0.0, -20.0), (30.0, 20.0)} <= set(wide)
+    assert (0.0, 60.0) not in wide and (120.0, 0.0) not in wide
 
 
 def test_the_refit_trusts_the_tilt_no_more_than_declared():

@@ -90,10 +90,17 @@ def _search_sigmas(cfg: LocalizerConfig) -> float:
 
 def attitude_offsets(cfg: LocalizerConfig, prior: Prior) -> tuple[tuple[float, float], ...]:
     """(heading turn, tilt change) pairs to rectify the query at, the prior's own (0, 0) first;
-    every heading turn at every tilt."""
+    every heading turn at every tilt, nearest first (in steps of each axis), at most
+    ``search_max_hypotheses``: a prior uncertain on both axes (yaw sigma 60 and tilt sigma 30 cross
+    9 x 9) would otherwise cost seconds a frame."""
     headings = heading_offsets(heading_sigma_deg(cfg, prior), cfg)
     tilts = tilt_offsets(cfg.tilt_sigma_deg, cfg)
-    return tuple((h, t) for t in tilts for h in headings)
+    pairs = [(h, t) for t in tilts for h in headings]
+    if len(pairs) > cfg.search_max_hypotheses:
+        def steps(p):
+            return abs(p[0]) / cfg.heading_search_step_deg + abs(p[1]) / cfg.tilt_search_step_deg
+        pairs = sorted(pairs, key=steps)[:cfg.search_max_hypotheses]   # stable: (0, 0) stays first
+    return tuple(pairs)
 
 
 def keep_best(scores: np.ndarray, keep: int) -> list[int]:
