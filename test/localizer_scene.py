@@ -15,7 +15,7 @@ from helpers import ThumbnailDescriptor
 from anyvisloc_ros.config import build_config
 from anyvisloc_ros.core.camera import Camera, Pose, angle_between_rotations_deg
 from anyvisloc_ros.core.features import FeatureConfig, create_extractor, create_matcher
-from anyvisloc_ros.core.gallery import build_gallery
+from anyvisloc_ros.core.gallery_build import build_gallery
 from anyvisloc_ros.core.localizer import Frame, Localizer, Prior, Reason, Result, Status
 from anyvisloc_ros.core.refmap import ReferenceMap
 from anyvisloc_ros.data.synthetic import render

@@ -15,7 +15,7 @@ from anyvisloc_ros.config import GateConfig, LocalizerConfig, build_config
 from anyvisloc_ros.core import attitude_search, gates
 from anyvisloc_ros.core.camera import Pose, attitude_to_R, perturb_attitude
 from anyvisloc_ros.core.features import FeatureConfig, create_extractor, create_matcher
-from anyvisloc_ros.core.gallery import build_gallery
+from anyvisloc_ros.core.gallery_build import build_gallery
 from anyvisloc_ros.core.heading import heading_offset_deg
 from anyvisloc_ros.core.localizer import Frame, Localizer, Prior, Reason, Status
 from anyvisloc_ros.core.tilt_prior import gravity_angle_deg

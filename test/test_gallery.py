@@ -17,7 +17,8 @@ from helpers import ThumbnailDescriptor  # noqa: E402
 from anyvisloc_ros.config import GalleryConfig, build_config
 from anyvisloc_ros.core.features import FeatureConfig, create_extractor
 from anyvisloc_ros.core.gallery import (CACHE_VERSION, OBLIQUE_FOOTPRINT_FACTOR, Gallery, GalleryCacheError,
-                                        build_gallery, plan_levels, read_tile, tile_centres)
+                                        plan_levels, read_tile, tile_centres)
+from anyvisloc_ros.core.gallery_build import build_gallery
 from anyvisloc_ros.core.refmap import ReferenceMap
 from anyvisloc_ros.tools.benchkit import procedural_texture
 
@@ -207,7 +208,7 @@ def test_second_build_loads_the_cache(refmap, tmp_path, caplog):
     assert len(files) == 1 and d1.calls == len(g1)
     before = files[0].read_bytes()
     d2 = ThumbnailDescriptor()
-    with caplog.at_level(logging.INFO, logger='anyvisloc_ros.core.gallery'):
+    with caplog.at_level(logging.INFO, logger='anyvisloc_ros.core'):
         g2 = build_gallery(refmap, cfg, d2, progress=False)
     assert d2.calls == 0, "a matching cache was rebuilt"
     assert 'loaded' in caplog.text
@@ -217,7 +218,7 @@ def test_second_build_loads_the_cache(refmap, tmp_path, caplog):
 
 def _build_into(path, refmap, cfg, desc, caplog):
     caplog.clear()
-    with caplog.at_level(logging.INFO, logger='anyvisloc_ros.core.gallery'):
+    with caplog.at_level(logging.INFO, logger='anyvisloc_ros.core'):
         return build_gallery(refmap, cfg, desc, cache_path=path, progress=False)
 
 
@@ -283,7 +284,7 @@ def test_corrupt_cache_is_detected_and_rebuilt(refmap, feature_gallery, tmp_path
         Gallery.load(path, expected=good.key)
     desc = ThumbnailDescriptor()
     caplog.clear()
-    with caplog.at_level(logging.INFO, logger='anyvisloc_ros.core.gallery'):
+    with caplog.at_level(logging.INFO, logger='anyvisloc_ros.core'):
         g = build_gallery(refmap, gallery_cfg(cache_local_features=True), desc, ext, cache_path=path, progress=False)
     assert desc.calls == len(good), "a corrupt cache was used instead of rebuilt"
     assert 'rebuilding' in caplog.text

@@ -7,7 +7,8 @@ import pytest
 
 from helpers import ThumbnailDescriptor  # noqa: E402
 from anyvisloc_ros.core.features import FeatureConfig, create_extractor
-from anyvisloc_ros.core.gallery import Gallery, build_gallery
+from anyvisloc_ros.core.gallery import Gallery
+from anyvisloc_ros.core.gallery_build import build_gallery
 from anyvisloc_ros.data.maps import open_map
 from anyvisloc_ros.tools.bench_scale import COPY_STEP_M, scaled_cache
 from anyvisloc_ros.tools.citykit import CitySpec, make_city

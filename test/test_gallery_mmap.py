@@ -17,7 +17,8 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from helpers import ThumbnailDescriptor  # noqa: E402
-from anyvisloc_ros.core.gallery import CACHE_VERSION, Gallery, GalleryKey, TileLevel, build_gallery
+from anyvisloc_ros.core.gallery import CACHE_VERSION, Gallery, GalleryKey, TileLevel
+from anyvisloc_ros.core.gallery_build import build_gallery
 from anyvisloc_ros.core.gallery_file import MAPPED_FIELDS
 from anyvisloc_ros.core.npz import StreamedArray, write_npz
 from anyvisloc_ros.errors import GalleryCacheError

@@ -13,7 +13,8 @@ import pytest
 
 from helpers import ThumbnailDescriptor  # noqa: E402
 from anyvisloc_ros.core.features import FeatureConfig, create_extractor
-from anyvisloc_ros.core.gallery import Gallery, build_gallery, plan_levels, tile_centres
+from anyvisloc_ros.core.gallery import Gallery, plan_levels, tile_centres
+from anyvisloc_ros.core.gallery_build import build_gallery
 from test_gallery import assert_same_gallery, gallery_cfg, make_map
 
 CHUNK = 16

@@ -8,7 +8,8 @@ from __future__ import annotations
 
 from anyvisloc_ros.config import Config
 from anyvisloc_ros.core.features import FeatureConfig, create_extractor, create_matcher
-from anyvisloc_ros.core.gallery import Gallery, build_gallery
+from anyvisloc_ros.core.gallery import Gallery
+from anyvisloc_ros.core.gallery_build import build_gallery
 from anyvisloc_ros.core.localizer import Localizer
 from anyvisloc_ros.core.refmap import ReferenceMap
 from anyvisloc_ros.core.retrieval import RetrievalConfig, create_descriptor
