@@ -10,7 +10,6 @@ from __future__ import annotations
 
 import logging
 import math
-import time
 from collections import OrderedDict
 
 import numpy as np
@@ -28,27 +27,12 @@ from anyvisloc_ros.core.refmap import ReferenceMap
 from anyvisloc_ros.core.result import Candidate, Frame, Prior, Reason, Result, Status
 from anyvisloc_ros.core.retrieval import search
 from anyvisloc_ros.core.screen import Correspondences
+from anyvisloc_ros.core.stage_timer import StageTimer
 from anyvisloc_ros.core.tilt_prior import refit_with_tilt_prior
 
 __all__ = ['Candidate', 'Frame', 'Localizer', 'Prior', 'Reason', 'Result', 'Status']
 
 log = logging.getLogger(__name__)
-
-
-class _Timer:
-    def __init__(self):
-        self.ms: dict[str, float] = {}
-        self._t = time.perf_counter()
-        self._t0 = self._t
-
-    def lap(self, name: str):
-        t = time.perf_counter()
-        self.ms[name] = self.ms.get(name, 0.0) + (t - self._t) * 1e3
-        self._t = t
-
-    def total(self):
-        self.ms['total'] = (time.perf_counter() - self._t0) * 1e3
-        return self.ms
 
 
 def _no_fix(reason: Reason, detail: str, **kw) -> Result:
@@ -88,7 +72,7 @@ class Localizer:
 
     # -- the call ---------------------------------------------------------------------------
     def localize(self, frame: Frame, prior: Prior) -> Result:
-        timer = _Timer()
+        timer = StageTimer()
         res = self._localize(frame, prior, timer)
         res.timings_ms = timer.total()
         res.stamp = frame.stamp
@@ -99,7 +83,7 @@ class Localizer:
             self._jump_rejections += 1
         return res
 
-    def _localize(self, frame: Frame, prior: Prior, timer: _Timer) -> Result:
+    def _localize(self, frame: Frame, prior: Prior, timer: StageTimer) -> Result:
         cfg = self.cfg
         image = self._check_inputs(frame, prior)
         if isinstance(image, Result):
@@ -172,7 +156,7 @@ class Localizer:
             return _no_fix(Reason.BAD_PRIOR, str(e))
         return image
 
-    def _hypotheses(self, image, camera: Camera, prior: Prior, h: float, timer: _Timer) -> list[Hypothesis]:
+    def _hypotheses(self, image, camera: Camera, prior: Prior, h: float, timer: StageTimer) -> list[Hypothesis]:
         """The query views to match: the prior's attitude, and with an uncertain one the searched
         turns and tilts the screen ranks best (docs/design.md, Attitude search).  Raises
         QueryGeometryError when no attitude tried sees the ground."""
@@ -205,7 +189,7 @@ class Localizer:
                 hyps = [hyps[i] for i in attitude_search.keep_best(np.asarray(scores), self.cfg.heading_search_keep)]
         return hyps
 
-    def _shortlist(self, hy: Hypothesis, prior: Prior, timer: _Timer, lap: str | None = None) -> Shortlist | None:
+    def _shortlist(self, hy: Hypothesis, prior: Prior, timer: StageTimer, lap: str | None = None) -> Shortlist | None:
         """Retrieval and, where it applies, the screen for one hypothesis; computed once, whether
         the heading search or the candidate stage asks first (None: no tiles in the search region).
         ``lap``: one timer name for all of it (the heading search's), else one per stage."""
@@ -234,7 +218,7 @@ class Localizer:
         return {'top1': 1, 'topn': self.cfg.top_n, 'all': pool_size}[self.cfg.strategy]
 
     def _region_candidates(self, hyps: list[Hypothesis], prior: Prior, camera: Camera,
-                           timer: _Timer) -> list[Candidate]:
+                           timer: StageTimer) -> list[Candidate]:
         """Strategy 'none': match against the whole search region read as one image."""
         out = []
         for k, hy in enumerate(hyps):
@@ -259,7 +243,7 @@ class Localizer:
         return out
 
     def _tile_candidates(self, hyps: list[Hypothesis], prior: Prior, camera: Camera,
-                         timer: _Timer) -> tuple[list[Candidate], list[int]]:
+                         timer: StageTimer) -> tuple[list[Candidate], list[int]]:
         """Retrieval (and the screen) pick tiles for each hypothesis; those worth it get PnP."""
         cfg = self.cfg
         pending: list[tuple[Candidate, Correspondences]] = []
@@ -371,7 +355,7 @@ class Localizer:
             err = pnp.reprojection_errors(fit.pose, camera, best.inlier_uv, best.inlier_xyz)
             best.reproj_rms = float(np.sqrt(np.mean(err ** 2)))
 
-    def _rerectify(self, best: Candidate, image: np.ndarray, camera: Camera, h: float, timer: _Timer) -> None:
+    def _rerectify(self, best: Candidate, image: np.ndarray, camera: Camera, h: float, timer: StageTimer) -> None:
         """The best candidate's tile matched again from a view rectified with its PnP attitude; the
         new solution replaces the old only with more inliers (docs/design.md, Attitude search)."""
         tid = best.tile_id
