@@ -17,9 +17,6 @@ otherwise.  Local features are SIFT + ratio test, so no other model is needed.
 Over 400 lines on purpose: the cases share one rig of running nodes (a module fixture, in the
 order above), which is what keeps them affordable on 2 cores; one file per case would start
 the nodes once per file.
-
-Over 400 lines on purpose: the town, the gallery node and the player node are started once per
-module and shared by every case; splitting the file would start them twice.
 """
 from __future__ import annotations
 
