@@ -13,7 +13,6 @@ from anyvisloc_ros.config import LocalizerConfig
 from anyvisloc_ros.core.camera import Camera, R_to_attitude, attitude_to_R, perturb_attitude
 from anyvisloc_ros.core.features import Extractor, Features
 from anyvisloc_ros.core.gallery import Gallery
-from anyvisloc_ros.core.heading import turn_heading
 from anyvisloc_ros.core.rectify import QueryView, axis_ground_offset, baseline_query, footprint, rectify_query
 from anyvisloc_ros.core.refmap import ReferenceMap
 from anyvisloc_ros.core.result import Prior
@@ -64,8 +63,7 @@ def attitude_hypotheses(prior: Prior, mode: str,
     ``offsets`` ('yp'), or four yaws at its tilt ('p') or at nadir."""
     R = prior.camera_R
     if mode == 'yp' and R is not None:
-        return [R if (d, t) == (0, 0) else turn_heading(R, d) if t == 0 else perturb_attitude(R, d, t)
-                for d, t in offsets]
+        return [R if (d, t) == (0, 0) else perturb_attitude(R, d, t) for d, t in offsets]
     if mode == 'p' and R is not None:
         roll, tilt, _ = R_to_attitude(R)
     else:

@@ -287,13 +287,13 @@ class ReferenceMap:
                 files = [f for b in backing for f in b]
                 every_file = all(backing)
                 grid = {'ortho': self.ortho.to_dict(), 'dsm': self.dsm.to_dict()}
-                self._hash = (remembered_digest(files, grid, self._compute_hash) if every_file
-                              else self._compute_hash())
+                self._hash = (remembered_digest(files, grid, lambda: self._compute_hash(grid)) if every_file
+                              else self._compute_hash(grid))
             return self._hash
 
-    def _compute_hash(self) -> str:
+    def _compute_hash(self, grid: dict) -> str:
         hsh = hashlib.sha256(b'anyvisloc_ros.refmap/1\n')
-        hsh.update(json.dumps({'ortho': self.ortho.to_dict(), 'dsm': self.dsm.to_dict()}, sort_keys=True).encode())
+        hsh.update(json.dumps(grid, sort_keys=True).encode())
         for src in (self._ortho_src, self._dsm_src):
             files = getattr(src, 'files', ())
             chunks = (b for f in files for b in iter_file(f)) if files else src.iter_bytes()
