@@ -41,6 +41,7 @@ def test_metrics_on_a_hand_made_flight():
     assert m.availability == pytest.approx(0.6)
     # outside the camera loss (windows 3 and 4 overlap it): 6 of 8
     assert m.availability_camera_on == pytest.approx(0.75)
+    assert m.gaps_s == (5.0, 8.0)                           # the NO_FIX second and the kidnap
     assert m.time_to_first_fix_s == pytest.approx(0.5)        # the 7 m fix at 0.0 is not good
     assert m.relocalizations == (Relocalization('camera_loss', 5.0, 1.5), Relocalization('kidnap', 8.0, 1.0))
     assert m.fixes_over_20m == 1

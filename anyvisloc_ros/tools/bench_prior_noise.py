@@ -67,19 +67,20 @@ def run(args) -> int:
                      'A@5m': acc['A@5m'], 'A@10m': acc['A@10m'], 'A@20m': acc['A@20m'],
                      'A@5m_fix': accf['A@5m'], 'fix_rate': summary['fixes'] / max(summary['samples'], 1),
                      'fixes_over_20m': summary.get('integrity', {}).get('fixes_over_20m', float('nan')),
+                     'worst_fix_m': max((r.error_m for r in records if r.status == 'FIX'), default=float('nan')),
                      'median_ms': float(np.median([r.timings_ms.get('total', np.nan) for r in records]))
                      if records else float('nan')})
         print(f"{axis} sigma {sigma:>4g} deg: A@5/10/20 = {acc['A@5m']*100:.1f} / {acc['A@10m']*100:.1f} / "
               f"{acc['A@20m']*100:.1f} (ungated), FIX-only A@5 {accf['A@5m']*100:.1f}", flush=True)
     base = next((r['A@5m'] for r in rows if r['sigma_deg'] == 0), float('nan'))
     lines = ['| prior | sigma (deg) | A@5m | A@10m | A@20m | A@5m loss (points) | paper A@5m loss | FIX A@5m | '
-             'fixes > 20 m | median ms/frame |', '|---|---|---|---|---|---|---|---|---|---|']
+             'fixes > 20 m | worst FIX (m) | median ms/frame |', '|---|---|---|---|---|---|---|---|---|---|---|']
     for r in rows:
         paper = (PAPER_YAW_LOSS if r['axis'] == 'yaw' else PAPER_PITCH_LOSS).get(int(r['sigma_deg']))
         lines.append(f"| {r['axis']} | {r['sigma_deg']:g} | {r['A@5m']*100:.1f} | {r['A@10m']*100:.1f} | "
                      f"{r['A@20m']*100:.1f} | {(base - r['A@5m'])*100:.1f} | "
                      f"{'' if paper is None else f'{paper:.1f}'} | {r['A@5m_fix']*100:.1f} | "
-                     f"{r['fixes_over_20m']*100:.1f}% | {r['median_ms']:.0f} |")
+                     f"{r['fixes_over_20m']*100:.1f}% | {r['worst_fix_m']:.2f} | {r['median_ms']:.0f} |")
     table = '\n'.join(lines) + '\n'
     (out / 'prior_noise.md').write_text(table)
     write_json(out / 'prior_noise.json', rows)

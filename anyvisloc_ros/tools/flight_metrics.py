@@ -6,6 +6,7 @@ flight bag; docs/design.md, Flights).  ROS-free: plain numbers in, plain numbers
 * ``time_to_first_fix_s``: from the start to the first good fix;
 * ``relocalizations``: per kidnap (from its instant) and per outage (``camera_loss``, ``horizon``,
   ``water``; from its end), the time to the next good fix (None: never);
+* ``gaps_s``: the windows outside a camera loss that hold no good fix (their start times);
 * ``fixes_over_20m``: FIXes more than 20 m off (what would mislead an autopilot);
 * ``within_2sigma``: share of FIXes inside their 2-sigma ellipse (the report's ``CHI2_2DOF_2SIGMA``);
 * ``output_rate_hz``: FIXes per second of flight; ``latency_p50_ms`` / ``latency_p95_ms``: image
@@ -75,6 +76,7 @@ class FlightMetrics:
     output_rate_hz: float
     latency_p50_ms: float | None
     latency_p95_ms: float | None
+    gaps_s: tuple[float, ...] = ()   # starts of the windows outside a camera loss without a good fix
     track_state_share: dict[str, float] | None = None   # None: no tracking reports
     track_losses: int | None = None
 
@@ -137,6 +139,7 @@ def flight_metrics(frames: Sequence[FrameResult], duration_s: float, segments: S
         output_rate_hz=float(fixed.sum() / duration_s),
         latency_p50_ms=float(np.percentile(lat, 50)) if len(lat) else None,
         latency_p95_ms=float(np.percentile(lat, 95)) if len(lat) else None,
+        gaps_s=tuple(float(v) for v in starts[~has_good & ~lost]),
         track_state_share=share, track_losses=track[-1].losses if track else None)
 
 

@@ -122,6 +122,9 @@ def flight_lines(m: FlightMetrics) -> list[str]:
              + ('within 2-sigma: -' if m.within_2sigma is None else f"within 2-sigma: {m.within_2sigma * 100:.1f}%"),
              "  latency: " + ('-' if m.latency_p50_ms is None else
                               f"p50 {m.latency_p50_ms:.0f} ms, p95 {m.latency_p95_ms:.0f} ms")]
+    if m.gaps_s:
+        lines.append("  no good fix outside the camera loss in the windows from " + ', '.join(f"{t:g}" for t in m.gaps_s)
+                     + " s")
     for r in m.relocalizations:
         said = '' if r.lost_after_s is None else f" (the track declared itself lost {r.lost_after_s:.1f} s after it)"
         lines.append(f"  re-localized {s(r.after_s)} after the {r.kind} at {r.t_s:g} s{said}")
