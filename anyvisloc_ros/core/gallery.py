@@ -96,6 +96,13 @@ class Gallery:
         half = (lv.tile_px - 1) / 2.0
         return RasterGrid(shape=(lv.tile_px, lv.tile_px), res=(g, g), origin=(cx - half * g, cy + half * g))
 
+    def tile_size_m(self, tile_id: int) -> float:
+        return self.levels[int(self.level_of[tile_id])].size_m
+
+    def tile_distance_m(self, a: int, b: int) -> float:
+        """Between the centres of tiles ``a`` and ``b``."""
+        return float(np.linalg.norm(self.centres[a] - self.centres[b]))
+
     def tile_bounds(self, tile_id: int) -> tuple[float, float, float, float]:
         lv = self.levels[int(self.level_of[tile_id])]
         cx, cy = self.centres[tile_id]

@@ -53,8 +53,7 @@ def gate_inputs(cfg: LocalizerConfig, refmap: ReferenceMap, gallery: Gallery, gr
         for o in candidates[1:]:
             if o.tile_id >= 0:
                 rivals.append(gates.Rival(
-                    tile_distance_m=float(np.linalg.norm(g.centres[o.tile_id] - g.centres[best.tile_id])),
-                    tile_size_m=g.levels[int(g.level_of[o.tile_id])].size_m,
+                    tile_distance_m=g.tile_distance_m(o.tile_id, best.tile_id), tile_size_m=g.tile_size_m(o.tile_id),
                     pose_distance_m=None if o.pose is None else float(np.linalg.norm(o.pose.C[:2] - C[:2])),
                     score=o.floor_score))
     return gates.GateInputs(

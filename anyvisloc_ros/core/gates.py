@@ -67,12 +67,18 @@ class GateInputs:
         """Score of the first rival that makes the frame ambiguous (None: none does)."""
         g = self.limits
         for r in self.rivals:
-            far = r.tile_distance_m > r.tile_size_m
+            far = not same_place(r.tile_distance_m, r.tile_size_m)
             if r.pose_distance_m is not None:
                 far = far and r.pose_distance_m > g.ambiguity_distance_m
             if far and r.score >= g.ambiguity_ratio * self.best_score:
                 return r.score
         return None
+
+
+def same_place(tile_distance_m: float, tile_size_m: float) -> bool:
+    """Two tiles whose centres are within a tile size overlap: one place, not a rival (the
+    ambiguity gate), and not worth a second PnP (the localizer's overlap rule)."""
+    return tile_distance_m <= tile_size_m
 
 
 def inlier_gate(v: GateInputs) -> Outcome:

@@ -311,10 +311,9 @@ class Localizer:
         if ratio <= 0 or cand.n_agree < 0:
             return False
         g = self.gallery
-        size = g.levels[int(g.level_of[cand.tile_id])].size_m
+        size = g.tile_size_m(cand.tile_id)
         return any(cand.n_agree < ratio * p.n_agree
-                   and float(np.linalg.norm(g.centres[cand.tile_id] - g.centres[p.tile_id])) <= size
-                   for p in posed)
+                   and gates.same_place(g.tile_distance_m(cand.tile_id, p.tile_id), size) for p in posed)
 
     def _tile_features(self, tile_id: int) -> Features:
         if self._use_cached:
