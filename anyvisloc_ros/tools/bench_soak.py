@@ -29,7 +29,7 @@ import os
 import sys
 import threading
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import numpy as np
@@ -138,6 +138,7 @@ class _Listener:
         if values:
             with self.cond:
                 self.diag = {**self.diag, **values}
+                self.cond.notify_all()
 
     def take_window(self) -> list[float]:
         with self.cond:
@@ -197,8 +198,10 @@ def soak(bag: Path, cfg: Config, out: Path, *, map_path: str, mode: str = 'aeria
         sampler_thread = threading.Thread(target=sampler, daemon=True)
         sampler_thread.start()
         _play(frames, pubs, listener, procs, start, minutes * 60.0, rate, answer_timeout_s)
-        # the last window ends on the sampler's grid
-        time.sleep(max(0.0, sample_s - (time.perf_counter() - start) % sample_s) + 0.5)
+        stop.set()
+        sampler_thread.join()
+        _wait_for_counters(listener, sum(s.answers for s in samples), timeout_s=max(5.0, 2 * sample_s))
+        close_last_window(samples, _sample(localizer_pid, listener, time.perf_counter() - start))
     finally:
         stop.set()
         stop_nodes(procs)
@@ -234,6 +237,27 @@ def _play(frames, pubs, listener, procs, start: float, duration_s: float, rate: 
                     listener.cond.wait_for(lambda: stamp in listener.answered, timeout=answer_timeout_s)
                     listener.answered.clear()
         loop += 1
+
+
+def _wait_for_counters(listener: _Listener, counted: int, timeout_s: float) -> None:
+    """/diagnostics trails the answers by up to its period: the end record waits for it to count
+    every answer the player saw, so its counters and its windows describe the same frames."""
+    def caught_up():
+        return int(listener.diag.get('frames_processed', -1)) >= counted + len(listener.window_ms)
+    with listener.cond:
+        listener.cond.wait_for(caught_up, timeout=timeout_s)
+
+
+def close_last_window(samples: list[Sample], end: Sample) -> None:
+    """The run's end closes the last window. The sampler stops on its own grid, so the end can
+    fall just after a grid sample with no answer since: that window then extends to the end
+    (the earlier sample's answers, the end's probe and counters) rather than adding an empty one."""
+    if end.answers > 0 or len(samples) < 2:
+        samples.append(end)
+        return
+    last = samples[-1]
+    samples[-1] = replace(end, answers=last.answers, latency_p50_ms=last.latency_p50_ms,
+                          latency_p95_ms=last.latency_p95_ms)
 
 
 def _sample(pid: int, listener: _Listener, t: float) -> Sample:
