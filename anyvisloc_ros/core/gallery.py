@@ -158,16 +158,18 @@ class Gallery:
         return write_npz(path, arrays)
 
     @classmethod
-    def load(cls, path, expected: GalleryKey | None = None, *, mmap_min_bytes: int = MMAP_MIN_BYTES) -> Gallery:
+    def load(cls, path, expected: GalleryKey | None = None, *, mmap_min_bytes: int = MMAP_MIN_BYTES,
+             memo_dir: Path | None = None) -> Gallery:
         """Load a cache; raise :class:`GalleryCacheError` naming the file (and the field) when it is
         unreadable, truncated or malformed (see :func:`~anyvisloc_ros.core.gallery_file.read_cache_arrays`)
         or its key differs from ``expected``.  Arrays of ``mmap_min_bytes`` or more (tile descriptors
         and features of a big map) are memory-mapped read-only: the file must then be replaced, never
-        rewritten in place, while a gallery uses it (the build and :meth:`save` rename a new file over it)."""
+        rewritten in place, while a gallery uses it (the build and :meth:`save` rename a new file over it).
+        Their bytes are checked on the first load of a file only (``memo_dir``, default the user cache)."""
         path = Path(path)
         if expected is not None:
             _check_key(path, GalleryKey(**read_cache_key(path)), expected)
-        key_fields, data = read_cache_arrays(path, mmap_min_bytes)
+        key_fields, data = read_cache_arrays(path, mmap_min_bytes, memo_dir)
         key = GalleryKey(**key_fields)   # checked against ``expected`` above, before the arrays were read
         levels = [TileLevel(int(r[0]), float(r[1]), int(r[2]), float(r[3])) for r in data['levels']]
         g = cls(levels=levels, centres=data['centres'], heights=data['heights'],

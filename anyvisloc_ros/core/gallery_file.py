@@ -6,19 +6,28 @@ version.  Every field is checked here for its dtype, shape, range and finiteness
 
 The per-tile and per-keypoint arrays (:data:`MAPPED_FIELDS`) of a big cache are memory-mapped,
 not read (docs/design.md, Gallery cache); their values are checked as they stream past once, so
-the same damage is refused either way.
+the same damage is refused either way.  That check reads every byte, a minute for a city's
+10 GB, so a file that passed it is remembered by its identity (path, size, mtime, inode) and its
+zip directory (every entry's CRC-32, size and offset), and is not read again at the next start
+until one of those changes.
 """
 from __future__ import annotations
 
+import hashlib
 import json
+import logging
+import zipfile
 from pathlib import Path
 
 import numpy as np
 
-from anyvisloc_ros.core.npz import load_npz
+from anyvisloc_ros.core.npz import NPY_READ_ERRORS, load_npz
+from anyvisloc_ros.core.raster import file_identity, recall, remember
 from anyvisloc_ros.errors import GalleryCacheError
 
-__all__ = ['KEY_FIELDS', 'MAPPED_FIELDS', 'MAX_TILE_PX', 'MMAP_MIN_BYTES', 'read_cache_arrays', 'read_cache_key']
+__all__ = ['CHECKED_CACHES', 'KEY_FIELDS', 'MAPPED_FIELDS', 'MAX_TILE_PX', 'MMAP_MIN_BYTES', 'read_cache_arrays', 'read_cache_key']
+
+log = logging.getLogger(__name__)
 
 #: The fields of the cache key, with their JSON types.
 KEY_FIELDS = {'version': int, 'map_hash': str, 'descriptor_id': str, 'extractor_id': str, 'tiling': str}
@@ -29,6 +38,8 @@ _FEATURES = ('kp_offsets', 'keypoints', 'scores', 'local_desc')
 MAPPED_FIELDS = ('descriptors', 'keypoints', 'scores', 'local_desc')
 #: An entry of at least this many bytes is memory-mapped (smaller ones are simply read).
 MMAP_MIN_BYTES = 32 << 20
+#: The memo folder of the cache files whose mapped bytes passed every check once.
+CHECKED_CACHES = 'checked_galleries'
 
 
 def _error_factory(path: Path):
@@ -59,9 +70,23 @@ def _finite_values(key: str, values: np.ndarray) -> str | None:
     return "values must be finite" if bad else None
 
 
-def read_cache_arrays(path, mmap_min_bytes: int = MMAP_MIN_BYTES) -> tuple[dict, dict[str, np.ndarray]]:
+def _directory_digest(path: Path) -> str | None:
+    """sha256 of the zip directory: every entry's name, CRC-32, sizes and offset."""
+    try:
+        with zipfile.ZipFile(path) as zf:
+            rows = [[i.filename, i.CRC, i.file_size, i.compress_size, i.compress_type, i.header_offset]
+                    for i in zf.infolist()]
+    except NPY_READ_ERRORS:
+        return None
+    return hashlib.sha256(json.dumps(rows).encode()).hexdigest()
+
+
+def read_cache_arrays(path, mmap_min_bytes: int = MMAP_MIN_BYTES,
+                      memo_dir: Path | None = None) -> tuple[dict, dict[str, np.ndarray]]:
     """(key fields, arrays) of the cache at ``path``, every field checked; the
-    :data:`MAPPED_FIELDS` of at least ``mmap_min_bytes`` come back memory-mapped.
+    :data:`MAPPED_FIELDS` of at least ``mmap_min_bytes`` come back memory-mapped.  Their bytes
+    are read only on the first load of the file: a file that passed is remembered in
+    ``memo_dir`` (default: the user cache).
 
     Raises :class:`GalleryCacheError` naming the file and the field: unreadable or truncated
     (memory bounded as in :func:`~anyvisloc_ros.core.npz.load_npz`), a missing field, a wrong
@@ -70,7 +95,14 @@ def read_cache_arrays(path, mmap_min_bytes: int = MMAP_MIN_BYTES) -> tuple[dict,
     """
     path = Path(path)
     error = _error_factory(path)
-    data = load_npz(path, error, mmap_keys=MAPPED_FIELDS, mmap_min_bytes=mmap_min_bytes, check_chunk=_finite_values)
+    ident = file_identity([path], {'mmap_min_bytes': mmap_min_bytes})
+    directory = _directory_digest(path)
+    checked = directory is not None and recall(ident, CHECKED_CACHES, memo_dir) == directory
+    data = load_npz(path, error, mmap_keys=MAPPED_FIELDS, mmap_min_bytes=mmap_min_bytes, check_chunk=_finite_values,
+                    mapped_checked=checked)
+    if checked:
+        log.info("gallery cache %s: its big arrays passed every check at an earlier load of this file; "
+                 "mapped without reading them again", path)
     for name in ('key', 'levels', 'centres', 'heights', 'level_of', 'descriptors', 'feature_kind'):
         if name not in data:
             raise error(name, f"missing (the file has {sorted(data)})")
@@ -106,6 +138,8 @@ def read_cache_arrays(path, mmap_min_bytes: int = MMAP_MIN_BYTES) -> tuple[dict,
         _features(data, n, error)
     if 'vlad_centroids' in data:
         _real(data, 'vlad_centroids', error, ndim=2, finite=True)
+    if not checked and directory is not None and any(isinstance(v, np.memmap) for v in data.values()):
+        remember(ident, CHECKED_CACHES, directory, memo_dir)
     return key, data
 
 

@@ -51,13 +51,15 @@ _LOCAL_HEADER = struct.Struct('<4s22xHH')   # signature ... name length, extra l
 
 def load_npz(path, error: ErrorFactory, *, allow_pickle: bool = False, pickle_hint: str = '',
              only: Iterable[str] | None = None, mmap_keys: Iterable[str] = (), mmap_min_bytes: int = 0,
-             check_chunk: ChunkCheck | None = None) -> dict[str, np.ndarray]:
+             check_chunk: ChunkCheck | None = None, mapped_checked: bool = False) -> dict[str, np.ndarray]:
     """Every array of the archive at ``path`` (or those named in ``only``), checked here, so that
     damage surfaces here.
 
     Entries in ``mmap_keys`` holding at least ``mmap_min_bytes`` of data, stored uncompressed,
     come back as read-only ``np.memmap`` after their bytes were streamed through the CRC-32 and
-    ``check_chunk``; every other entry is read into memory.
+    ``check_chunk``; every other entry is read into memory.  With ``mapped_checked`` the caller
+    vouches that those bytes already passed (an earlier load of this very file): the mapped
+    entries' headers and extents are still checked, their bytes are not read.
 
     Every problem raises ``error(key, problem)``: ``key`` None for the file (missing, not a
     zip, truncated), else the entry's key (unreadable, truncated, a header that claims more than
@@ -81,7 +83,7 @@ def load_npz(path, error: ErrorFactory, *, allow_pickle: bool = False, pickle_hi
             if wanted is not None and key not in wanted:
                 continue
             if key in mapped and info.compress_type == zipfile.ZIP_STORED and info.file_size >= mmap_min_bytes:
-                out[key] = _map_entry(path, info, key, size, error, check_chunk)
+                out[key] = _map_entry(path, info, key, size, error, check_chunk, mapped_checked)
             else:
                 out[key] = _read_entry(zf, info, key, size, error, allow_pickle, hint)
     return out
@@ -140,8 +142,9 @@ def _unreadable(e: Exception, allow_pickle: bool, hint: str) -> str:
 
 
 def _map_entry(path: Path, info: zipfile.ZipInfo, key: str, archive_size: int, error: ErrorFactory,
-               check_chunk: ChunkCheck | None) -> np.ndarray:
-    """A stored entry as a read-only memory map, after its bytes passed the CRC and ``check_chunk``."""
+               check_chunk: ChunkCheck | None, checked: bool = False) -> np.ndarray:
+    """A stored entry as a read-only memory map, after its bytes passed the CRC and ``check_chunk``
+    (unless ``checked``: they passed before)."""
     try:
         with open(path, 'rb') as fh:
             fh.seek(info.header_offset)
@@ -164,11 +167,14 @@ def _map_entry(path: Path, info: zipfile.ZipInfo, key: str, archive_size: int, e
             if nbytes > start + info.file_size - offset:
                 raise _Refused(f"header says shape {shape} of {dtype} ({nbytes} bytes) but the entry holds "
                                  f"{start + info.file_size - offset} bytes (truncated or corrupt?)")
-            fh.seek(start)
-            crc = zlib.crc32(fh.read(offset - start))
-            crc = _stream_values(fh, key, dtype, nbytes, crc, check_chunk)
-            rest = start + info.file_size - fh.tell()
-            crc = zlib.crc32(fh.read(rest), crc) if rest else crc
+            if checked:
+                crc = info.CRC
+            else:
+                fh.seek(start)
+                crc = zlib.crc32(fh.read(offset - start))
+                crc = _stream_values(fh, key, dtype, nbytes, crc, check_chunk)
+                rest = start + info.file_size - fh.tell()
+                crc = zlib.crc32(fh.read(rest), crc) if rest else crc
     except _Refused as e:
         raise error(key, str(e)) from None
     except NPY_READ_ERRORS as e:
