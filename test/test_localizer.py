@@ -311,3 +311,25 @@ def test_jump_gate(scene):
     loc.reset()
     r = loc.localize(Frame(fa.image, CAMERA, stamp=107.0), prior_for(a, 130.0))
     check_fix(r, a, 'after reset')
+
+
+def test_same_place_tiles_are_matched_only_when_needed(scene):
+    """With the screen on, a tile at the same place as a better-screened one is not even matched
+    (screen.defer_same_place) while another candidate gets a pose; when none does, the deferred
+    tiles are matched and solved after all."""
+    x, y, agl, tilt, yaw = VIEWS[0]
+    pose = scene.pose((x, y), agl, tilt, yaw)
+    frame, prior = scene.frame(pose), prior_for(pose, agl, sigma_m=15.0)
+    kw = dict(strategy='topn', top_n=5, search_radius_m=150.0, shortlist=40)
+    every = scene.localizer(**kw).localize(frame, prior)
+    fewer = scene.localizer(**kw, overlap_solve_ratio=0.8).localize(frame, prior)
+    check_fix(every, pose, 'every candidate matched')
+    check_fix(fewer, pose, 'same-place tiles deferred')
+    assert len(every.candidates) == 5 and 1 <= len(fewer.candidates) < 5
+    assert {c.tile_id for c in fewer.candidates} < {c.tile_id for c in every.candidates}
+    assert fewer.pose.C == pytest.approx(every.pose.C, abs=1.0)
+    # Nothing can be posed (an inlier gate no candidate reaches): every deferred tile is matched too.
+    unreachable = max(c.n_inliers for c in every.candidates) + 1
+    none = scene.localizer(**kw, overlap_solve_ratio=0.8, gates={'min_inliers': unreachable}).localize(frame, prior)
+    assert none.status is Status.NO_FIX
+    assert {c.tile_id for c in none.candidates} == {c.tile_id for c in every.candidates}

@@ -104,3 +104,27 @@ def test_correspondences_of_a_disagreeing_tile_are_empty(setting):
     c = screen.correspondences(MnnMatcher().match(feats, tile), feats, view, tile, GRID, refmap,
                                LocalizerConfig(verify_2d=False))
     assert c.n_agree == -1 and len(c.uv) == int(np.isfinite(refmap.dsm_height(GRID.pixel_to_map(t))).sum()) > 0
+
+
+def _line_gallery():
+    """Five 40 m tiles of one level along x: 0, 10, 20, 100 and 300 m."""
+    from anyvisloc_ros.core.gallery import Gallery, GalleryKey, TileLevel
+    centres = np.array([[0.0, 0.0], [10.0, 0.0], [20.0, 0.0], [100.0, 0.0], [300.0, 0.0]])
+    return Gallery(levels=[TileLevel(0, 40.0, 64, 20.0)], centres=centres, heights=np.zeros(5),
+                   level_of=np.zeros(5, np.int64), descriptors=np.eye(5, dtype=np.float32),
+                   key=GalleryKey(version=5, map_hash='ab' * 32, descriptor_id='d', extractor_id='',
+                                  tiling='0123456789abcdef'))
+
+
+def test_defer_same_place_keeps_one_per_place_unless_close_in_agreement():
+    g = _line_gallery()
+    ranked = np.array([2, 0, 1, 3, 4])            # shortlist position -> tile id
+    agree = np.array([100, 90, 50, 95, 10])       # per shortlist position
+    # tile 0 (90) and tile 1 (50) are within 40 m of tile 2 (100): 0 is kept at 0.8, 1 is deferred
+    assert screen.defer_same_place([0, 3, 1, 2, 4], ranked, agree, g, 0.8) == ([0, 3, 1, 4], [2])
+    # at ratio 1 tile 0 is deferred as well; tiles 3 and 4 are other places and always kept
+    assert screen.defer_same_place([0, 3, 1, 2, 4], ranked, agree, g, 1.0) == ([0, 3, 4], [1, 2])
+    # off: every row now, in the given order
+    assert screen.defer_same_place([0, 3, 1, 2, 4], ranked, agree, g, 0.0) == ([0, 3, 1, 2, 4], [])
+    # a deferred tile does not defer others: only those kept now count
+    assert screen.defer_same_place([0, 2, 1], ranked, np.array([100, 60, 70, 0, 0]), g, 0.8) == ([0], [2, 1])

@@ -244,42 +244,64 @@ class Localizer:
 
     def _tile_candidates(self, hyps: list[Hypothesis], prior: Prior, camera: Camera,
                          timer: StageTimer) -> tuple[list[Candidate], list[int]]:
-        """Retrieval (and the screen) pick tiles for each hypothesis; those worth it get PnP."""
+        """Retrieval (and the screen) pick tiles for each hypothesis; those worth it get PnP.  A
+        tile at the same place as a better-screened one is matched only if no candidate gets a
+        pose without it (``screen.defer_same_place``)."""
         cfg = self.cfg
         pending: list[tuple[Candidate, Correspondences]] = []
+        deferred: list[tuple[int, int]] = []
         retrieved: list[int] = []
         for k, hy in enumerate(hyps):
             sl = self._shortlist(hy, prior, timer)
             if sl is None:
                 continue
-            ranked, sim = sl.ranked, sl.similarity
-            n_take = self._n_take(len(ranked))
             if k == 0:
-                retrieved = [int(t) for t in ranked]
-            ranks = np.arange(len(ranked)) if sl.agreement is None else np.argsort(-sl.agreement, kind='stable')
-            take = [int(r) for r in ranks[:n_take]]
-            tfs = [self._tile_features(int(ranked[r])) for r in take]
-            timer.lap('tile_features')
-            # One batched product for all of them (docs/design.md, Matching).
-            for r, tf, m in zip(take, tfs, match_each(self.matcher, hy.feats, tfs)):
-                tid = int(ranked[r])
-                corr = screen.correspondences(m, hy.feats, hy.view, tf, self.gallery.tile_grid(tid), self.refmap, cfg)
-                cand = Candidate(tile_id=tid, rank=r, similarity=float(sim[r]), hypothesis=k,
-                                 n_matches=corr.n_matches, n_agree=corr.n_agree)
-                pending.append((cand, corr))
-            timer.lap('match')
+                retrieved = [int(t) for t in sl.ranked]
+            ranks = np.arange(len(sl.ranked)) if sl.agreement is None else np.argsort(-sl.agreement, kind='stable')
+            take = [int(r) for r in ranks[:self._n_take(len(sl.ranked))]]
+            if sl.agreement is not None:
+                take, later = screen.defer_same_place(take, sl.ranked, sl.agreement, self.gallery,
+                                                      cfg.overlap_solve_ratio)
+                deferred += [(k, r) for r in later]
+            pending += self._match_rows(k, hy, sl, take, timer)
+        posed = self._solve_pending(pending, camera)
+        timer.lap('pnp')
+        if not posed and deferred:
+            more = [p for k in sorted({k for k, _ in deferred})
+                    for p in self._match_rows(k, hyps[k], hyps[k].shortlist, [r for j, r in deferred if j == k], timer)]
+            self._solve_pending(more, camera)
+            pending += more
+            timer.lap('pnp')
+        return [c for c, _ in pending], retrieved
+
+    def _match_rows(self, k: int, hy: Hypothesis, sl: Shortlist, rows: list[int],
+                    timer: StageTimer) -> list[tuple[Candidate, Correspondences]]:
+        """Hypothesis ``k``'s view matched to the shortlist tiles at ``rows``, in one batched product
+        (docs/design.md, Matching)."""
+        tids = [int(sl.ranked[r]) for r in rows]
+        tfs = [self._tile_features(t) for t in tids]
+        timer.lap('tile_features')
+        out = []
+        for r, tid, tf, m in zip(rows, tids, tfs, match_each(self.matcher, hy.feats, tfs)):
+            corr = screen.correspondences(m, hy.feats, hy.view, tf, self.gallery.tile_grid(tid), self.refmap, self.cfg)
+            out.append((Candidate(tile_id=tid, rank=r, similarity=float(sl.similarity[r]), hypothesis=k,
+                                  n_matches=corr.n_matches, n_agree=corr.n_agree), corr))
+        timer.lap('match')
+        return out
+
+    def _solve_pending(self, pending: list[tuple[Candidate, Correspondences]], camera: Camera) -> list[Candidate]:
+        """PnP on the matched candidates worth it, the best-agreeing first; returns those posed."""
         best_agree = max((c.n_agree for c, _ in pending), default=-1)
         posed: list[Candidate] = []
         for cand, corr in sorted(pending, key=lambda p: -p[0].n_agree):
-            if not screen.worth_solving(cand.n_agree, best_agree, cfg.gates.ambiguity_ratio):
+            if not screen.worth_solving(cand.n_agree, best_agree, self.cfg.gates.ambiguity_ratio):
                 continue
             if self._redundant(cand, posed):
                 continue
             self._solve(cand, corr, camera)
-            if cand.n_inliers >= cfg.gates.min_inliers:
+            if cand.n_inliers >= self.cfg.gates.min_inliers:
                 posed.append(cand)
-        timer.lap('pnp')
-        return [c for c, _ in pending], retrieved
+        return posed
 
     def _pool_descriptors(self, pool: np.ndarray) -> np.ndarray:
         """The pool's global descriptors: a view when the pool is one run of tiles (a whole level, as

@@ -13,6 +13,7 @@ import cv2
 import numpy as np
 
 from anyvisloc_ros.config import LocalizerConfig
+from anyvisloc_ros.core.gates import same_place
 from anyvisloc_ros.core.features import Features, Matches, mutual_nearest_batch
 from anyvisloc_ros.core.gallery import Gallery
 from anyvisloc_ros.core.rectify import QueryView
@@ -82,6 +83,28 @@ def shortlist_scores(feats: Features, gallery: Gallery, tile_ids: np.ndarray, n_
             px = gallery.levels[int(gallery.level_of[t])].tile_px
             score[i] = agreement_2d(qf.keypoints[idx[:, 0]], gallery.keypoints[a + idx[:, 1]], px)
     return score
+
+
+def defer_same_place(rows: list[int], tile_ids: np.ndarray, agreement: np.ndarray, gallery: Gallery,
+                     ratio: float) -> tuple[list[int], list[int]]:
+    """``rows`` (shortlist positions, in screen order) split into those matched now and those
+    deferred: a tile at the same place as an earlier one kept now, whose screen agreement is under
+    ``ratio`` of that one's.  It is the overlap rule of PnP (the localizer's ``_redundant``) moved
+    before matching, on the screen's scores: such a tile would give the same pose with fewer
+    inliers, and is no rival for the ambiguity gate (docs/design.md, Candidate choice)."""
+    if ratio <= 0:
+        return list(rows), []
+    now: list[int] = []
+    later: list[int] = []
+    for r in rows:
+        t = int(tile_ids[r])
+        size = gallery.tile_size_m(t)
+        if any(agreement[r] < ratio * agreement[p] and same_place(gallery.tile_distance_m(t, int(tile_ids[p])), size)
+               for p in now):
+            later.append(r)
+        else:
+            now.append(r)
+    return now, later
 
 
 def worth_solving(n_agree: int, best_agree: int, ambiguity_ratio: float) -> bool:
