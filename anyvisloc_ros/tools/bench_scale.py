@@ -103,11 +103,15 @@ def _one(args, city: Path) -> dict:
     t = time.perf_counter()
     g = Gallery.load(_cache_path(args, args.size))
     load_s = time.perf_counter() - t
+    # The next start: the file is remembered as checked (docs/design.md, Gallery cache).
+    t = time.perf_counter()
+    Gallery.load(_cache_path(args, args.size))
+    load_again_s = time.perf_counter() - t
     loc = Localizer(refmap, g, desc, ext, mat, cfg.localizer, refine_matcher=make_refine_matcher(cfg))
     before = {'vm_rss_mib': _mib(status_kb('VmRSS')), 'rss_anon_mib': _mib(status_kb('RssAnon'))}
     loc.localize(views[0].frame, views[0].prior(PRIOR_SIGMA_M))     # warm-up: first ONNX runs
     out = {'tiles': len(g), 'cache_mib': round(_cache_path(args, args.size).stat().st_size / 2 ** 20, 1),
-           'load_s': load_s, 'memory_after_load': before}
+           'load_s': load_s, 'load_again_s': load_again_s, 'memory_after_load': before}
     for prior in (PRIOR_SIGMA_M, None):
         ms, retrieve, fixes = [], [], 0
         for v in views:
@@ -157,7 +161,8 @@ def run(args) -> int:
     emit_json(result, args.out)
     for r in rows:
         w, wo = r['with_prior'], r['without_prior']
-        print(f"{r['tiles']:>7} tiles  cache {r['cache_mib']:>8.0f} MiB  load {r['load_s']:5.1f} s  "
+        print(f"{r['tiles']:>7} tiles  cache {r['cache_mib']:>8.0f} MiB  load {r['load_s']:5.1f} s, "
+              f"again {r.get('load_again_s', float('nan')):4.1f} s  "
               f"prior p50/p95 {w['ms_p50']:.0f}/{w['ms_p95']:.0f} ms  none {wo['ms_p50']:.0f}/{wo['ms_p95']:.0f} ms  "
               f"VmRSS {r['memory_after_frames']['vm_rss_mib']:.0f} MiB  RssAnon "
               f"{r['memory_after_frames']['rss_anon_mib']:.0f} MiB")
