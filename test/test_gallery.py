@@ -316,3 +316,15 @@ def test_gallery_queries(refmap, tmp_path):
     np.testing.assert_allclose(g.sizes_m, np.array(sizes)[g.level_of])
     with pytest.raises(GalleryCacheError):
         g.tile_features(0)     # built without local features
+
+
+def test_a_build_names_the_other_caches_of_its_map(refmap, tmp_path, caplog):
+    """Cache files are named by key: a new tiling leaves the old file; the build says so, and
+    deletes nothing."""
+    build_gallery(refmap, gallery_cfg(tmp_path), ThumbnailDescriptor(), progress=False)
+    (first,) = tmp_path.glob('gallery_*.npz')
+    caplog.clear()
+    with caplog.at_level(logging.INFO, logger='anyvisloc_ros.core'):
+        build_gallery(refmap, gallery_cfg(tmp_path, overlap=0.6), ThumbnailDescriptor(), progress=False)
+    assert len(list(tmp_path.glob('gallery_*.npz'))) == 2 and first.exists()
+    assert 'not used by this configuration' in caplog.text and first.name in caplog.text

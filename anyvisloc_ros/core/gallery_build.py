@@ -122,7 +122,20 @@ def _build(refmap, cfg: GalleryConfig, levels, key: GalleryKey, path: Path, desc
     g = Gallery.load(path, expected=key)
     log.info("gallery cache %s: %d tiles in %d levels, built in %.1f s (%d tiles extracted, %d resumed)",
              path, n, len(levels), time.perf_counter() - t0, n - resumed, resumed)
+    _tell_other_caches(path, refmap)
     return g
+
+
+def _tell_other_caches(path: Path, refmap) -> None:
+    """Caches are named by their key, so a new model, tiling or map leaves the old file beside
+    the new one (a city's is gigabytes). Nothing is deleted (another configuration may use it);
+    the log names them."""
+    others = sorted(p for p in path.parent.glob(f"gallery_{refmap.name}_{refmap.mode}_*.npz") if p != path)
+    if others:
+        mib = sum(p.stat().st_size for p in others) / 2 ** 20
+        log.warning("other gallery caches of %s/%s in %s, not used by this configuration: %s (%.0f MiB); "
+                    "delete those no configuration uses", refmap.name, refmap.mode, path.parent,
+                    ', '.join(p.name for p in others), mib)
 
 
 def _extract_chunk(refmap, levels, centres, level_of, tiles: range, descriptor, extractor, batch: int,
