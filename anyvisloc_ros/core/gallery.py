@@ -121,6 +121,14 @@ class Gallery:
         return Features(keypoints=self.keypoints[a:b], scores=self.scores[a:b], descriptors=self.local_desc[a:b],
                         image_size=(px, px), kind=self.feature_kind)
 
+    def descriptors_of(self, tiles: np.ndarray) -> np.ndarray:
+        """The global descriptors of ``tiles``: a view when they are one run of tiles (a whole
+        level, as stored), since copying 100k rows out of the mapped file every frame cost more
+        than the search (docs/benchmarks.md)."""
+        if len(tiles) and int(tiles[-1]) - int(tiles[0]) + 1 == len(tiles):
+            return self.descriptors[int(tiles[0]):int(tiles[-1]) + 1]
+        return self.descriptors[tiles]
+
     def tiles_of_level(self, level: int) -> np.ndarray:
         return np.flatnonzero(self.level_of == level)
 

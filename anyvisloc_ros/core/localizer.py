@@ -9,7 +9,6 @@ PnP solver (:mod:`.pnp`), the covariance model (:mod:`.covariance`) and the qual
 from __future__ import annotations
 
 import logging
-import math
 from collections import OrderedDict
 
 import numpy as np
@@ -196,7 +195,7 @@ class Localizer:
         if hy.shortlist is not None:
             return hy.shortlist
         cfg = self.cfg
-        pool = self._search_pool(hy.level, hy.view, prior)
+        pool = query.search_pool(self.gallery, hy.level, hy.view, prior, cfg.search_radius_m)
         if len(pool) == 0:
             return None
         qd = self.descriptor.describe(hy.view.image)
@@ -204,7 +203,7 @@ class Localizer:
         n_take = self._n_take(len(pool))
         n_screen = cfg.shortlist if screen.screens(cfg, self._use_cached, self.gallery) and cfg.shortlist > n_take \
             else 0
-        idx, sim = search(qd, self._pool_descriptors(pool), min(max(n_take, n_screen, 5), len(pool)))
+        idx, sim = search(qd, self.gallery.descriptors_of(pool), min(max(n_take, n_screen, 5), len(pool)))
         ranked = pool[idx]
         timer.lap(lap or 'retrieve')
         agree = None
@@ -296,46 +295,13 @@ class Localizer:
         for cand, corr in sorted(pending, key=lambda p: -p[0].n_agree):
             if not screen.worth_solving(cand.n_agree, best_agree, self.cfg.gates.ambiguity_ratio):
                 continue
-            if self._redundant(cand, posed):
+            if screen.overshadowed(cand.tile_id, cand.n_agree, ((p.tile_id, p.n_agree) for p in posed),
+                                   self.gallery, self.cfg.overlap_solve_ratio):
                 continue
             self._solve(cand, corr, camera)
             if cand.n_inliers >= self.cfg.gates.min_inliers:
                 posed.append(cand)
         return posed
-
-    def _pool_descriptors(self, pool: np.ndarray) -> np.ndarray:
-        """The pool's global descriptors: a view when the pool is one run of tiles (a whole level, as
-        stored), since copying 100k rows every frame cost more than the search (docs/benchmarks.md)."""
-        d = self.gallery.descriptors
-        if len(pool) and int(pool[-1]) - int(pool[0]) + 1 == len(pool):
-            return d[int(pool[0]):int(pool[-1]) + 1]
-        return d[pool]
-
-    def _search_pool(self, level: int, view, prior: Prior) -> np.ndarray:
-        pool = self.gallery.tiles_of_level(level)
-        if prior.position is None:
-            return pool
-        centre = np.asarray(prior.position, dtype=np.float64) + view.centre_ground()
-        radius = self.cfg.search_radius_m
-        if radius <= 0:
-            sig = 50.0
-            if prior.position_cov is not None:
-                sig = math.sqrt(max(np.linalg.eigvalsh(np.asarray(prior.position_cov)).max(), 0.0))
-            radius = 3.0 * sig + self.gallery.levels[level].size_m
-        return self.gallery.tiles_near(centre, radius, level=level)
-
-    def _redundant(self, cand: Candidate, posed: list[Candidate]) -> bool:
-        """A tile overlapping (centres within a tile size: the same place, for the ambiguity gate
-        too) a posed candidate that agrees clearly better: its PnP would give the same pose with
-        fewer inliers.  On the dev views, at 0.8 the winner never changed (docs/design.md,
-        Candidate choice)."""
-        ratio = self.cfg.overlap_solve_ratio
-        if ratio <= 0 or cand.n_agree < 0:
-            return False
-        g = self.gallery
-        size = g.tile_size_m(cand.tile_id)
-        return any(cand.n_agree < ratio * p.n_agree
-                   and gates.same_place(g.tile_distance_m(cand.tile_id, p.tile_id), size) for p in posed)
 
     def _tile_features(self, tile_id: int) -> Features:
         if self._use_cached:

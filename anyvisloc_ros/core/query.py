@@ -117,3 +117,19 @@ def view_features(extractor: Extractor, view: QueryView) -> Features:
     ok = (xy[:, 0] >= 0) & (xy[:, 1] >= 0) & (xy[:, 0] < w) & (xy[:, 1] < h)
     ok[ok] = m[xy[ok, 1], xy[ok, 0]]
     return f.subset(np.flatnonzero(ok))
+
+
+def search_pool(gallery: Gallery, level: int, view: QueryView, prior: Prior, radius_m: float) -> np.ndarray:
+    """The tiles of ``level`` retrieval searches: all of them without a position prior; else those
+    within ``radius_m`` (0: 3 sigma of the prior, 50 m without its covariance, plus a tile) of the
+    ground point the view looks at."""
+    pool = gallery.tiles_of_level(level)
+    if prior.position is None:
+        return pool
+    centre = np.asarray(prior.position, dtype=np.float64) + view.centre_ground()
+    if radius_m <= 0:
+        sig = 50.0
+        if prior.position_cov is not None:
+            sig = math.sqrt(max(np.linalg.eigvalsh(np.asarray(prior.position_cov)).max(), 0.0))
+        radius_m = 3.0 * sig + gallery.levels[level].size_m
+    return gallery.tiles_near(centre, radius_m, level=level)

@@ -7,6 +7,7 @@ the others, turns matches into 2D-3D correspondences against the DSM (:func:`cor
 """
 from __future__ import annotations
 
+from collections.abc import Iterable
 from dataclasses import dataclass
 
 import cv2
@@ -85,25 +86,29 @@ def shortlist_scores(feats: Features, gallery: Gallery, tile_ids: np.ndarray, n_
     return score
 
 
+def overshadowed(tile_id: int, agree: float, by: Iterable[tuple[int, float]], gallery: Gallery,
+                 ratio: float) -> bool:
+    """Whether tile ``tile_id`` (2D agreement ``agree``) is at the same place as one of ``by``
+    (tile, agreement) that agrees clearly better, under ``ratio`` of its agreement: its PnP would
+    give the same pose with fewer inliers, and it is no rival for the ambiguity gate.  The
+    overlap rule, before matching (:func:`defer_same_place`) and before PnP (the localizer); on
+    the dev views, at 0.8 the winner never changed (docs/design.md, Candidate choice)."""
+    if ratio <= 0 or agree < 0:
+        return False
+    size = gallery.tile_size_m(tile_id)
+    return any(agree < ratio * a and same_place(gallery.tile_distance_m(tile_id, t), size) for t, a in by)
+
+
 def defer_same_place(rows: list[int], tile_ids: np.ndarray, agreement: np.ndarray, gallery: Gallery,
                      ratio: float) -> tuple[list[int], list[int]]:
     """``rows`` (shortlist positions, in screen order) split into those matched now and those
-    deferred: a tile at the same place as an earlier one kept now, whose screen agreement is under
-    ``ratio`` of that one's.  It is the overlap rule of PnP (the localizer's ``_redundant``) moved
-    before matching, on the screen's scores: such a tile would give the same pose with fewer
-    inliers, and is no rival for the ambiguity gate (docs/design.md, Candidate choice)."""
-    if ratio <= 0:
-        return list(rows), []
+    deferred: tiles :func:`overshadowed`, on the screen's scores, by one kept now.  Such a tile
+    would be matched (2048 keypoints against 2048) only for PnP to skip it."""
     now: list[int] = []
     later: list[int] = []
     for r in rows:
-        t = int(tile_ids[r])
-        size = gallery.tile_size_m(t)
-        if any(agreement[r] < ratio * agreement[p] and same_place(gallery.tile_distance_m(t, int(tile_ids[p])), size)
-               for p in now):
-            later.append(r)
-        else:
-            now.append(r)
+        kept = ((int(tile_ids[p]), agreement[p]) for p in now)
+        (later if overshadowed(int(tile_ids[r]), agreement[r], kept, gallery, ratio) else now).append(r)
     return now, later
 
 
