@@ -18,28 +18,26 @@ loop, and no latency drift (the p50 of the last third of the run within ``--late
 of the first third after the warm-up).
 
 ``--in-process`` runs the same loop through :class:`~anyvisloc_ros.core.localizer.Localizer`
-in this process instead (no DDS), for the comparison of the two paths.
+in this process instead (no DDS; :mod:`.soak_in_process`), for the comparison of the two paths.
 """
 from __future__ import annotations
 
 import importlib
 import json
 import math
-import os
 import sys
 import threading
 import time
-from dataclasses import dataclass, replace
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
 from anyvisloc_ros import interfaces as itf
 from anyvisloc_ros.config import Config
-from anyvisloc_ros.core import memory
-from anyvisloc_ros.tools.dds_eval import (bag_anchor, is_dataset_replay, params_file, ros_env, spawn_node,
-                                          stop_nodes)
-from anyvisloc_ros.tools.soak_metrics import Sample, plot, process_probe, verdict, write_csv
+from anyvisloc_ros.tools.dds_eval import is_dataset_replay, params_file, ros_env, spawn_node, stop_nodes
+from anyvisloc_ros.tools.soak_in_process import soak_in_process
+from anyvisloc_ros.tools.soak_metrics import Sample, close_last_window, plot, process_probe, verdict, write_csv
 
 # Inputs first, image last: the localizer pairs each image with attitude/altitude already received.
 _TOPIC_ORDER = {itf.TOPIC_CAMERA_INFO: 0, itf.TOPIC_IMU: 1, itf.TOPIC_ALTITUDE: 2, itf.TOPIC_IMAGE_RAW: 3,
@@ -248,18 +246,6 @@ def _wait_for_counters(listener: _Listener, counted: int, timeout_s: float) -> N
         listener.cond.wait_for(caught_up, timeout=timeout_s)
 
 
-def close_last_window(samples: list[Sample], end: Sample) -> None:
-    """The run's end closes the last window. The sampler stops on its own grid, so the end can
-    fall just after a grid sample with no answer since: that window then extends to the end
-    (the earlier sample's answers, the end's probe and counters) rather than adding an empty one."""
-    if end.answers > 0 or len(samples) < 2:
-        samples.append(end)
-        return
-    last = samples[-1]
-    samples[-1] = replace(end, answers=last.answers, latency_p50_ms=last.latency_p50_ms,
-                          latency_p95_ms=last.latency_p95_ms)
-
-
 def _sample(pid: int, listener: _Listener, t: float) -> Sample:
     probe = process_probe(pid)
     w = listener.take_window()
@@ -268,59 +254,6 @@ def _sample(pid: int, listener: _Listener, t: float) -> Sample:
                   latency_p50_ms=float(np.percentile(w, 50)) if w else math.nan,
                   latency_p95_ms=float(np.percentile(w, 95)) if w else math.nan,
                   counters=counters, **probe)
-
-
-# --------------------------------------------------------------------------------------------
-# in process
-
-
-def soak_in_process(bag: Path, cfg: Config, out: Path, *, map_path: str, mode: str = 'aerial',
-                    minutes: float = 5.0, sample_s: float = 10.0, progress: bool = True) -> list[Sample]:
-    """The same loop through the core in this process (no DDS); samples this process."""
-    from anyvisloc_ros.core.localizer import Frame, Prior
-    from anyvisloc_ros.core.pipeline import make_localizer
-    from anyvisloc_ros.data.maps import open_map
-    from anyvisloc_ros.tools.bagio import iter_frames
-
-    out.mkdir(parents=True, exist_ok=True)
-    refmap = open_map(map_path, mode)
-    loc = make_localizer(refmap, cfg, progress=False)
-    anchor = bag_anchor(bag, refmap)
-    frames = [f for f in iter_frames(bag) if f.image is not None and f.camera is not None
-              and f.imu_R is not None and f.altitude is not None]
-    mount = itf.default_mount()
-    samples = [Sample(0.0, answers=0, latency_p50_ms=math.nan, latency_p95_ms=math.nan,
-                      **process_probe(os.getpid()))]
-    start = time.perf_counter()
-    window: list[float] = []
-    fixes = processed = 0
-    while time.perf_counter() - start < minutes * 60.0:
-        for f in frames:
-            conv = float(anchor.grid_convergence_deg(f.gt_pose.C[:2])) if anchor is not None else 0.0
-            prior = Prior(attitude=itf.imu_to_camera_R(f.imu_R, mount, conv), altitude=f.altitude,
-                          altitude_ref='datum' if f.altitude_form == 'datum' else 'agl')
-            loc.reset()
-            t = time.perf_counter()
-            res = loc.localize(Frame(image=f.image, camera=f.camera, stamp=f.stamp_ns * 1e-9), prior)
-            window.append((time.perf_counter() - t) * 1e3)
-            processed += 1
-            fixes += res.ok
-            now = time.perf_counter() - start
-            if now >= samples[-1].t_s + sample_s:
-                heap = memory.native_heap()
-                s = Sample(round(now, 1), answers=len(window), latency_p50_ms=float(np.percentile(window, 50)),
-                           latency_p95_ms=float(np.percentile(window, 95)),
-                           counters={'frames_processed': processed, 'fixes': fixes},
-                           heap_in_use_mib=heap['in_use_mib'], heap_free_mib=heap['free_mib'],
-                           **process_probe(os.getpid()))
-                samples.append(s)
-                window = []
-                if progress:
-                    print(f"  t={s.t_s:6.0f} s  rss {s.rss_mib:7.1f} MiB  anon {s.anon_mib:7.1f}  heap in use "
-                          f"{s.heap_in_use_mib:.1f} MiB, free {s.heap_free_mib:.1f}  p50 {s.latency_p50_ms:.0f} ms",
-                          file=sys.stderr, flush=True)
-    write_csv(samples, out / 'soak.csv')
-    return samples
 
 
 # --------------------------------------------------------------------------------------------

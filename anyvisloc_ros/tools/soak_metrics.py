@@ -7,7 +7,7 @@ from __future__ import annotations
 import csv
 import math
 import os
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
@@ -144,3 +144,15 @@ def plot(samples: list[Sample], path: Path, title: str, warmup_s: float) -> None
     fig.tight_layout()
     fig.savefig(path, dpi=70)
     plt.close(fig)
+
+
+def close_last_window(samples: list[Sample], end: Sample) -> None:
+    """The run's end closes the last window. The sampler stops on its own grid, so the end can
+    fall just after a grid sample with no answer since: that window then extends to the end
+    (the earlier sample's answers, the end's probe and counters) rather than adding an empty one."""
+    if end.answers > 0 or len(samples) < 2:
+        samples.append(end)
+        return
+    last = samples[-1]
+    samples[-1] = replace(end, answers=last.answers, latency_p50_ms=last.latency_p50_ms,
+                          latency_p95_ms=last.latency_p95_ms)
