@@ -54,11 +54,10 @@ def heading_offsets(sigma_deg: float, cfg: LocalizerConfig) -> tuple[float, ...]
     tolerance; at most the full circle).  Just (0,) without a yaw prior, when ``sigma_deg`` is below the search
     threshold, or for a rotation-invariant extractor (its matches do not need the turn, and the
     search-heading gate would refuse its right fixes found at a neighbouring turn)."""
-    threshold = cfg.heading_search_sigma_deg
-    if cfg.prior != 'yp' or threshold <= 0 or not sigma_deg >= threshold or cfg.extractor in ROTATION_INVARIANT:
+    if not _searches(cfg, sigma_deg, cfg.heading_search_sigma_deg) or cfg.extractor in ROTATION_INVARIANT:
         return (0.0,)
     step = cfg.heading_search_step_deg
-    span = min(cfg.gates.max_attitude_error_deg + _search_sigmas(cfg) * sigma_deg, 180.0)
+    span = _span_deg(cfg, sigma_deg, 180.0)
     out = [0.0]
     for k in range(1, int(span // step) + 1):
         for d in (k * step, -k * step):
@@ -72,20 +71,25 @@ def tilt_offsets(sigma_deg: float, cfg: LocalizerConfig) -> tuple[float, ...]:
     """Tilt changes (degrees, away from nadir positive) to rectify the query at: 0 first, then
     +-step, +-2 step ... out to max_attitude_error_deg + search_sigmas x sigma (never past the tilt
     check's tolerance); just (0,) below ``tilt_search_sigma_deg`` or without a yaw prior."""
-    threshold = cfg.tilt_search_sigma_deg
-    if cfg.prior != 'yp' or threshold <= 0 or not sigma_deg >= threshold:
+    if not _searches(cfg, sigma_deg, cfg.tilt_search_sigma_deg):
         return (0.0,)
     step = cfg.tilt_search_step_deg
-    span = min(cfg.gates.max_attitude_error_deg + _search_sigmas(cfg) * sigma_deg, 90.0)
+    span = _span_deg(cfg, sigma_deg, 90.0)
     out = [0.0]
     for k in range(1, int(span // step) + 1):
         out += [float(k * step), float(-k * step)]
     return tuple(out)
 
 
-def _search_sigmas(cfg: LocalizerConfig) -> float:
+def _searches(cfg: LocalizerConfig, sigma_deg: float, threshold_deg: float) -> bool:
+    """An axis is searched with a yaw prior whose declared sigma reaches the axis' threshold (> 0)."""
+    return cfg.prior == 'yp' and threshold_deg > 0 and sigma_deg >= threshold_deg
+
+
+def _span_deg(cfg: LocalizerConfig, sigma_deg: float, cap_deg: float) -> float:
     # a hypothesis the gate would refuse is never tried
-    return min(cfg.search_sigmas, cfg.gates.prior_sigmas)
+    return min(cfg.gates.max_attitude_error_deg + min(cfg.search_sigmas, cfg.gates.prior_sigmas) * sigma_deg,
+               cap_deg)
 
 
 def attitude_offsets(cfg: LocalizerConfig, prior: Prior) -> tuple[tuple[float, float], ...]:
