@@ -40,6 +40,9 @@ class ModelsConfig:
     threads: int = _f(0, "onnxruntime intra-op threads (0 = onnxruntime's default).", lo=0)
     spin: bool = _f(False, "Let onnxruntime's CPU threads busy-wait between runs (onnxruntime's default). Off: "
                     "the matching that runs between the models gets the cores (docs/benchmarks.md).")
+    flush_denormals: bool = _f(True, "Run onnxruntime with denormal floats flushed to zero (FTZ/DAZ). The "
+                               "attention softmaxes underflow into denormals, which x86 cores compute many "
+                               "times slower; the matches do not change (docs/benchmarks.md, Denormals).")
 
 
 @dataclass
@@ -113,8 +116,8 @@ class LocalizerConfig:
     refine_matcher: str = _f('', "Stronger matcher re-run on the best candidates only ('' = none).",
                              choices=('', *catalog.REFINE_MATCHERS))
     refine_top: int = _f(2, "Candidates re-matched with refine_matcher.", lo=1, hi=20)
-    refine_skip_inliers: int = _f(0, "No refine when the best candidate already has this many PnP inliers; such a "
-                                  "fix seldom moves by more than a metre with it (0 = always refine).",
+    refine_skip_inliers: int = _f(0, "No refine when the best candidate already has this many PnP inliers (0 = always "
+                                  "refine; at 500 it cost sub-metre fixes on the towns, docs/benchmarks.md).",
                                   lo=0, hi=100000)
     top_k: int = _f(2048, "Keypoints per image.", lo=64, hi=8192)
     query_max_px: int = _f(640, "Longest side of the rectified query.", lo=128, hi=4096)
@@ -193,11 +196,11 @@ PRESETS: dict[str, dict] = {
     'fast': {'localizer': {'extractor': 'xfeat', 'matcher': 'mnn', 'top_k': 2048, 'query_max_px': 640,
                            'top_n': 5, 'shortlist': 100, 'overlap_solve_ratio': 0.8}},
     # The screen covers the whole tile level (up to 2000 tiles): about 1 s more at low altitude.
-    # LighterGlue only where MNN's winner has under 500 inliers (docs/benchmarks.md, The accurate
-    # preset under 600 ms).
+    # LighterGlue on MNN's winner of every frame; same-place tiles deferred as in 'fast'
+    # (docs/benchmarks.md, The accurate preset under 600 ms).
     'accurate': {'localizer': {'extractor': 'xfeat', 'matcher': 'mnn', 'refine_matcher': 'lighterglue',
-                               'refine_top': 2, 'refine_skip_inliers': 500, 'top_k': 2048, 'query_max_px': 640,
-                               'top_n': 10, 'shortlist': 2000}},
+                               'refine_top': 1, 'top_k': 2048, 'query_max_px': 640,
+                               'top_n': 10, 'shortlist': 2000, 'overlap_solve_ratio': 0.8}},
     # LighterGlue on every one of the top-5 candidates: the slow upper bound of 'accurate'.
     'accurate-full': {'localizer': {'extractor': 'xfeat', 'matcher': 'lighterglue', 'top_k': 2048,
                                     'query_max_px': 640, 'top_n': 5}},

@@ -60,6 +60,8 @@
     models.threads: 0
     # Let onnxruntime's CPU threads busy-wait between runs (off: the matching between the models gets the cores).
     models.spin: false
+    # Flush denormal floats to zero in onnxruntime (FTZ/DAZ): the attention softmaxes underflow into them, and x86 computes them many times slower.
+    models.flush_denormals: true
     # Global descriptor: a manifest 'global' model name, or 'vlad'.
     gallery.descriptor: effnet_lite0_gem
     # Lowest flight height above ground the tiling must cover.

@@ -105,6 +105,8 @@
     models.threads: 0
     # Let onnxruntime's CPU threads busy-wait between runs (off: the matching between the models gets the cores).
     models.spin: false
+    # Flush denormal floats to zero in onnxruntime (FTZ/DAZ): the attention softmaxes underflow into them, and x86 computes them many times slower.
+    models.flush_denormals: true
     # Global descriptor: a manifest 'global' model name, or 'vlad'.
     gallery.descriptor: effnet_lite0_gem
     # Lowest flight height above ground the tiling must cover.
@@ -149,7 +151,7 @@
     localizer.refine_matcher: ''
     # Candidates re-matched with refine_matcher.
     localizer.refine_top: 2
-    # No refine when the best candidate already has this many PnP inliers; such a fix seldom moves by more than a metre with it (0 = always refine).
+    # No refine when the best candidate already has this many PnP inliers (0 = always refine; at 500 it cost sub-metre fixes on the towns, docs/benchmarks.md).
     localizer.refine_skip_inliers: 0
     # Keypoints per image.
     localizer.top_k: 2048

@@ -109,6 +109,58 @@ def test_spin_setting_reaches_the_session_and_changes_no_output(specs, spin):
     np.testing.assert_array_equal(a['keypoints'], b['keypoints'])
 
 
+def test_flushing_denormals_reaches_the_session_and_changes_no_match(specs):
+    """FTZ/DAZ (models.flush_denormals) is a speed setting only: LighterGlue's matches between two
+    real XFeat views are the same with it on and off."""
+    ext = om.OnnxModel(specs['xfeat_2048'], threads=2)
+    img_a, img_b = shifted_pair(256, 320)
+    a, b = _extract(ext, img_a), _extract(ext, img_b)
+    size = np.array([[320, 256]], np.float32)
+    feed = {'kpts0': a['keypoints'][None], 'kpts1': b['keypoints'][None], 'desc0': a['descriptors'][None],
+            'desc1': b['descriptors'][None], 'size0': size, 'size1': size}
+    matches = {}
+    for flush in (True, False):
+        glue = om.OnnxModel(specs['lighterglue'], threads=2, flush_denormals=flush)
+        entry = glue.session.get_session_options().get_session_config_entry('session.set_denormal_as_zero')
+        assert entry == ('1' if flush else '0')
+        s = glue.run(feed)['log_assignment'][0, :-1, :-1]
+        m0, m1 = s.argmax(1), s.argmax(0)
+        i = np.arange(len(m0))
+        keep = (m1[m0] == i) & (np.exp(s.max(1)) > specs['lighterglue'].filter_threshold)
+        matches[flush] = set(zip(i[keep].tolist(), m0[keep].tolist()))
+    assert len(matches[True]) > 50
+    assert matches[True] == matches[False]
+    # the flags stay on the models' threads: the caller's arithmetic keeps its subnormals
+    tiny = np.array([1e-300]) * np.array([1e-10])
+    assert tiny[0] > 0 and np.array([1e-310])[0] * 1.0 > 0
+
+
+def test_a_forked_child_opens_and_runs_its_own_model(specs):
+    """The models' one flushing thread does not survive a fork (synth renders in a forked pool):
+    a child that opens a model gets a thread of its own instead of waiting on a dead one."""
+    import os
+    spec = specs['effnet_lite0_gem']
+    x = np.zeros((1, 3, *spec.input('image').shape[2:]), np.float32)
+    assert om.OnnxModel(spec, threads=1).run({'image': x})['descriptor'].shape == (1, 1280)
+    pid = os.fork()
+    if pid == 0:   # the child reports by exit status only
+        try:
+            ok = om.OnnxModel(spec, threads=1).run({'image': x})['descriptor'].shape == (1, 1280)
+        finally:
+            os._exit(0 if locals().get('ok') else 1)
+    deadline = time.monotonic() + 60
+    while time.monotonic() < deadline:
+        done, status = os.waitpid(pid, os.WNOHANG)
+        if done:
+            break
+        time.sleep(0.1)
+    else:
+        os.kill(pid, 9)
+        os.waitpid(pid, 0)
+        pytest.fail('the forked child hung opening or running a model')
+    assert os.waitstatus_to_exitcode(status) == 0
+
+
 @pytest.mark.parametrize('name', ['lighterglue', 'aliked_lightglue'])
 def test_matchers_find_the_shift_between_two_views(specs, name):
     """Real extractor + matcher on a shifted copy: mutual matches must carry the shift."""

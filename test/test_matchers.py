@@ -39,6 +39,24 @@ def test_mnn_recovers_a_permutation_and_drops_non_mutual():
     assert strict.idx.tolist() == [[0, 0]]
 
 
+@pytest.mark.parametrize('shape', [(1, 4), (6, 3), (300, 100), (2048, 2048)])
+def test_column_max_rule_gives_the_two_way_arg_max_pairs(shape):
+    """Without a transposed copy, mutual pairs come from the column maxima (the LightGlue
+    matchers' path): the same pairs and scores as the two-way arg-max, on a strided view of a
+    log-assignment with dustbins, and on a tie the first row of the column wins, as with arg-max."""
+    rng = np.random.default_rng(shape[0])
+    la = rng.standard_normal((shape[0] + 1, shape[1] + 1)).astype(np.float32)
+    inner = la[:-1, :-1]
+    idx, s = F.mutual_nearest(inner)
+    want, want_s = F.mutual_nearest(inner, sim_t=np.ascontiguousarray(inner.T))
+    assert len(idx) > 0
+    np.testing.assert_array_equal(idx, want)
+    np.testing.assert_array_equal(s, want_s)
+    tie = np.array([[1, 0], [1, 0], [0, 1]], np.float32)
+    assert F.mutual_nearest(tie)[0].tolist() == F.mutual_nearest(tie, sim_t=np.ascontiguousarray(tie.T))[0].tolist() \
+        == [[0, 0], [2, 1]]
+
+
 def test_batched_mnn_equals_mutual_nearest_on_each_block():
     rng = np.random.default_rng(3)
     q = rng.normal(size=(300, 64)).astype(np.float32)
@@ -53,7 +71,7 @@ def test_batched_mnn_equals_mutual_nearest_on_each_block():
     got = F.mutual_nearest_batch(q, blocks)
     for b, (idx, s) in zip(blocks, got):
         b32 = b.astype(np.float32)
-        want, want_s = F.mutual_nearest(q @ b32.T)     # the plain two-way arg-max on one block
+        want, want_s = F.mutual_nearest(q @ b32.T)     # the plain mutual rule on one block
         assert np.array_equal(idx, want)
         np.testing.assert_allclose(s, want_s, rtol=1e-5)
     assert len(got[0][0]) >= 150 and len(got[3][0]) >= 150 and len(got[2][0]) == 0

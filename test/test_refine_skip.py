@@ -59,8 +59,10 @@ def test_refine_skip_inliers_validation():
     typ, meta = field_meta(Config)['localizer.refine_skip_inliers']
     assert typ is int and (meta['min'], meta['max']) == (0, 100000)
     assert build_config().localizer.refine_skip_inliers == 0        # default: always refine, as before
-    assert build_config(preset='accurate').localizer.refine_skip_inliers == 500
-    assert PRESETS['accurate']['localizer']['refine_top'] == 2
+    # accurate refines MNN's winner on every frame (docs/benchmarks.md, The accurate preset under 600 ms)
+    acc = build_config(preset='accurate').localizer
+    assert (acc.refine_skip_inliers, acc.refine_top, acc.refine_matcher) == (0, 1, 'lighterglue')
+    assert 'refine_skip_inliers' not in PRESETS['accurate']['localizer']
     assert coerce('300', typ, 'localizer.refine_skip_inliers', meta) == 300
     for bad, why in ((-5, 'below the minimum 0'), (100001, 'above the maximum 100000'), (2.5, 'expected int'),
                      ('many', 'expected int')):

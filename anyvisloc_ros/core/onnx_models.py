@@ -15,6 +15,7 @@ import math
 import os
 import sys
 import threading
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 from typing import Any, Mapping
 
@@ -294,10 +295,34 @@ def provider_options(provider: str, trt_cache: Path) -> dict:
     return {}
 
 
+_FLUSHING: ThreadPoolExecutor | None = None
+_FLUSHING_LOCK = threading.Lock()
+
+
+def _flushing_thread() -> ThreadPoolExecutor:
+    """The one thread that creates and runs every session with denormals flushed.  Their runs
+    queue behind each other, which the pipeline does anyway (one model at a time per frame)."""
+    global _FLUSHING
+    with _FLUSHING_LOCK:
+        if _FLUSHING is None:
+            _FLUSHING = ThreadPoolExecutor(1, thread_name_prefix='onnx-ftz')
+        return _FLUSHING
+
+
+def _forget_flushing_thread() -> None:
+    # a forked child has no copy of the thread: it starts its own when it opens a model
+    global _FLUSHING
+    _FLUSHING = None
+
+
+os.register_at_fork(after_in_child=_forget_flushing_thread)
+
+
 class OnnxModel:
     """One verified onnxruntime session for a manifest entry."""
 
-    def __init__(self, spec: ModelSpec, provider: str = 'cpu', threads: int = 0, spin: bool = False):
+    def __init__(self, spec: ModelSpec, provider: str = 'cpu', threads: int = 0, spin: bool = False,
+                 flush_denormals: bool = True):
         import onnxruntime as ort
         self.spec = spec
         verify_file(spec)
@@ -307,14 +332,24 @@ class OnnxModel:
         # Spinning threads hold both cores of a small computer between runs, while the numpy
         # matching that follows each model run needs them (docs/benchmarks.md, Profile of the fast preset).
         so.add_session_config_entry('session.intra_op.allow_spinning', '1' if spin else '0')
+        # The attention softmaxes of the LightGlue family underflow into denormal floats, which
+        # x86 cores compute through a slow assist path: LighterGlue ran 1.6x faster with them
+        # flushed to zero, with the same matches (docs/benchmarks.md, Denormals).
+        so.add_session_config_entry('session.set_denormal_as_zero', '1' if flush_denormals else '0')
+        # onnxruntime sets those flags on each session's pool threads, but on a calling thread
+        # only once per process: on the thread that creates the first session, for good.  The
+        # calling thread takes its share of every run, so these sessions are created and run on
+        # one thread kept for them (:func:`_flushing_thread`): the flags reach all of the
+        # models' work and never the caller's numpy, OpenCV or pyproj.
+        self._worker = _flushing_thread() if flush_denormals else None
         # docs/design.md, Measured model facts: the default CPU arena kept a block per new input shape and grew until the
         # process was killed; without it memory stays flat over varying sizes
         so.enable_cpu_mem_arena = False
         so.log_severity_level = 3
         options = [provider_options(p, spec.path.parent / 'trt_cache') for p in providers]
         try:
-            self.session = ort.InferenceSession(str(spec.path), so, providers=providers,
-                                                provider_options=options)
+            self.session = self._call(ort.InferenceSession, str(spec.path), so, providers=providers,
+                                      provider_options=options)
         except Exception as e:  # noqa: BLE001 -- ORT raises several unrelated types
             raise ModelError(f'model {spec.name!r}: onnxruntime cannot load {spec.path} '
                              f'({type(e).__name__}: {str(e).splitlines()[0][:200]}); {FIX_HINT}') from None
@@ -378,15 +413,21 @@ class OnnxModel:
         """Run the graph; feeds are validated against the manifest first."""
         checked = self._check_feeds(feeds)
         names = [t.name for t in self.spec.outputs]
-        return dict(zip(names, self.session.run(names, checked)))
+        return dict(zip(names, self._call(self.session.run, names, checked)))
+
+    def _call(self, fn, *args, **kwargs):
+        """``fn`` on the model's own thread, if it has one (see ``__init__``)."""
+        if self._worker is None:
+            return fn(*args, **kwargs)
+        return self._worker.submit(fn, *args, **kwargs).result()
 
 
 def open_model(name: str, models_dir: Path | str | None = None, provider: str = 'cpu',
-               threads: int = 0, spin: bool = False) -> OnnxModel:
+               threads: int = 0, spin: bool = False, flush_denormals: bool = True) -> OnnxModel:
     """Open model ``name`` from the manifest in ``models_dir`` (default :func:`default_models_dir`)."""
     specs = load_manifest(models_dir)
     if name not in specs:
         where = Path(models_dir) if models_dir is not None else default_models_dir()
         raise ModelError(f'no model {name!r} in {where / MANIFEST_NAME} (has: {", ".join(sorted(specs))}); '
                          f'{FIX_HINT}')
-    return OnnxModel(specs[name], provider=provider, threads=threads, spin=spin)
+    return OnnxModel(specs[name], provider=provider, threads=threads, spin=spin, flush_denormals=flush_denormals)

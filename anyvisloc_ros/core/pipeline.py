@@ -22,11 +22,13 @@ def _models_dir(cfg: Config):
 def feature_config(cfg: Config) -> FeatureConfig:
     # Tiles and rectified queries are already at the working resolution: never resize them again.
     return FeatureConfig(provider=cfg.models.provider, threads=cfg.models.threads, spin=cfg.models.spin,
+                         flush_denormals=cfg.models.flush_denormals,
                          models_dir=_models_dir(cfg), top_k=cfg.localizer.top_k, max_size=None)
 
 
 def make_descriptor(cfg: Config):
     rc = RetrievalConfig(provider=cfg.models.provider, threads=cfg.models.threads, spin=cfg.models.spin,
+                         flush_denormals=cfg.models.flush_denormals,
                          models_dir=_models_dir(cfg))
     return create_descriptor(cfg.gallery.descriptor, rc)
 

@@ -48,6 +48,7 @@ class RetrievalConfig:
     provider: str = 'cpu'
     threads: int = 0
     spin: bool = False
+    flush_denormals: bool = True
     models_dir: str | Path | None = None
     vlad_clusters: int = 64
     vlad_input_size: tuple[int, int] = (384, 384)
@@ -71,7 +72,7 @@ def l2_normalize(x: np.ndarray, axis: int = -1) -> np.ndarray:
 def _open(name: str, cfg: RetrievalConfig):
     from . import onnx_models
     return onnx_models.open_model(name, models_dir=cfg.models_dir, provider=cfg.provider, threads=cfg.threads,
-                                  spin=cfg.spin)
+                                  spin=cfg.spin, flush_denormals=cfg.flush_denormals)
 
 
 # --------------------------------------------------------------------------------------------

@@ -87,6 +87,9 @@ def configure(p: argparse.ArgumentParser) -> None:
                    help='seconds per item after which repeats stop (at least 3 runs)')
     p.add_argument('--threads', type=int, default=2, help='onnxruntime intra-op threads and OpenCV threads')
     p.add_argument('--provider', default='cpu', help='onnxruntime provider: cpu, cuda, tensorrt')
+    p.add_argument('--flush-denormals', choices=('on', 'off'), default='on',
+                   help="models.flush_denormals; compare the two in separate runs, since onnxruntime "
+                        "sets the calling thread's flags only from the first session of a process")
     p.add_argument('--models-dir', default=None, help='folder with manifest.json (default: models/)')
     p.add_argument('--image', default=None, help='an image file to use instead of a generated one')
     p.add_argument('--source', choices=('auto', 'town', 'texture'), default='auto',
@@ -108,6 +111,7 @@ def run(args) -> int:
 
     cv2.setNumThreads(max(1, args.threads))
     info = machine_info(args.threads)
+    info['flush_denormals'] = args.flush_denormals
     info['command'] = 'anyvisloc bench models ' + ' '.join(sys.argv[3:]) if len(sys.argv) > 2 else 'anyvisloc bench models'
     results: list[Timing] = []
 
@@ -126,7 +130,7 @@ def run(args) -> int:
         size = f"{w}x{h}"
         for k in args.top_k:
             cfg = F.FeatureConfig(provider=args.provider, threads=args.threads, max_size=None, top_k=k,
-                                  models_dir=args.models_dir)
+                                  models_dir=args.models_dir, flush_denormals=args.flush_denormals == 'on')
             feats: dict[str, tuple[F.Features, F.Features]] = {}
             for name in args.extractors:
                 t = Timing('extract', name, size, k)

@@ -32,14 +32,21 @@ def mutual_nearest(sim: np.ndarray, min_similarity: float | None = None,
 
     ``sim_t`` is the same matrix transposed and C-contiguous, if the caller has it: a column-wise
     arg-max over a row-major matrix is ~20x slower than a second matrix product plus a row-wise one.
+    Without it, a row's best is mutual when it reaches its column's maximum (a column-wise max
+    is a fast row-by-row reduction, unlike the arg-max), the first such row per column; the
+    pairs equal the arg-max rule's, exact float ties aside.
     """
     if sim.size == 0:
         return np.zeros((0, 2), np.int64), np.zeros(0, np.float32)
     nn01 = sim.argmax(axis=1)
-    nn10 = sim_t.argmax(axis=1) if sim_t is not None else sim.argmax(axis=0)
     i = np.arange(sim.shape[0])
-    mutual = nn10[nn01] == i
     s = sim[i, nn01]
+    if sim_t is not None:
+        mutual = sim_t.argmax(axis=1)[nn01] == i
+    else:
+        rows = np.flatnonzero(s >= sim.max(axis=0)[nn01])
+        mutual = np.zeros(len(i), bool)
+        mutual[rows[np.unique(nn01[rows], return_index=True)[1]]] = True
     if min_similarity is not None:
         mutual &= s > min_similarity
     return np.stack([i[mutual], nn01[mutual]], axis=1).astype(np.int64), s[mutual].astype(np.float32)

@@ -22,7 +22,7 @@ def _family(model_name: str) -> str:
 def _open(name: str, cfg: FeatureConfig):
     from anyvisloc_ros.core import onnx_models  # lazy: the classical parts work without onnx models present
     return onnx_models.open_model(name, models_dir=cfg.models_dir, provider=cfg.provider, threads=cfg.threads,
-                                  spin=cfg.spin)
+                                  spin=cfg.spin, flush_denormals=cfg.flush_denormals)
 
 
 class OnnxExtractor:

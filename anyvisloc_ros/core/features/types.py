@@ -103,7 +103,8 @@ class FeatureConfig:
 
     * ``provider`` / ``threads``: onnxruntime execution provider ('cpu', 'cuda', 'tensorrt') and
       intra-op threads (0 = onnxruntime's default), ``spin`` whether those busy-wait between
-      runs; a missing GPU provider falls back to CPU
+      runs, ``flush_denormals`` whether denormal floats count as zero (:class:`core.onnx_models.OnnxModel`);
+      a missing GPU provider falls back to CPU
       with a warning (handled in :mod:`core.onnx_models`).
     * ``max_size``: the longest image side is resized down to this before extraction (None: never).
     * ``top_k``: keypoints kept per image (None: the model's own; 4096 for SIFT and ORB).
@@ -120,6 +121,7 @@ class FeatureConfig:
     provider: str = 'cpu'
     threads: int = 0
     spin: bool = False
+    flush_denormals: bool = True
     max_size: int | None = 1024
     top_k: int | None = None
     models_dir: str | Path | None = None
