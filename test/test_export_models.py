@@ -15,6 +15,7 @@ import numpy as np
 import pytest
 
 from anyvisloc_ros.core import onnx_models as om
+from anyvisloc_ros.core import onnx_session as osn
 from anyvisloc_ros.tools import export_models as em
 
 MODELS_DIR = om.default_models_dir()
@@ -80,7 +81,7 @@ def test_sha256_of_every_file_matches_the_manifest(specs):
         assert hashlib.sha256(s.path.read_bytes()).hexdigest() == s.sha256, s.name
 
 
-def _extract(model: om.OnnxModel, img: np.ndarray) -> dict[str, np.ndarray]:
+def _extract(model: osn.OnnxModel, img: np.ndarray) -> dict[str, np.ndarray]:
     out = model.run({'image': img})
     k, sc, d = out['keypoints'], out['scores'], out['descriptors']
     n = len(k)
@@ -94,17 +95,17 @@ def _extract(model: om.OnnxModel, img: np.ndarray) -> dict[str, np.ndarray]:
 
 @pytest.mark.parametrize('name', ['xfeat_2048', 'xfeat_4096', 'aliked_t16', 'aliked_n16rot'])
 def test_extractors_run_on_cpu(specs, name):
-    model = om.OnnxModel(specs[name], provider='cpu', threads=2)
+    model = osn.OnnxModel(specs[name], provider='cpu', threads=2)
     _extract(model, textured(256, 320))
 
 
 @pytest.mark.parametrize('spin', [False, True])
 def test_spin_setting_reaches_the_session_and_changes_no_output(specs, spin):
     img = textured(256, 320)
-    model = om.OnnxModel(specs['xfeat_2048'], threads=2, spin=spin)
+    model = osn.OnnxModel(specs['xfeat_2048'], threads=2, spin=spin)
     entry = model.session.get_session_options().get_session_config_entry('session.intra_op.allow_spinning')
     assert entry == ('1' if spin else '0')
-    other = om.OnnxModel(specs['xfeat_2048'], threads=2, spin=not spin)
+    other = osn.OnnxModel(specs['xfeat_2048'], threads=2, spin=not spin)
     a, b = _extract(model, img), _extract(other, img)
     np.testing.assert_array_equal(a['keypoints'], b['keypoints'])
 
@@ -112,7 +113,7 @@ def test_spin_setting_reaches_the_session_and_changes_no_output(specs, spin):
 def test_flushing_denormals_reaches_the_session_and_changes_no_match(specs):
     """FTZ/DAZ (models.flush_denormals) is a speed setting only: LighterGlue's matches between two
     real XFeat views are the same with it on and off."""
-    ext = om.OnnxModel(specs['xfeat_2048'], threads=2)
+    ext = osn.OnnxModel(specs['xfeat_2048'], threads=2)
     img_a, img_b = shifted_pair(256, 320)
     a, b = _extract(ext, img_a), _extract(ext, img_b)
     size = np.array([[320, 256]], np.float32)
@@ -120,7 +121,7 @@ def test_flushing_denormals_reaches_the_session_and_changes_no_match(specs):
             'desc1': b['descriptors'][None], 'size0': size, 'size1': size}
     matches = {}
     for flush in (True, False):
-        glue = om.OnnxModel(specs['lighterglue'], threads=2, flush_denormals=flush)
+        glue = osn.OnnxModel(specs['lighterglue'], threads=2, flush_denormals=flush)
         entry = glue.session.get_session_options().get_session_config_entry('session.set_denormal_as_zero')
         assert entry == ('1' if flush else '0')
         s = glue.run(feed)['log_assignment'][0, :-1, :-1]
@@ -141,11 +142,11 @@ def test_a_forked_child_opens_and_runs_its_own_model(specs):
     import os
     spec = specs['effnet_lite0_gem']
     x = np.zeros((1, 3, *spec.input('image').shape[2:]), np.float32)
-    assert om.OnnxModel(spec, threads=1).run({'image': x})['descriptor'].shape == (1, 1280)
+    assert osn.OnnxModel(spec, threads=1).run({'image': x})['descriptor'].shape == (1, 1280)
     pid = os.fork()
     if pid == 0:   # the child reports by exit status only
         try:
-            ok = om.OnnxModel(spec, threads=1).run({'image': x})['descriptor'].shape == (1, 1280)
+            ok = osn.OnnxModel(spec, threads=1).run({'image': x})['descriptor'].shape == (1, 1280)
         finally:
             os._exit(0 if locals().get('ok') else 1)
     deadline = time.monotonic() + 60
@@ -165,13 +166,13 @@ def test_a_forked_child_opens_and_runs_its_own_model(specs):
 def test_matchers_find_the_shift_between_two_views(specs, name):
     """Real extractor + matcher on a shifted copy: mutual matches must carry the shift."""
     spec = specs[name]
-    ext = om.OnnxModel(specs[spec.matcher_for], threads=2)
+    ext = osn.OnnxModel(specs[spec.matcher_for], threads=2)
     img_a, img_b = shifted_pair(256, 320)
     a, b = _extract(ext, img_a), _extract(ext, img_b)
     a = {k: v[:768] for k, v in a.items()}
     b = {k: v[:700] for k, v in b.items()}
     size = np.array([[320, 256]], np.float32)
-    la = om.OnnxModel(spec, threads=2).run({
+    la = osn.OnnxModel(spec, threads=2).run({
         'kpts0': a['keypoints'][None], 'kpts1': b['keypoints'][None],
         'desc0': a['descriptors'][None], 'desc1': b['descriptors'][None],
         'size0': size, 'size1': size})['log_assignment']
@@ -186,13 +187,13 @@ def test_matchers_find_the_shift_between_two_views(specs, name):
 
 
 def test_dense_and_global_models_run_on_cpu(specs):
-    dense = om.OnnxModel(specs['xfeat_dense'], threads=2).run({'image': textured(256, 320)})
+    dense = osn.OnnxModel(specs['xfeat_dense'], threads=2).run({'image': textured(256, 320)})
     assert dense['features'].shape == (1, 64, 32, 40) and dense['reliability'].shape == (1, 1, 32, 40)
     np.testing.assert_allclose(np.linalg.norm(dense['features'], axis=1), 1.0, atol=1e-4)
 
     spec = specs['effnet_lite0_gem']
     h, w = spec.preprocess.input_size
-    g = om.OnnxModel(spec, threads=2)
+    g = osn.OnnxModel(spec, threads=2)
     mean = np.array(spec.preprocess.mean, np.float32).reshape(1, 3, 1, 1)
     std = np.array(spec.preprocess.std, np.float32).reshape(1, 3, 1, 1)
     img, moved = shifted_pair(h, w, 3, 2)
@@ -206,7 +207,7 @@ def test_dense_and_global_models_run_on_cpu(specs):
 
 
 def test_run_validates_feeds(specs):
-    model = om.OnnxModel(specs['xfeat_dense'], threads=1)
+    model = osn.OnnxModel(specs['xfeat_dense'], threads=1)
     img = textured(64, 96)
     with pytest.raises(ValueError, match='float32'):
         model.run({'image': img.astype(np.float64)})
@@ -227,7 +228,7 @@ def test_missing_manifest_says_how_to_fix(tmp_path):
 def test_missing_file_gives_model_error(tmp_path):
     d = copy_manifest(tmp_path, lambda data, p: None)       # manifest without the files
     with pytest.raises(om.ModelError, match=r'missing.*export-models'):
-        om.open_model('xfeat_dense', d)
+        osn.open_model('xfeat_dense', d)
 
 
 def test_sha_mismatch_gives_model_error(tmp_path, specs):
@@ -235,7 +236,7 @@ def test_sha_mismatch_gives_model_error(tmp_path, specs):
         shutil.copy(specs['xfeat_dense'].path, p / 'xfeat_dense.onnx')
         data['models']['xfeat_dense']['sha256'] = '0' * 64
     with pytest.raises(om.ModelError, match=r'sha256.*export-models'):
-        om.open_model('xfeat_dense', copy_manifest(tmp_path, edit))
+        osn.open_model('xfeat_dense', copy_manifest(tmp_path, edit))
 
 
 def test_corrupt_file_gives_model_error(tmp_path, specs):
@@ -245,7 +246,7 @@ def test_corrupt_file_gives_model_error(tmp_path, specs):
         (p / 'xfeat_dense.onnx').write_bytes(bytes(raw))
         data['models']['xfeat_dense']['sha256'] = om.file_sha256(p / 'xfeat_dense.onnx')
     with pytest.raises(om.ModelError, match=r'cannot load.*export-models'):
-        om.open_model('xfeat_dense', copy_manifest(tmp_path, edit))
+        osn.open_model('xfeat_dense', copy_manifest(tmp_path, edit))
 
 
 def test_wrong_signature_gives_model_error(tmp_path, specs):
@@ -256,7 +257,7 @@ def test_wrong_signature_gives_model_error(tmp_path, specs):
                  sha256=om.file_sha256(p / 'impostor.onnx'))
         data['models']['impostor'] = e
     with pytest.raises(om.ModelError, match=r'outputs.*do not match'):
-        om.open_model('impostor', copy_manifest(tmp_path, edit))
+        osn.open_model('impostor', copy_manifest(tmp_path, edit))
 
 
 def test_bad_manifest_entry_and_unknown_name(tmp_path):
@@ -266,27 +267,27 @@ def test_bad_manifest_entry_and_unknown_name(tmp_path):
     with pytest.raises(om.ModelError, match=r"'xfeat_dense'.*inputs"):
         om.load_manifest(d)
     with pytest.raises(om.ModelError, match='no model'):
-        om.open_model('nope', MODELS_DIR)
+        osn.open_model('nope', MODELS_DIR)
 
 
 def test_tensorrt_engines_are_cached_beside_the_models(tmp_path):
-    opts = om.provider_options('TensorrtExecutionProvider', tmp_path / 'trt_cache')
+    opts = osn.provider_options('TensorrtExecutionProvider', tmp_path / 'trt_cache')
     assert opts['trt_engine_cache_enable'] == 'True' and opts['trt_engine_cache_path'] == str(tmp_path / 'trt_cache')
     assert opts['trt_timing_cache_path'] == str(tmp_path / 'trt_cache')
-    assert om.provider_options('CUDAExecutionProvider', tmp_path) == {'arena_extend_strategy': 'kSameAsRequested'}
-    assert om.provider_options('CPUExecutionProvider', tmp_path) == {}
+    assert osn.provider_options('CUDAExecutionProvider', tmp_path) == {'arena_extend_strategy': 'kSameAsRequested'}
+    assert osn.provider_options('CPUExecutionProvider', tmp_path) == {}
 
 
 def test_unavailable_provider_falls_back_to_cpu_with_warning(specs, caplog):
     import onnxruntime as ort
     if 'TensorrtExecutionProvider' in ort.get_available_providers():
         pytest.skip('TensorRT is available here: no fallback to observe')
-    with caplog.at_level(logging.WARNING, logger=om.__name__):
-        model = om.OnnxModel(specs['xfeat_dense'], provider='tensorrt', threads=1)
+    with caplog.at_level(logging.WARNING, logger=osn.__name__):
+        model = osn.OnnxModel(specs['xfeat_dense'], provider='tensorrt', threads=1)
     assert model.providers[0] == 'CPUExecutionProvider'
     assert any('falling back' in r.message and r.levelno == logging.WARNING for r in caplog.records)
     with pytest.raises(om.ModelError, match='unknown provider'):
-        om.OnnxModel(specs['xfeat_dense'], provider='tpu')
+        osn.OnnxModel(specs['xfeat_dense'], provider='tpu')
 
 
 # --------------------------------------------------------------------------- idempotence

@@ -17,7 +17,8 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from anyvisloc_ros.core.onnx_models import MANIFEST_NAME, OnnxModel, default_models_dir, load_manifest
+from anyvisloc_ros.core.onnx_models import MANIFEST_NAME, default_models_dir, load_manifest
+from anyvisloc_ros.core.onnx_session import OnnxModel
 from anyvisloc_ros.errors import ModelError
 from fuzz_helpers import any_floats, json_paths, mutated
 

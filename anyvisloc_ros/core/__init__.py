@@ -4,6 +4,6 @@ its stages are the modules below, each handing the next a typed record."""
 
 __all__ = [
     'camera', 'covariance', 'features', 'gallery', 'gallery_file', 'gates', 'geo', 'heading', 'localizer', 'metrics',
-    'npz', 'onnx_models', 'pipeline', 'pnp', 'query', 'rectify', 'refmap', 'result', 'retrieval', 'screen',
-    'tracking',
+    'npz', 'onnx_models', 'onnx_session', 'pipeline', 'pnp', 'query', 'rectify', 'refmap', 'result', 'retrieval',
+    'screen', 'tracking',
 ]

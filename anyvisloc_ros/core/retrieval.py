@@ -70,9 +70,9 @@ def l2_normalize(x: np.ndarray, axis: int = -1) -> np.ndarray:
 
 
 def _open(name: str, cfg: RetrievalConfig):
-    from . import onnx_models
-    return onnx_models.open_model(name, models_dir=cfg.models_dir, provider=cfg.provider, threads=cfg.threads,
-                                  spin=cfg.spin, flush_denormals=cfg.flush_denormals)
+    from . import onnx_session
+    return onnx_session.open_model(name, models_dir=cfg.models_dir, provider=cfg.provider, threads=cfg.threads,
+                                   spin=cfg.spin, flush_denormals=cfg.flush_denormals)
 
 
 # --------------------------------------------------------------------------------------------

@@ -27,6 +27,7 @@ import time
 from pathlib import Path
 
 from anyvisloc_ros.core import onnx_models as om
+from anyvisloc_ros.core import onnx_session
 from anyvisloc_ros.errors import ExportError
 
 EXPORT_DIR = Path(__file__).resolve().parent / 'export'
@@ -214,7 +215,7 @@ def _install(tmp: Path, models_dir: Path, recipe: str) -> None:
     # the runtime loader must accept every file before anything is replaced
     (tmp / om.MANIFEST_NAME).write_text(json.dumps(manifest, indent=1))
     for name in entries:
-        om.open_model(name, tmp, provider='cpu', threads=1)
+        onnx_session.open_model(name, tmp, provider='cpu', threads=1)
     try:
         old = om.read_manifest(models_dir)['models']
     except om.ModelError:

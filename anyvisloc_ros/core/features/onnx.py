@@ -1,6 +1,6 @@
 """ONNX extractors (XFeat, ALIKED) and the LightGlue-family matchers (LighterGlue for XFeat,
 LightGlue for ALIKED), models exported by ``anyvisloc export-models`` and opened through
-:mod:`core.onnx_models`.
+:mod:`core.onnx_session`.
 
 onnxruntime's CPU arena grows with every new input shape, so ONNX inputs are padded to a small
 fixed set of bucket sizes (docs/design.md, Matching).
@@ -20,9 +20,9 @@ def _family(model_name: str) -> str:
 
 
 def _open(name: str, cfg: FeatureConfig):
-    from anyvisloc_ros.core import onnx_models  # lazy: the classical parts work without onnx models present
-    return onnx_models.open_model(name, models_dir=cfg.models_dir, provider=cfg.provider, threads=cfg.threads,
-                                  spin=cfg.spin, flush_denormals=cfg.flush_denormals)
+    from anyvisloc_ros.core import onnx_session  # lazy: the classical parts work without onnx models present
+    return onnx_session.open_model(name, models_dir=cfg.models_dir, provider=cfg.provider, threads=cfg.threads,
+                                   spin=cfg.spin, flush_denormals=cfg.flush_denormals)
 
 
 class OnnxExtractor:

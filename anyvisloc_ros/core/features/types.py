@@ -103,9 +103,9 @@ class FeatureConfig:
 
     * ``provider`` / ``threads``: onnxruntime execution provider ('cpu', 'cuda', 'tensorrt') and
       intra-op threads (0 = onnxruntime's default), ``spin`` whether those busy-wait between
-      runs, ``flush_denormals`` whether denormal floats count as zero (:class:`core.onnx_models.OnnxModel`);
+      runs, ``flush_denormals`` whether denormal floats count as zero (:class:`core.onnx_session.OnnxModel`);
       a missing GPU provider falls back to CPU
-      with a warning (handled in :mod:`core.onnx_models`).
+      with a warning (handled in :mod:`core.onnx_session`).
     * ``max_size``: the longest image side is resized down to this before extraction (None: never).
     * ``top_k``: keypoints kept per image (None: the model's own; 4096 for SIFT and ORB).
     * ``buckets``: canvas sides ONNX inputs are zero-padded up to (memory stays flat, docs/design.md, Matching).
@@ -114,7 +114,7 @@ class FeatureConfig:
     * ``filter_threshold``: LightGlue match confidence; None takes the manifest's value.
     * ``match_multiple``: LightGlue-family matchers get keypoint counts truncated to a multiple
       of this (lowest scores dropped), which bounds the number of distinct matcher input shapes.
-      1 (default) feeds every keypoint: core.onnx_models runs without the CPU arena, so varying
+      1 (default) feeds every keypoint: core.onnx_session runs without the CPU arena, so varying
       keypoint counts do not grow memory; raise it for providers that keep per-shape state (TensorRT).
     """
 
