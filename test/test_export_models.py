@@ -228,7 +228,7 @@ def test_missing_manifest_says_how_to_fix(tmp_path):
 def test_missing_file_gives_model_error(tmp_path):
     d = copy_manifest(tmp_path, lambda data, p: None)       # manifest without the files
     with pytest.raises(om.ModelError, match=r'missing.*export-models'):
-        osn.open_model('xfeat_dense', d)
+        osn.open_model('xfeat_dense', osn.SessionSettings(models_dir=d))
 
 
 def test_sha_mismatch_gives_model_error(tmp_path, specs):
@@ -236,7 +236,7 @@ def test_sha_mismatch_gives_model_error(tmp_path, specs):
         shutil.copy(specs['xfeat_dense'].path, p / 'xfeat_dense.onnx')
         data['models']['xfeat_dense']['sha256'] = '0' * 64
     with pytest.raises(om.ModelError, match=r'sha256.*export-models'):
-        osn.open_model('xfeat_dense', copy_manifest(tmp_path, edit))
+        osn.open_model('xfeat_dense', osn.SessionSettings(models_dir=copy_manifest(tmp_path, edit)))
 
 
 def test_corrupt_file_gives_model_error(tmp_path, specs):
@@ -246,7 +246,7 @@ def test_corrupt_file_gives_model_error(tmp_path, specs):
         (p / 'xfeat_dense.onnx').write_bytes(bytes(raw))
         data['models']['xfeat_dense']['sha256'] = om.file_sha256(p / 'xfeat_dense.onnx')
     with pytest.raises(om.ModelError, match=r'cannot load.*export-models'):
-        osn.open_model('xfeat_dense', copy_manifest(tmp_path, edit))
+        osn.open_model('xfeat_dense', osn.SessionSettings(models_dir=copy_manifest(tmp_path, edit)))
 
 
 def test_wrong_signature_gives_model_error(tmp_path, specs):
@@ -257,7 +257,7 @@ def test_wrong_signature_gives_model_error(tmp_path, specs):
                  sha256=om.file_sha256(p / 'impostor.onnx'))
         data['models']['impostor'] = e
     with pytest.raises(om.ModelError, match=r'outputs.*do not match'):
-        osn.open_model('impostor', copy_manifest(tmp_path, edit))
+        osn.open_model('impostor', osn.SessionSettings(models_dir=copy_manifest(tmp_path, edit)))
 
 
 def test_bad_manifest_entry_and_unknown_name(tmp_path):
@@ -267,7 +267,7 @@ def test_bad_manifest_entry_and_unknown_name(tmp_path):
     with pytest.raises(om.ModelError, match=r"'xfeat_dense'.*inputs"):
         om.load_manifest(d)
     with pytest.raises(om.ModelError, match='no model'):
-        osn.open_model('nope', MODELS_DIR)
+        osn.open_model('nope', osn.SessionSettings(models_dir=MODELS_DIR))
 
 
 def test_tensorrt_engines_are_cached_beside_the_models(tmp_path):

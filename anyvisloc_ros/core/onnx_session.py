@@ -7,6 +7,7 @@ import logging
 import os
 import threading
 from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Mapping
 
@@ -17,6 +18,22 @@ from anyvisloc_ros.core.onnx_models import (FIX_HINT, MANIFEST_NAME, NUMPY_DTYPE
 from anyvisloc_ros.errors import ModelError
 
 log = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True)
+class SessionSettings:
+    """How a model's session runs: the ``models.*`` leaves of the config tree, by the same names.
+
+    ``provider`` ('cpu', 'cuda', 'tensorrt'; a missing GPU provider falls back to CPU with a
+    warning), ``threads`` (intra-op, 0 = onnxruntime's default), ``spin`` (busy-wait between runs),
+    ``flush_denormals`` (denormal floats count as zero, :class:`OnnxModel`) and ``models_dir``
+    (None = :func:`~anyvisloc_ros.core.onnx_models.default_models_dir`).  The extractor, matcher and
+    descriptor configs extend it."""
+    provider: str = 'cpu'
+    threads: int = 0
+    spin: bool = False
+    flush_denormals: bool = True
+    models_dir: str | Path | None = None
 
 
 def resolve_providers(provider: str, name: str = '') -> list[str]:
@@ -102,8 +119,7 @@ class OnnxModel:
         so.log_severity_level = 3
         options = [provider_options(p, spec.path.parent / 'trt_cache') for p in providers]
         try:
-            self.session = self._create(ort.InferenceSession, str(spec.path), so, providers=providers,
-                                        provider_options=options)
+            self.session = self._create(str(spec.path), so, providers=providers, provider_options=options)
         except Exception as e:  # noqa: BLE001 -- ORT raises several unrelated types
             raise ModelError(f'model {spec.name!r}: onnxruntime cannot load {spec.path} '
                              f'({type(e).__name__}: {str(e).splitlines()[0][:200]}); {FIX_HINT}') from None
@@ -169,13 +185,14 @@ class OnnxModel:
         names = [t.name for t in self.spec.outputs]
         return dict(zip(names, self._call(self.session.run, names, checked)))
 
-    def _create(self, session_class, *args, **kwargs):
+    def _create(self, *args, **kwargs):
         """The session; only the process's first is created on the flushing thread, since later
         ones flag no calling thread, so a model reload does not stall the frames running there."""
+        import onnxruntime as ort
         global _FIRST_SESSION_MADE
         if _FIRST_SESSION_MADE:
-            return session_class(*args, **kwargs)
-        session = self._call(session_class, *args, **kwargs)   # a failed load leaves the flag for the next
+            return ort.InferenceSession(*args, **kwargs)
+        session = self._call(ort.InferenceSession, *args, **kwargs)   # a failed load leaves the flag for the next
         _FIRST_SESSION_MADE = True
         return session
 
@@ -186,12 +203,12 @@ class OnnxModel:
         return self._worker.submit(fn, *args, **kwargs).result()
 
 
-def open_model(name: str, models_dir: Path | str | None = None, provider: str = 'cpu',
-               threads: int = 0, spin: bool = False, flush_denormals: bool = True) -> OnnxModel:
-    """Open model ``name`` from the manifest in ``models_dir`` (default :func:`default_models_dir`)."""
-    specs = load_manifest(models_dir)
+def open_model(name: str, settings: SessionSettings = SessionSettings()) -> OnnxModel:
+    """Open model ``name`` from the manifest in ``settings.models_dir``."""
+    specs = load_manifest(settings.models_dir)
     if name not in specs:
-        where = Path(models_dir) if models_dir is not None else default_models_dir()
+        where = Path(settings.models_dir) if settings.models_dir is not None else default_models_dir()
         raise ModelError(f'no model {name!r} in {where / MANIFEST_NAME} (has: {", ".join(sorted(specs))}); '
                          f'{FIX_HINT}')
-    return OnnxModel(specs[name], provider=provider, threads=threads, spin=spin, flush_denormals=flush_denormals)
+    return OnnxModel(specs[name], provider=settings.provider, threads=settings.threads, spin=settings.spin,
+                     flush_denormals=settings.flush_denormals)

@@ -5,32 +5,33 @@ the same thing everywhere.
 """
 from __future__ import annotations
 
+from dataclasses import fields
 
 from anyvisloc_ros.config import Config
 from anyvisloc_ros.core.features import FeatureConfig, create_extractor, create_matcher
 from anyvisloc_ros.core.gallery import Gallery
 from anyvisloc_ros.core.gallery_build import build_gallery
 from anyvisloc_ros.core.localizer import Localizer
+from anyvisloc_ros.core.onnx_session import SessionSettings
 from anyvisloc_ros.core.refmap import ReferenceMap
 from anyvisloc_ros.core.retrieval import RetrievalConfig, create_descriptor
 
 
-def _models_dir(cfg: Config):
-    return cfg.models.models_dir or None
+def _session_settings(cfg: Config) -> dict:
+    """The :class:`SessionSettings` fields from ``models.*``, which uses the same names
+    (``models_dir`` '' means the default folder)."""
+    out = {f.name: getattr(cfg.models, f.name) for f in fields(SessionSettings)}
+    out['models_dir'] = out['models_dir'] or None
+    return out
 
 
 def feature_config(cfg: Config) -> FeatureConfig:
     # Tiles and rectified queries are already at the working resolution: never resize them again.
-    return FeatureConfig(provider=cfg.models.provider, threads=cfg.models.threads, spin=cfg.models.spin,
-                         flush_denormals=cfg.models.flush_denormals,
-                         models_dir=_models_dir(cfg), top_k=cfg.localizer.top_k, max_size=None)
+    return FeatureConfig(**_session_settings(cfg), top_k=cfg.localizer.top_k, max_size=None)
 
 
 def make_descriptor(cfg: Config):
-    rc = RetrievalConfig(provider=cfg.models.provider, threads=cfg.models.threads, spin=cfg.models.spin,
-                         flush_denormals=cfg.models.flush_denormals,
-                         models_dir=_models_dir(cfg))
-    return create_descriptor(cfg.gallery.descriptor, rc)
+    return create_descriptor(cfg.gallery.descriptor, RetrievalConfig(**_session_settings(cfg)))
 
 
 def make_extractor(cfg: Config):

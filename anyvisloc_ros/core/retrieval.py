@@ -14,13 +14,13 @@ from __future__ import annotations
 import hashlib
 import logging
 from dataclasses import dataclass
-from pathlib import Path
 from typing import Iterable, Protocol, Sequence, runtime_checkable
 
 import cv2
 import numpy as np
 
 from .features import to_tensor, validate_image
+from .onnx_session import SessionSettings, open_model
 
 log = logging.getLogger(__name__)
 
@@ -40,16 +40,12 @@ class GlobalDescriptor(Protocol):
 
 
 @dataclass(frozen=True)
-class RetrievalConfig:
-    """``provider``/``threads``/``models_dir`` as for features.  VLAD: ``vlad_clusters`` (K),
-    ``vlad_input_size`` (H, W) every image is resized to (one input shape: flat ORT memory),
+class RetrievalConfig(SessionSettings):
+    """The model session's settings (:class:`~anyvisloc_ros.core.onnx_session.SessionSettings`), and
+    for VLAD: ``vlad_clusters`` (K), ``vlad_input_size`` (H, W) every image is resized to (one
+    input shape: flat ORT memory),
     ``vlad_max_samples`` dense descriptors drawn for k-means, ``seed`` for k-means."""
 
-    provider: str = 'cpu'
-    threads: int = 0
-    spin: bool = False
-    flush_denormals: bool = True
-    models_dir: str | Path | None = None
     vlad_clusters: int = 64
     vlad_input_size: tuple[int, int] = (384, 384)
     vlad_max_samples: int = 100_000
@@ -67,12 +63,6 @@ class RetrievalConfig:
 def l2_normalize(x: np.ndarray, axis: int = -1) -> np.ndarray:
     x = np.asarray(x, np.float32)
     return x / np.maximum(np.linalg.norm(x, axis=axis, keepdims=True), 1e-12)
-
-
-def _open(name: str, cfg: RetrievalConfig):
-    from . import onnx_session
-    return onnx_session.open_model(name, models_dir=cfg.models_dir, provider=cfg.provider, threads=cfg.threads,
-                                   spin=cfg.spin, flush_denormals=cfg.flush_denormals)
 
 
 # --------------------------------------------------------------------------------------------
@@ -133,7 +123,7 @@ class OnnxGlobalDescriptor:
 
     def __init__(self, model_name: str = DEFAULT_GLOBAL, cfg: RetrievalConfig | None = None):
         self.cfg = cfg or RetrievalConfig()
-        self.model = _open(model_name, self.cfg)
+        self.model = open_model(model_name, self.cfg)
         spec = self.model.spec
         kind = getattr(spec, 'kind', 'global')
         if kind != 'global':
@@ -226,7 +216,7 @@ class VladDescriptor:
 
     def __init__(self, cfg: RetrievalConfig | None = None, codebook: VladCodebook | None = None):
         self.cfg = cfg or RetrievalConfig()
-        self.model = _open(DENSE_MODEL, self.cfg)
+        self.model = open_model(DENSE_MODEL, self.cfg)
         self.codebook = codebook
         self._dense_id = getattr(self.model.spec, 'sha256', '') or 'unknown'
 

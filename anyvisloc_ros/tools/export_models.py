@@ -215,7 +215,7 @@ def _install(tmp: Path, models_dir: Path, recipe: str) -> None:
     # the runtime loader must accept every file before anything is replaced
     (tmp / om.MANIFEST_NAME).write_text(json.dumps(manifest, indent=1))
     for name in entries:
-        onnx_session.open_model(name, tmp, provider='cpu', threads=1)
+        onnx_session.open_model(name, onnx_session.SessionSettings(threads=1, models_dir=tmp))
     try:
         old = om.read_manifest(models_dir)['models']
     except om.ModelError:

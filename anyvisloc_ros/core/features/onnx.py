@@ -12,17 +12,12 @@ import numpy as np
 from anyvisloc_ros.core.features.image import PREPROCESSING, prepare, to_tensor
 from anyvisloc_ros.core.features.matchers import check_pair, mutual_nearest
 from anyvisloc_ros.core.features.types import FeatureConfig, Features, Matches
+from anyvisloc_ros.core.onnx_session import open_model
 
 
 def _family(model_name: str) -> str:
     """Descriptor family of an extractor model: xfeat_2048 and xfeat_4096 share one space."""
     return 'xfeat' if model_name.startswith('xfeat') else model_name
-
-
-def _open(name: str, cfg: FeatureConfig):
-    from anyvisloc_ros.core import onnx_session  # lazy: the classical parts work without onnx models present
-    return onnx_session.open_model(name, models_dir=cfg.models_dir, provider=cfg.provider, threads=cfg.threads,
-                                   spin=cfg.spin, flush_denormals=cfg.flush_denormals)
 
 
 class OnnxExtractor:
@@ -31,7 +26,7 @@ class OnnxExtractor:
 
     def __init__(self, model_name: str, cfg: FeatureConfig | None = None):
         self.cfg = cfg or FeatureConfig()
-        self.model = _open(model_name, self.cfg)
+        self.model = open_model(model_name, self.cfg)
         self.name = model_name
         self.kind = _family(model_name)
         self.shapes_seen: set[tuple[int, ...]] = set()
@@ -72,7 +67,7 @@ class OnnxLightGlueMatcher:
     def __init__(self, name: str, model_name: str, cfg: FeatureConfig | None = None):
         self.cfg = cfg or FeatureConfig()
         self.name = name
-        self.model = _open(model_name, self.cfg)
+        self.model = open_model(model_name, self.cfg)
         spec = self.model.spec
         served = getattr(spec, 'matcher_for', None) or ()
         served = (served,) if isinstance(served, str) else tuple(served)

@@ -7,10 +7,11 @@ resizing and padding happened inside.
 from __future__ import annotations
 
 from dataclasses import dataclass
-from pathlib import Path
 from typing import Protocol, runtime_checkable
 
 import numpy as np
+
+from anyvisloc_ros.core.onnx_session import SessionSettings
 
 MIN_IMAGE_SIDE = 32
 
@@ -98,14 +99,9 @@ class Matches:
 
 
 @dataclass(frozen=True)
-class FeatureConfig:
-    """Settings shared by every extractor and matcher.
-
-    * ``provider`` / ``threads``: onnxruntime execution provider ('cpu', 'cuda', 'tensorrt') and
-      intra-op threads (0 = onnxruntime's default), ``spin`` whether those busy-wait between
-      runs, ``flush_denormals`` whether denormal floats count as zero (:class:`core.onnx_session.OnnxModel`);
-      a missing GPU provider falls back to CPU
-      with a warning (handled in :mod:`core.onnx_session`).
+class FeatureConfig(SessionSettings):
+    """Settings shared by every extractor and matcher; the ONNX ones open their models with the
+    :class:`~anyvisloc_ros.core.onnx_session.SessionSettings` fields.
     * ``max_size``: the longest image side is resized down to this before extraction (None: never).
     * ``top_k``: keypoints kept per image (None: the model's own; 4096 for SIFT and ORB).
     * ``buckets``: canvas sides ONNX inputs are zero-padded up to (memory stays flat, docs/design.md, Matching).
@@ -118,13 +114,8 @@ class FeatureConfig:
       keypoint counts do not grow memory; raise it for providers that keep per-shape state (TensorRT).
     """
 
-    provider: str = 'cpu'
-    threads: int = 0
-    spin: bool = False
-    flush_denormals: bool = True
     max_size: int | None = 1024
     top_k: int | None = None
-    models_dir: str | Path | None = None
     buckets: tuple[int, ...] = DEFAULT_BUCKETS
     min_similarity: float = 0.0
     ratio: float = 0.8
