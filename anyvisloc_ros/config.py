@@ -119,6 +119,10 @@ class LocalizerConfig:
     refine_skip_inliers: int = _f(0, "No refine when the best candidate already has this many PnP inliers (0 = always "
                                   "refine; at 500 it cost sub-metre fixes on the towns, docs/benchmarks.md).",
                                   lo=0, hi=100000)
+    refine_covisible_margin: float = _f(0.0, "Refine with only the keypoints the candidate's pose says are co-visible, "
+                                        "each frame widened by this share of its side (0 = all keypoints).",
+                                        lo=0.0, hi=2.0)
+    refine_union: bool = _f(False, "Solve the refined candidate on its primary inliers and the refine matches together.")
     top_k: int = _f(2048, "Keypoints per image.", lo=64, hi=8192)
     query_max_px: int = _f(640, "Longest side of the rectified query.", lo=128, hi=4096)
     max_gsd_degradation: float = _f(4.0, "Clip the rectified view where the ground resolution is this much worse.",
@@ -196,10 +200,12 @@ PRESETS: dict[str, dict] = {
     'fast': {'localizer': {'extractor': 'xfeat', 'matcher': 'mnn', 'top_k': 2048, 'query_max_px': 640,
                            'top_n': 5, 'shortlist': 100, 'overlap_solve_ratio': 0.8}},
     # The screen covers the whole tile level (up to 2000 tiles): about 1 s more at low altitude.
-    # LighterGlue on MNN's winner of every frame; same-place tiles deferred as in 'fast'
-    # (docs/benchmarks.md, The accurate preset under 600 ms).
+    # LighterGlue on the co-visible keypoints of MNN's winner, every frame, solved together with
+    # MNN's inliers; same-place tiles deferred as in 'fast' (docs/benchmarks.md, The accurate
+    # preset under 600 ms).
     'accurate': {'localizer': {'extractor': 'xfeat', 'matcher': 'mnn', 'refine_matcher': 'lighterglue',
-                               'refine_top': 1, 'top_k': 2048, 'query_max_px': 640,
+                               'refine_top': 1, 'refine_union': True, 'refine_covisible_margin': 0.1,
+                               'top_k': 2048, 'query_max_px': 640,
                                'top_n': 10, 'shortlist': 2000, 'overlap_solve_ratio': 0.8}},
     # LighterGlue on every one of the top-5 candidates: the slow upper bound of 'accurate'.
     'accurate-full': {'localizer': {'extractor': 'xfeat', 'matcher': 'lighterglue', 'top_k': 2048,

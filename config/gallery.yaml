@@ -108,6 +108,10 @@
     localizer.refine_top: 2
     # No refine when the best candidate already has this many PnP inliers; such a fix seldom moves by more than a metre with it (0 = always refine).
     localizer.refine_skip_inliers: 0
+    # Refine with only the keypoints the candidate's pose says are co-visible, each frame widened by this share of its side (0 = all keypoints).
+    localizer.refine_covisible_margin: 0.0
+    # Solve the refined candidate on its primary inliers and the refine matches together.
+    localizer.refine_union: false
     # Keypoints per image.
     localizer.top_k: 2048
     # Longest side of the rectified query.

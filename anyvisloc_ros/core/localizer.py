@@ -17,6 +17,7 @@ from anyvisloc_ros.config import LocalizerConfig
 from anyvisloc_ros.core import attitude_search, gates, pnp, query, screen
 from anyvisloc_ros.core.camera import Camera
 from anyvisloc_ros.core.covariance import fix_covariance, query_gsd_m
+from anyvisloc_ros.core.covisible import covisible
 from anyvisloc_ros.core.features import Extractor, Features, Matcher, match_each, validate_image
 from anyvisloc_ros.core.gallery import Gallery, read_tile
 from anyvisloc_ros.core.gate_inputs import gate_inputs
@@ -364,11 +365,18 @@ class Localizer:
         skip = self.cfg.refine_skip_inliers
         if skip and cands and cands[0].n_inliers >= skip:
             return
+        margin = self.cfg.refine_covisible_margin
         for cand in cands:
             hy = hyps[cand.hypothesis]
-            tf = self._tile_features(cand.tile_id)
-            corr = screen.correspondences(self.refine_matcher.match(hy.feats, tf), hy.feats, hy.view, tf,
-                                          self.gallery.tile_grid(cand.tile_id), self.refmap, self.cfg)
+            feats, tf = hy.feats, self._tile_features(cand.tile_id)
+            grid = self.gallery.tile_grid(cand.tile_id)
+            if margin > 0 and cand.pose is not None:
+                co = covisible(cand.pose, camera, hy.view, feats, tf, grid, self.refmap, margin)
+                feats, tf = feats.subset(co.query_idx), tf.subset(co.tile_idx)
+            corr = screen.correspondences(self.refine_matcher.match(feats, tf), feats, hy.view, tf, grid,
+                                          self.refmap, self.cfg)
+            if self.cfg.refine_union and cand.inlier_uv is not None:
+                corr = screen.merged(corr, cand.inlier_uv, cand.inlier_xyz)
             self._solve_again(cand, corr, camera)
 
     def _solve_again(self, cand: Candidate, corr: Correspondences, camera: Camera) -> None:

@@ -135,3 +135,10 @@ def correspondences(m: Matches, feats: Features, view: QueryView, tile_feats: Fe
     ok = np.isfinite(Z)
     uv = view.to_raw(q_xy[ok])
     return Correspondences(uv, np.concatenate([XY[ok], Z[ok, None]], axis=1), n_matches=len(m), n_agree=agree)
+
+
+def merged(corr: Correspondences, uv: np.ndarray, xyz: np.ndarray) -> Correspondences:
+    """``corr`` with the point pairs (``uv``, ``xyz``) added, each distinct pair once."""
+    both = np.concatenate([np.concatenate([corr.uv, corr.xyz], axis=1), np.concatenate([uv, xyz], axis=1)])
+    both = np.unique(both, axis=0)
+    return Correspondences(both[:, :2], both[:, 2:], n_matches=len(both), n_agree=corr.n_agree)
