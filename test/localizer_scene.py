@@ -14,7 +14,7 @@ from helpers import ThumbnailDescriptor
 
 from anyvisloc_ros.config import build_config
 from anyvisloc_ros.core.camera import Camera, Pose, angle_between_rotations_deg
-from anyvisloc_ros.core.features import FeatureConfig, create_extractor, create_matcher
+from anyvisloc_ros.core.features import FeatureConfig, Features, Matches, create_extractor, create_matcher
 from anyvisloc_ros.core.gallery_build import build_gallery
 from anyvisloc_ros.core.localizer import Frame, Localizer, Prior, Reason, Result, Status
 from anyvisloc_ros.core.refmap import ReferenceMap
@@ -78,6 +78,19 @@ class Scene:
         if self._other is None:
             self._other = make_map(77, 'loc_b')
         return self._other
+
+
+class RecordingMatcher:
+    """A real matcher that keeps the features it was given (what the localizer handed it)."""
+
+    def __init__(self, name: str):
+        self.inner = create_matcher(name, FeatureConfig())
+        self.name = self.inner.name
+        self.calls: list[tuple[Features, Features]] = []
+
+    def match(self, a: Features, b: Features) -> Matches:
+        self.calls.append((a, b))
+        return self.inner.match(a, b)
 
 
 _SHARED: list[Scene] = []

@@ -4,29 +4,15 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from localizer_scene import BASE, CAMERA, VIEWS, Scene, check_fix, prior_for, shared_scene
+from localizer_scene import BASE, CAMERA, VIEWS, RecordingMatcher, Scene, check_fix, prior_for, shared_scene
 
 from anyvisloc_ros.config import ConfigError, build_config
 from anyvisloc_ros.core import query, screen
 from anyvisloc_ros.core.camera import Pose
 from anyvisloc_ros.core.covisible import covisible
-from anyvisloc_ros.core.features import FeatureConfig, Features, Matches, create_matcher
 from anyvisloc_ros.core.localizer import Localizer
 from anyvisloc_ros.core.screen import Correspondences
 from anyvisloc_ros.data.synthetic import render
-
-
-class _Recording:
-    """A real matcher that keeps the features it was given (what the localizer handed it)."""
-
-    def __init__(self, name: str):
-        self.inner = create_matcher(name, FeatureConfig())
-        self.name = self.inner.name
-        self.calls: list[tuple[Features, Features]] = []
-
-    def match(self, a: Features, b: Features) -> Matches:
-        self.calls.append((a, b))
-        return self.inner.match(a, b)
 
 
 @pytest.fixture(scope='module')
@@ -102,7 +88,7 @@ def _localize(scene: Scene, **over):
     pose = scene.pose((x, y), agl, tilt, yaw)
     cfg = build_config({'localizer': {**BASE, 'strategy': 'topn', 'top_n': 3, 'search_radius_m': 150.0,
                                       'refine_top': 1, **over}}).localizer
-    refine = _Recording('ratio')
+    refine = RecordingMatcher('ratio')
     loc = Localizer(scene.refmap, scene.gallery, scene.descriptor, scene.extractor, scene.matcher, cfg,
                     refine_matcher=refine)
     res = loc.localize(scene.frame(pose), prior_for(pose, agl, sigma_m=15.0))

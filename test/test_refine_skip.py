@@ -4,24 +4,10 @@ the leaf says; and the leaf's validation."""
 from __future__ import annotations
 
 import pytest
-from localizer_scene import BASE, VIEWS, Scene, check_fix, prior_for, shared_scene
+from localizer_scene import BASE, RecordingMatcher, Scene, VIEWS, check_fix, prior_for, shared_scene
 
 from anyvisloc_ros.config import PRESETS, Config, ConfigError, build_config, coerce, field_meta
-from anyvisloc_ros.core.features import FeatureConfig, Features, Matches, create_matcher
 from anyvisloc_ros.core.localizer import Localizer
-
-
-class _Recording:
-    """A real matcher that keeps the features it was given (what the localizer handed it)."""
-
-    def __init__(self, name: str):
-        self.inner = create_matcher(name, FeatureConfig())
-        self.name = self.inner.name
-        self.calls: list[tuple[Features, Features]] = []
-
-    def match(self, a: Features, b: Features) -> Matches:
-        self.calls.append((a, b))
-        return self.inner.match(a, b)
 
 
 @pytest.fixture(scope='module')
@@ -34,7 +20,7 @@ def _localize(scene: Scene, refine_skip_inliers: int):
     pose = scene.pose((x, y), agl, tilt, yaw)
     cfg = build_config({'localizer': {**BASE, 'strategy': 'topn', 'top_n': 3, 'search_radius_m': 150.0,
                                       'refine_top': 2, 'refine_skip_inliers': refine_skip_inliers}}).localizer
-    refine = _Recording('ratio')
+    refine = RecordingMatcher('ratio')
     loc = Localizer(scene.refmap, scene.gallery, scene.descriptor, scene.extractor, scene.matcher, cfg,
                     refine_matcher=refine)
     res = loc.localize(scene.frame(pose), prior_for(pose, agl, sigma_m=15.0))
