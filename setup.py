@@ -34,7 +34,7 @@ setup(
     ],
     extras_require={
         # On a machine with a ROS 2 Jazzy install these come from apt; in a venv, from PyPI.
-        'ros': ['ros-jazzy-rclpy[fastrtps]', 'ros-jazzy-common-interfaces'],
+        'ros': ['ros-jazzy-rclpy[fastrtps]', 'ros-jazzy-common-interfaces', 'ros-jazzy-domain-coordinator'],
         'test': ['pytest>=7', 'pytest-timeout>=2', 'hypothesis>=6.100', 'import-linter>=2.1'],
         # Scale-out evaluation on a Ray cluster (optional).
         'scale': ['ray>=2.30'],

@@ -22,6 +22,7 @@ from std_msgs.msg import Header
 
 from anyvisloc_ros import interfaces as itf
 from anyvisloc_ros.nodes import messages
+from anyvisloc_ros.tools.dds_domain import claim_domain
 
 __all__ = ['BIN', 'NodeProc', 'Player', 'keep_logs', 'node_command', 'ros_context', 'ros_env', 'wait_for']
 
@@ -30,12 +31,13 @@ BIN = Path(sys.executable).parent
 _DDS_KEYS = ('ROS_DOMAIN_ID', 'ROS_LOCALHOST_ONLY', 'ROS_AUTOMATIC_DISCOVERY_RANGE')
 
 
-def ros_env(base: int, spread: int = 20) -> dict:
-    """This environment for node processes on DDS domain ``base + pid % spread`` (one apart from
-    other test modules and other runs), discovering over loopback only, logging unbuffered."""
+def ros_env() -> dict:
+    """This environment for node processes on a DDS domain of their own (claimed for this test
+    process, docs/design.md, Replay and evaluation), discovering over loopback only, logging
+    unbuffered."""
     env = dict(os.environ)
     env.pop('ROS_LOCALHOST_ONLY', None)   # deprecated in Jazzy; it would override the discovery range
-    env.update({'ROS_DOMAIN_ID': str(base + os.getpid() % spread), 'ROS_AUTOMATIC_DISCOVERY_RANGE': 'LOCALHOST',
+    env.update({'ROS_DOMAIN_ID': str(claim_domain()), 'ROS_AUTOMATIC_DISCOVERY_RANGE': 'LOCALHOST',
                 'PYTHONUNBUFFERED': '1', 'RCUTILS_LOGGING_BUFFERED_STREAM': '0'})
     return env
 

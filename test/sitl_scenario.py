@@ -95,7 +95,7 @@ def main(result_path: str, workdir: str, sitl_dir: str):
                              '--serial0', 'udpclient:127.0.0.1:14550', '--serial1', 'udpclient:127.0.0.1:14560'],
                             cwd=str(work), stdout=open(work / 'sitl.log', 'w'), stderr=subprocess.STDOUT)
     mon = MavReceiver('udpin:127.0.0.1:14560', source_system=250, source_component=190)
-    env = ros_env(210)
+    env = ros_env()
     os.environ.update({k: env[k] for k in ('ROS_DOMAIN_ID', 'ROS_AUTOMATIC_DISCOVERY_RANGE')})
     os.environ.pop('ROS_LOCALHOST_ONLY', None)
     sift = {'map_path': str(scene), 'gallery.cache_dir': str(work / 'cache'), 'localizer.extractor': 'sift',

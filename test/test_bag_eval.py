@@ -8,7 +8,6 @@ exported ONNX model.
 from __future__ import annotations
 
 import json
-import os
 
 import pytest
 
@@ -25,11 +24,12 @@ def bag_setup(tmp_path_factory):
 
 
 def test_bag_through_the_nodes(bag_setup, monkeypatch):
+    from anyvisloc_ros.tools.dds_domain import claim_domain
     from anyvisloc_ros.tools.dds_eval import evaluate_bag
     from anyvisloc_ros.tools.runner import config_from_args
 
     root, scene, bag, views = bag_setup
-    monkeypatch.setenv('ROS_DOMAIN_ID', str(150 + os.getpid() % 80))
+    monkeypatch.setenv('ROS_DOMAIN_ID', str(claim_domain()))
     cfg = config_from_args('sift', None, ['gallery.altitude_min_m=90', 'gallery.altitude_max_m=150',
                                           f"gallery.cache_dir={root / 'cache'}"])
     out = root / 'report'

@@ -156,7 +156,7 @@ def rig(tmp_path_factory):
     frames = [(render_view(refmap, CAMERA, p).image, itf.camera_R_to_imu(p.R, itf.default_mount(), convergence),
                float(p.C[2])) for p in poses]
     # A domain of its own, apart from test_nodes_dds' 100..199 when both run in one process.
-    env = ros_env(200, 30)
+    env = ros_env()
     try:
         with ros_context(env) as ctx:
             player = FaultPlayer(ctx)

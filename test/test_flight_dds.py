@@ -7,7 +7,6 @@ The IMU carries no heading bias here, so the localizer fixes every frame it sees
 from __future__ import annotations
 
 import json
-import os
 
 import pytest
 from helpers import require_global_descriptor
@@ -20,6 +19,7 @@ rclpy = pytest.importorskip('rclpy', reason='rclpy (ros-jazzy-rclpy) is not inst
 def test_flight_bag_through_the_nodes(tmp_path, monkeypatch, capsys):
     from anyvisloc_ros import cli
     from anyvisloc_ros.data.synthetic.town import TownSpec, generate_town
+    from anyvisloc_ros.tools.dds_domain import claim_domain
 
     require_global_descriptor()
     scene = generate_town(TownSpec(seed=4, size_px=800, gsd=0.5, dsm_gsd=1.0), tmp_path / 'scene')
@@ -29,7 +29,7 @@ def test_flight_bag_through_the_nodes(tmp_path, monkeypatch, capsys):
                      '--altitude-max', '140', '--pitch-min', '70', '--heading-bias', '0', '--heading-walk', '0',
                      '--segments', 'camera_loss@1.5:1', '--quiet']) == 0
     assert cli.main(['replay', str(views), '-o', str(bag), '--no-progress']) == 0
-    monkeypatch.setenv('ROS_DOMAIN_ID', str(150 + (os.getpid() + 7) % 80))
+    monkeypatch.setenv('ROS_DOMAIN_ID', str(claim_domain()))
     capsys.readouterr()
     assert cli.main(['evaluate', '--bag', str(bag), '--preset', 'sift', '--set', 'gallery.altitude_min_m=90',
                      '--set', 'gallery.altitude_max_m=150', '--set', f"gallery.cache_dir={tmp_path / 'cache'}",

@@ -81,7 +81,7 @@ def test_replayed_bag_through_nodes_and_bridge(town, monkeypatch):
     from anyvisloc_ros.tools.evaluate import config_from_args
 
     root, anchor = town['root'], town['anchor']
-    env = ros_env(170)
+    env = ros_env()
     monkeypatch.setenv('ROS_DOMAIN_ID', env['ROS_DOMAIN_ID'])
     monkeypatch.setenv('ROS_AUTOMATIC_DISCOVERY_RANGE', 'LOCALHOST')
     monkeypatch.delenv('ROS_LOCALHOST_ONLY', raising=False)
@@ -180,7 +180,7 @@ def test_localizes_from_autopilot_telemetry(town):
     from anyvisloc_ros.tools import bagio
 
     root, anchor, refmap = town['root'], town['anchor'], town['refmap']
-    env = ros_env(190)
+    env = ros_env()
     frames = [f for f in bagio.iter_frames(town['bag']) if f.gt_pose is not None][:5]
     xmin, ymin, xmax, ymax = refmap.bounds
     convergence = float(anchor.grid_convergence_deg([(xmin + xmax) / 2, (ymin + ymax) / 2]))

@@ -37,7 +37,7 @@ def test_shipped_yaml_applies_under_a_namespace(tmp_path, name):
     marker = f'/nonexistent/{name}_uav1_map'
     params = tmp_path / f'{name}.yaml'
     params.write_text(text.replace("map_path: 'demo/scene'", f"map_path: '{marker}'"))
-    r = subprocess.run(_cmd(f'{name}_node', params), env=ros_env(150, 50), cwd=tmp_path, capture_output=True,
+    r = subprocess.run(_cmd(f'{name}_node', params), env=ros_env(), cwd=tmp_path, capture_output=True,
                        text=True, timeout=120)
     assert r.returncode == 2, r.stdout + r.stderr
     assert marker in r.stdout + r.stderr and "parameter 'map_path'" in r.stdout + r.stderr
@@ -50,7 +50,7 @@ def test_bridge_parameter_read_back_under_a_namespace(tmp_path):
     port = free_udp_port()
     params.write_text(text.replace('satellites_visible: 10', 'satellites_visible: 17')
                       .replace("connection: 'udpout:127.0.0.1:14550'", f"connection: 'udpin:127.0.0.1:{port}'"))
-    env = ros_env(150, 50)
+    env = ros_env()
     proc = subprocess.Popen(_cmd('gps_input_node', params), env=env, cwd=tmp_path, stdout=subprocess.PIPE,
                             stderr=subprocess.STDOUT, text=True)
     try:

@@ -134,7 +134,7 @@ def system(tmp_path_factory):
     # Another town: its views are "outside the map" for the localizer.
     other_map = open_map(generate_town(TownSpec(seed=9, size_px=640, gsd=0.5, dsm_gsd=1.0), tmp / 'other'), 'aerial')
     anchor = GeoAnchor.from_geo_block(read_reference(scene).geo)
-    env = ros_env(100, 100)
+    env = ros_env()
     try:
         with ros_context(env) as ctx:
             tester = _Tester(ctx)

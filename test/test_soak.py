@@ -20,6 +20,7 @@ rclpy = pytest.importorskip('rclpy', reason='rclpy (ros-jazzy-rclpy) is not inst
 
 from helpers import town_bag  # noqa: E402
 from anyvisloc_ros.tools import bench_soak, soak_metrics  # noqa: E402
+from anyvisloc_ros.tools.dds_domain import claim_domain  # noqa: E402
 
 SOAK_S = 60.0
 SAMPLE_S = 5.0
@@ -33,7 +34,7 @@ def soak_run(tmp_path_factory):
     root, scene, bag, views = town_bag(tmp_path_factory.mktemp('soak'))
     cfg = config_from_args('sift', None, ['gallery.altitude_min_m=90', 'gallery.altitude_max_m=150',
                                           f"gallery.cache_dir={root / 'cache'}"])
-    os.environ['ROS_DOMAIN_ID'] = str(180 + os.getpid() % 50)
+    os.environ['ROS_DOMAIN_ID'] = str(claim_domain())
     out = root / 'soak'
     rows = bench_soak.soak(bag, cfg, out, map_path=str(scene), minutes=SOAK_S / 60.0, sample_s=SAMPLE_S,
                            startup_timeout_s=240.0, progress=False)

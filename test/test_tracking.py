@@ -363,7 +363,7 @@ def test_localizer_node_reports_its_track(tmp_path):
     params.write_text(json.dumps({'localizer': {'ros__parameters': {
         'map_path': str(scene), 'diagnostics_period_s': 0.2, 'localizer.tracking.enabled': True,
         'localizer.extractor': 'sift', 'localizer.matcher': 'ratio'}}}))
-    env = ros_env(200, 30)
+    env = ros_env()
     proc = NodeProc('localizer', [sys.executable, '-m', 'anyvisloc_ros.nodes.localizer_node'], params, env, tmp_path)
     seen = []
     try:

@@ -26,6 +26,7 @@ from anyvisloc_ros.core.camera import R_to_attitude
 from anyvisloc_ros.core.geo import GeoAnchor
 from anyvisloc_ros.data.maps import open_map
 from anyvisloc_ros.tools.bagio import pose_stamped_to_pose, read_replay_info
+from anyvisloc_ros.tools.dds_domain import claim_domain
 from anyvisloc_ros.tools.report import SampleRecord, summarize, write_report
 
 __all__ = ['bag_anchor', 'evaluate_bag', 'is_dataset_replay', 'map_from_bag', 'params_file', 'ros_env',
@@ -90,7 +91,8 @@ def ros_env() -> dict:
     """The environment for the nodes: a domain of this process's own, discovery on loopback only
     (also set here, so this process's own rclpy node joins the same domain)."""
     env = dict(os.environ)
-    env.setdefault('ROS_DOMAIN_ID', str(100 + os.getpid() % 100))
+    if 'ROS_DOMAIN_ID' not in env:
+        env['ROS_DOMAIN_ID'] = str(claim_domain())
     env.setdefault('ROS_AUTOMATIC_DISCOVERY_RANGE', 'LOCALHOST')
     os.environ.update({k: env[k] for k in ('ROS_DOMAIN_ID', 'ROS_AUTOMATIC_DISCOVERY_RANGE')})
     return env
