@@ -56,16 +56,16 @@ def test_covisible_keeps_every_true_correspondence(scene, pair):
         co = covisible(p, CAMERA, view, feats, tile, grid, scene.refmap, 0.1)
         kept_q, kept_t = np.isin(true[:, 0], co.query_idx), np.isin(true[:, 1], co.tile_idx)
         assert np.all(kept_q & kept_t), f"{np.sum(~(kept_q & kept_t))} of {len(true)} true matches dropped"
-        assert 0 < co.query_share <= 1 and 0 < co.tile_share <= 1
-        assert co.query_share == pytest.approx(len(co.query_idx) / len(feats))
+        assert 0 < len(co.query_idx) <= len(feats) and 0 < len(co.tile_idx) <= len(tile)
 
 
 def test_covisible_grows_with_the_margin_and_drops_all_far_away(scene, pair):
     view, feats, tile, grid, pose = pair
-    shares = [covisible(pose, CAMERA, view, feats, tile, grid, scene.refmap, m) for m in (0.0, 0.1, 0.5)]
-    for a, b in zip(shares, shares[1:]):
+    cuts = [covisible(pose, CAMERA, view, feats, tile, grid, scene.refmap, m) for m in (0.0, 0.1, 0.5)]
+    for a, b in zip(cuts, cuts[1:]):
         assert set(a.query_idx) <= set(b.query_idx) and set(a.tile_idx) <= set(b.tile_idx)
-    assert shares[0].tile_share < 1.0 or shares[0].query_share < 1.0, "nothing outside either frame: no test"
+    assert len(cuts[0].tile_idx) < len(tile) or len(cuts[0].query_idx) < len(feats), \
+        "nothing outside either frame: no test"
     far = Pose(R=pose.R, C=pose.C + np.array([2000.0, 0.0, 0.0]))
     co = covisible(far, CAMERA, view, feats, tile, grid, scene.refmap, 0.1)
     assert len(co.query_idx) == 0 and len(co.tile_idx) == 0

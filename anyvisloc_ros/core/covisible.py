@@ -22,12 +22,10 @@ __all__ = ['Covisible', 'covisible']
 
 @dataclass(frozen=True)
 class Covisible:
-    """Indices into the view's and the tile's features; the kept share of each."""
+    """Indices into the view's and the tile's features."""
 
     query_idx: np.ndarray
     tile_idx: np.ndarray
-    query_share: float
-    tile_share: float
 
 
 def _inside(xy: np.ndarray, width: float, height: float, margin: float) -> np.ndarray:
@@ -44,7 +42,7 @@ def covisible(pose: Pose, camera: Camera, view: QueryView, feats: Features, tile
     z = refmap.dsm_height(tile_xy)
     finite = np.isfinite(z)
     if not finite.any():            # no height to place the tile at: nothing can be judged
-        return Covisible(np.arange(len(feats)), np.arange(len(tile_feats)), 1.0, 1.0)
+        return Covisible(np.arange(len(feats)), np.arange(len(tile_feats)))
     z0 = float(np.median(z[finite]))
     z = np.where(finite, z, z0)
     uv, in_front = pose.project(np.concatenate([tile_xy, z[:, None]], axis=1), camera)
@@ -58,5 +56,4 @@ def covisible(pose: Pose, camera: Camera, view: QueryView, feats: Features, tile
     px = grid.map_to_pixel(ground)
     rows, cols = grid.shape
     keep_q = down & (t > 0) & np.all(np.isfinite(px), axis=1) & _inside(px, cols, rows, margin * max(rows, cols))
-    q_idx, t_idx = np.flatnonzero(keep_q), np.flatnonzero(keep_t)
-    return Covisible(q_idx, t_idx, len(q_idx) / max(len(feats), 1), len(t_idx) / max(len(tile_feats), 1))
+    return Covisible(np.flatnonzero(keep_q), np.flatnonzero(keep_t))
