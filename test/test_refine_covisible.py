@@ -81,14 +81,31 @@ def test_merged_holds_each_point_pair_once():
     assert got == {tuple(r) for r in np.concatenate([uv, xyz], axis=1)}
     empty = Correspondences(np.zeros((0, 2)), np.zeros((0, 3)), n_matches=0)
     assert len(screen.merged(empty, uv[:3], xyz[:3]).uv) == 3
+    # the same pairs give the same rows in the same order, whichever side they came from
+    b = Correspondences(uv[8:], xyz[8:], n_matches=12)
+    swapped = screen.merged(b, uv[:12], xyz[:12])
+    assert np.array_equal(swapped.uv, m.uv) and np.array_equal(swapped.xyz, m.xyz)
 
 
-def _localize(scene: Scene, **over):
+def test_merged_keeps_the_pose_pairs_repeats_and_all():
+    """SIFT puts several keypoints at one place (one per orientation), so a candidate's inliers can
+    repeat a pair; the union keeps each of them, or the solve would see fewer than the pose had."""
+    rng = np.random.default_rng(4)
+    uv, xyz = rng.uniform(0, 500, (10, 2)), rng.uniform(0, 100, (10, 3))
+    pose_uv, pose_xyz = np.concatenate([uv[:6], uv[:2]]), np.concatenate([xyz[:6], xyz[:2]])   # 2 repeats
+    refine = Correspondences(uv[4:], xyz[4:], n_matches=6)     # 2 pairs shared with the pose's
+    m = screen.merged(refine, pose_uv, pose_xyz)
+    assert len(m.uv) == 8 + 4                                  # all 8 of the pose's, the 4 new ones
+    rows = [tuple(r) for r in np.concatenate([m.uv, m.xyz], axis=1)]
+    assert rows.count(tuple(np.concatenate([uv[0], xyz[0]]))) == 2
+
+
+def _localize(scene: Scene, refine_matcher: str | None = 'ratio', **over):
     x, y, agl, tilt, yaw = VIEWS[2]
     pose = scene.pose((x, y), agl, tilt, yaw)
     cfg = build_config({'localizer': {**BASE, 'strategy': 'topn', 'top_n': 3, 'search_radius_m': 150.0,
                                       'refine_top': 1, **over}}).localizer
-    refine = RecordingMatcher('ratio')
+    refine = RecordingMatcher(refine_matcher) if refine_matcher else None
     loc = Localizer(scene.refmap, scene.gallery, scene.descriptor, scene.extractor, scene.matcher, cfg,
                     refine_matcher=refine)
     res = loc.localize(scene.frame(pose), prior_for(pose, agl, sigma_m=15.0))
@@ -107,10 +124,16 @@ def test_the_refine_matcher_gets_the_covisible_keypoints_and_the_fix_holds(scene
 
 
 def test_the_union_solve_keeps_the_primary_inliers_in_play(scene):
-    res, _ = _localize(scene, refine_union=True)
-    best = max(res.candidates, key=lambda c: c.n_inliers)
+    """With an MNN refine over the ratio test's matches, the winner is solved on both: more support
+    than its primary matches alone, and a solution of its own, not the refine's."""
+    primary, _ = _localize(scene, refine_matcher=None)
+    alone, _ = _localize(scene, refine_matcher='mnn')
+    res, _ = _localize(scene, refine_matcher='mnn', refine_union=True)
+    best, first, refined = (max(r.candidates, key=lambda c: c.n_inliers) for r in (res, primary, alone))
     assert best.n_inliers >= best.primary_inliers > 0
     assert best.n_matches >= best.n_inliers
+    assert best.n_inliers > first.n_inliers
+    assert (best.n_inliers, best.n_matches) != (refined.n_inliers, refined.n_matches)
 
 
 def test_refine_leaves_validation():

@@ -138,7 +138,13 @@ def correspondences(m: Matches, feats: Features, view: QueryView, tile_feats: Fe
 
 
 def merged(corr: Correspondences, uv: np.ndarray, xyz: np.ndarray) -> Correspondences:
-    """``corr`` with the point pairs (``uv``, ``xyz``) added, each distinct pair once."""
-    both = np.concatenate([np.concatenate([corr.uv, corr.xyz], axis=1), np.concatenate([uv, xyz], axis=1)])
-    both = np.unique(both, axis=0)
+    """The point pairs (``uv``, ``xyz``) a candidate's pose rests on, and those of ``corr`` that are
+    not among them.  Every pair of the first stays, repeats included (SIFT's same-place keypoints),
+    so the solve sees a superset of the candidate's inliers; rows in lexicographic order, so the
+    same pairs give the same RANSAC whichever side they came from."""
+    base = np.concatenate([uv, xyz], axis=1)
+    new = np.concatenate([corr.uv, corr.xyz], axis=1)
+    known = {r.tobytes() for r in base}
+    both = np.concatenate([base, new[[r.tobytes() not in known for r in new]]])
+    both = both[np.lexsort(both.T[::-1])]
     return Correspondences(both[:, :2], both[:, 2:], n_matches=len(both), n_agree=corr.n_agree)
