@@ -95,17 +95,17 @@ def _extract(model: osn.OnnxModel, img: np.ndarray) -> dict[str, np.ndarray]:
 
 @pytest.mark.parametrize('name', ['xfeat_2048', 'xfeat_4096', 'aliked_t16', 'aliked_n16rot'])
 def test_extractors_run_on_cpu(specs, name):
-    model = osn.OnnxModel(specs[name], provider='cpu', threads=2)
+    model = osn.OnnxModel(specs[name], osn.SessionSettings(provider='cpu', threads=2))
     _extract(model, textured(256, 320))
 
 
 @pytest.mark.parametrize('spin', [False, True])
 def test_spin_setting_reaches_the_session_and_changes_no_output(specs, spin):
     img = textured(256, 320)
-    model = osn.OnnxModel(specs['xfeat_2048'], threads=2, spin=spin)
+    model = osn.OnnxModel(specs['xfeat_2048'], osn.SessionSettings(threads=2, spin=spin))
     entry = model.session.get_session_options().get_session_config_entry('session.intra_op.allow_spinning')
     assert entry == ('1' if spin else '0')
-    other = osn.OnnxModel(specs['xfeat_2048'], threads=2, spin=not spin)
+    other = osn.OnnxModel(specs['xfeat_2048'], osn.SessionSettings(threads=2, spin=not spin))
     a, b = _extract(model, img), _extract(other, img)
     np.testing.assert_array_equal(a['keypoints'], b['keypoints'])
 
@@ -113,7 +113,7 @@ def test_spin_setting_reaches_the_session_and_changes_no_output(specs, spin):
 def test_flushing_denormals_reaches_the_session_and_changes_no_match(specs):
     """FTZ/DAZ (models.flush_denormals) is a speed setting only: LighterGlue's matches between two
     real XFeat views are the same with it on and off."""
-    ext = osn.OnnxModel(specs['xfeat_2048'], threads=2)
+    ext = osn.OnnxModel(specs['xfeat_2048'], osn.SessionSettings(threads=2))
     img_a, img_b = shifted_pair(256, 320)
     a, b = _extract(ext, img_a), _extract(ext, img_b)
     size = np.array([[320, 256]], np.float32)
@@ -121,7 +121,7 @@ def test_flushing_denormals_reaches_the_session_and_changes_no_match(specs):
             'desc1': b['descriptors'][None], 'size0': size, 'size1': size}
     matches = {}
     for flush in (True, False):
-        glue = osn.OnnxModel(specs['lighterglue'], threads=2, flush_denormals=flush)
+        glue = osn.OnnxModel(specs['lighterglue'], osn.SessionSettings(threads=2, flush_denormals=flush))
         entry = glue.session.get_session_options().get_session_config_entry('session.set_denormal_as_zero')
         assert entry == ('1' if flush else '0')
         s = glue.run(feed)['log_assignment'][0, :-1, :-1]
@@ -142,11 +142,11 @@ def test_a_forked_child_opens_and_runs_its_own_model(specs):
     import os
     spec = specs['effnet_lite0_gem']
     x = np.zeros((1, 3, *spec.input('image').shape[2:]), np.float32)
-    assert osn.OnnxModel(spec, threads=1).run({'image': x})['descriptor'].shape == (1, 1280)
+    assert osn.OnnxModel(spec, osn.SessionSettings(threads=1)).run({'image': x})['descriptor'].shape == (1, 1280)
     pid = os.fork()
     if pid == 0:   # the child reports by exit status only
         try:
-            ok = osn.OnnxModel(spec, threads=1).run({'image': x})['descriptor'].shape == (1, 1280)
+            ok = osn.OnnxModel(spec, osn.SessionSettings(threads=1)).run({'image': x})['descriptor'].shape == (1, 1280)
         finally:
             os._exit(0 if locals().get('ok') else 1)
     deadline = time.monotonic() + 60
@@ -166,13 +166,13 @@ def test_a_forked_child_opens_and_runs_its_own_model(specs):
 def test_matchers_find_the_shift_between_two_views(specs, name):
     """Real extractor + matcher on a shifted copy: mutual matches must carry the shift."""
     spec = specs[name]
-    ext = osn.OnnxModel(specs[spec.matcher_for], threads=2)
+    ext = osn.OnnxModel(specs[spec.matcher_for], osn.SessionSettings(threads=2))
     img_a, img_b = shifted_pair(256, 320)
     a, b = _extract(ext, img_a), _extract(ext, img_b)
     a = {k: v[:768] for k, v in a.items()}
     b = {k: v[:700] for k, v in b.items()}
     size = np.array([[320, 256]], np.float32)
-    la = osn.OnnxModel(spec, threads=2).run({
+    la = osn.OnnxModel(spec, osn.SessionSettings(threads=2)).run({
         'kpts0': a['keypoints'][None], 'kpts1': b['keypoints'][None],
         'desc0': a['descriptors'][None], 'desc1': b['descriptors'][None],
         'size0': size, 'size1': size})['log_assignment']
@@ -187,13 +187,13 @@ def test_matchers_find_the_shift_between_two_views(specs, name):
 
 
 def test_dense_and_global_models_run_on_cpu(specs):
-    dense = osn.OnnxModel(specs['xfeat_dense'], threads=2).run({'image': textured(256, 320)})
+    dense = osn.OnnxModel(specs['xfeat_dense'], osn.SessionSettings(threads=2)).run({'image': textured(256, 320)})
     assert dense['features'].shape == (1, 64, 32, 40) and dense['reliability'].shape == (1, 1, 32, 40)
     np.testing.assert_allclose(np.linalg.norm(dense['features'], axis=1), 1.0, atol=1e-4)
 
     spec = specs['effnet_lite0_gem']
     h, w = spec.preprocess.input_size
-    g = osn.OnnxModel(spec, threads=2)
+    g = osn.OnnxModel(spec, osn.SessionSettings(threads=2))
     mean = np.array(spec.preprocess.mean, np.float32).reshape(1, 3, 1, 1)
     std = np.array(spec.preprocess.std, np.float32).reshape(1, 3, 1, 1)
     img, moved = shifted_pair(h, w, 3, 2)
@@ -207,7 +207,7 @@ def test_dense_and_global_models_run_on_cpu(specs):
 
 
 def test_run_validates_feeds(specs):
-    model = osn.OnnxModel(specs['xfeat_dense'], threads=1)
+    model = osn.OnnxModel(specs['xfeat_dense'], osn.SessionSettings(threads=1))
     img = textured(64, 96)
     with pytest.raises(ValueError, match='float32'):
         model.run({'image': img.astype(np.float64)})
@@ -283,11 +283,11 @@ def test_unavailable_provider_falls_back_to_cpu_with_warning(specs, caplog):
     if 'TensorrtExecutionProvider' in ort.get_available_providers():
         pytest.skip('TensorRT is available here: no fallback to observe')
     with caplog.at_level(logging.WARNING, logger=osn.__name__):
-        model = osn.OnnxModel(specs['xfeat_dense'], provider='tensorrt', threads=1)
+        model = osn.OnnxModel(specs['xfeat_dense'], osn.SessionSettings(provider='tensorrt', threads=1))
     assert model.providers[0] == 'CPUExecutionProvider'
     assert any('falling back' in r.message and r.levelno == logging.WARNING for r in caplog.records)
     with pytest.raises(om.ModelError, match='unknown provider'):
-        osn.OnnxModel(specs['xfeat_dense'], provider='tpu')
+        osn.OnnxModel(specs['xfeat_dense'], osn.SessionSettings(provider='tpu'))
 
 
 # --------------------------------------------------------------------------- idempotence

@@ -91,30 +91,29 @@ os.register_at_fork(after_in_child=_forget_flushing_thread)
 class OnnxModel:
     """One verified onnxruntime session for a manifest entry."""
 
-    def __init__(self, spec: ModelSpec, provider: str = 'cpu', threads: int = 0, spin: bool = False,
-                 flush_denormals: bool = True):
+    def __init__(self, spec: ModelSpec, settings: SessionSettings = SessionSettings()):
         import onnxruntime as ort
         self.spec = spec
         verify_file(spec)
-        providers = resolve_providers(provider, spec.name)
+        providers = resolve_providers(settings.provider, spec.name)
         so = ort.SessionOptions()
-        so.intra_op_num_threads = int(threads)
+        so.intra_op_num_threads = int(settings.threads)
         # Spinning threads hold both cores of a small computer between runs, while the numpy
         # matching that follows each model run needs them (docs/benchmarks.md, Profile of the fast preset).
-        so.add_session_config_entry('session.intra_op.allow_spinning', '1' if spin else '0')
+        so.add_session_config_entry('session.intra_op.allow_spinning', '1' if settings.spin else '0')
         # The attention softmaxes of the LightGlue family underflow into denormal floats, which
         # x86 cores compute through a slow assist path: LighterGlue ran 1.6x faster with them
         # flushed to zero, with the same matches (docs/benchmarks.md, Denormals).
-        so.add_session_config_entry('session.set_denormal_as_zero', '1' if flush_denormals else '0')
+        so.add_session_config_entry('session.set_denormal_as_zero', '1' if settings.flush_denormals else '0')
         # onnxruntime sets those flags on each session's pool threads, but on a calling thread
         # only once per process: on the thread that creates the first session, for good.  The
         # calling thread takes its share of every run, so these sessions run on one thread kept
         # for them (:func:`_flushing_thread`), which also creates that first session
         # (``_create``): the flags reach all of the models' work and never the caller's numpy,
         # OpenCV or pyproj.
-        self._worker = _flushing_thread() if flush_denormals else None
-        # docs/design.md, Measured model facts: the default CPU arena kept a block per new input shape and grew until the
-        # process was killed; without it memory stays flat over varying sizes
+        self._worker = _flushing_thread() if settings.flush_denormals else None
+        # The default CPU arena kept a block per new input shape and grew until the process was
+        # killed; without it memory stays flat over varying sizes (docs/design.md, Measured model facts).
         so.enable_cpu_mem_arena = False
         so.log_severity_level = 3
         options = [provider_options(p, spec.path.parent / 'trt_cache') for p in providers]
@@ -210,5 +209,4 @@ def open_model(name: str, settings: SessionSettings = SessionSettings()) -> Onnx
         where = Path(settings.models_dir) if settings.models_dir is not None else default_models_dir()
         raise ModelError(f'no model {name!r} in {where / MANIFEST_NAME} (has: {", ".join(sorted(specs))}); '
                          f'{FIX_HINT}')
-    return OnnxModel(specs[name], provider=settings.provider, threads=settings.threads, spin=settings.spin,
-                     flush_denormals=settings.flush_denormals)
+    return OnnxModel(specs[name], settings)
