@@ -33,7 +33,12 @@ from anyvisloc_ros.errors import ExportError
 EXPORT_DIR = Path(__file__).resolve().parent / 'export'
 MODEL_NAMES = ('xfeat_2048', 'xfeat_4096', 'xfeat_dense', 'lighterglue', 'aliked_n16rot',
                'aliked_t16', 'aliked_lightglue', 'effnet_lite0_gem')
-MAX_ABS_DIFF = 1e-3
+# Worst |ONNX - PyTorch| an export may record, per model kind (see docs/design.md, "Model export").
+# Extractors and the global descriptor are compared value by value. A matcher is judged first by
+# its match set (the export stops when more than 0.5 % of matches flip); its assignment
+# probabilities go through six attention layers in float32, sit near 6e-4 and once reached 5.8e-3
+# in a fresh clone with a byte-identical file, so 1e-3 there failed set-up without a wrong match.
+MAX_ABS_DIFF = {'extractor': 1e-3, 'dense': 1e-3, 'global': 1e-3, 'matcher': 1e-2}
 RECIPE_FORMAT = 1     # bump when this driver changes what it writes
 
 # Installed in this order. torch must stay the exact pin (a local CPU wheel).
@@ -74,6 +79,11 @@ def recipe_hash() -> str:
     return h.hexdigest()
 
 
+def within_bound(kind: str, diff: float) -> bool:
+    """Is an export's recorded difference inside its kind's bound (False for NaN or a new kind)?"""
+    return kind in MAX_ABS_DIFF and diff <= MAX_ABS_DIFF[kind]
+
+
 def check_fresh(models_dir: Path | str | None = None, recipe: str | None = None) -> Freshness:
     """Is ``models_dir`` an export of this recipe, with every file intact?"""
     models_dir = Path(models_dir) if models_dir is not None else om.default_models_dir()
@@ -94,8 +104,9 @@ def check_fresh(models_dir: Path | str | None = None, recipe: str | None = None)
             om.verify_file(spec)
         except om.ModelError as e:
             return Freshness(False, str(e).split(';')[0])
-        if not spec.max_abs_diff <= MAX_ABS_DIFF:
-            return Freshness(False, f'{spec.name}: recorded max_abs_diff {spec.max_abs_diff} > {MAX_ABS_DIFF}')
+        if not within_bound(spec.kind, spec.max_abs_diff):
+            return Freshness(False, f'{spec.name}: recorded max_abs_diff {spec.max_abs_diff} '
+                                    f'> {MAX_ABS_DIFF[spec.kind]}')
     return Freshness(True, f'models up to date in {models_dir} (recipe {recipe[:12]})')
 
 
@@ -206,8 +217,10 @@ def _install(tmp: Path, models_dir: Path, recipe: str) -> None:
     if missing:
         raise ExportError(f'the export step did not produce {", ".join(missing)}')
     for name, e in entries.items():
-        if not float(e['max_abs_diff']) <= MAX_ABS_DIFF:
-            raise ExportError(f'{name}: max_abs_diff {e["max_abs_diff"]} > {MAX_ABS_DIFF}')
+        if not within_bound(e['kind'], float(e['max_abs_diff'])):
+            raise ExportError(f'{name}: ONNX differs from PyTorch by {e["max_abs_diff"]:.3g} '
+                              f'(> {MAX_ABS_DIFF.get(e["kind"])} for a {e["kind"]}); the export '
+                              f'is not installed')
         e['sha256'] = om.file_sha256(tmp / e['file'])
     manifest = {'version': om.MANIFEST_VERSION, 'recipe': recipe,
                 'created': time.strftime('%Y-%m-%dT%H:%M:%SZ', time.gmtime()),

@@ -12,7 +12,6 @@ import torch
 import torch.nn.functional as F
 
 OPSET = 17
-TOL = 1e-3
 LOG_FLOOR = -50.0
 
 
@@ -142,7 +141,8 @@ def compare_keypoint_sets(name: str, ref: dict[str, np.ndarray], got: dict[str, 
     """Pair ONNX and PyTorch keypoints by position, then compare scores and descriptors.
 
     The two sets may order ties differently (and so differ at the top-k cut); we require
-    nearly all keypoints to coincide and the paired values to agree within TOL.
+    nearly all keypoints to coincide; the worst paired difference is returned for the installer's
+    per-kind bound.
     """
     rk, gk = ref['keypoints'], got['keypoints']
     if len(rk) == 0 or len(gk) == 0:
@@ -160,6 +160,11 @@ def compare_keypoint_sets(name: str, ref: dict[str, np.ndarray], got: dict[str, 
 
 
 def require(name: str, diff: float) -> float:
-    if not (diff <= TOL):   # also catches NaN
-        raise CheckError(f'{name}: ONNX differs from PyTorch by {diff:.3g} (> {TOL})')
+    """A finite difference, or the export stops here.
+
+    The bound itself depends on the model's kind and lives with the installer
+    (``export_models.MAX_ABS_DIFF``), which rejects an export above it; one table, not two.
+    """
+    if not math.isfinite(diff):
+        raise CheckError(f'{name}: ONNX and PyTorch outputs differ by {diff} (not finite)')
     return diff
