@@ -257,10 +257,11 @@ def test_min_inliers_gate(scene, good):
 @pytest.mark.parametrize('factor', [0.5, 1.6])
 def test_altitude_gate(scene, good, factor):
     """A height prior 50 % low or 60 % high: SIFT still matches (scale invariant) and PnP finds
-    the true pose, whose height disagrees with the prior."""
+    the true pose, whose height disagrees with the prior.  The view rectified at half its height
+    keeps 33 distinct inliers, so the inlier minimum is lowered to let the altitude gate speak."""
     frame, pose, _, agl = good
     wrong = Prior(attitude=pose.R, altitude=agl * factor, position=pose.C[:2])
-    res = scene.localizer().localize(frame, wrong)
+    res = scene.localizer(gates={'min_inliers': 25}).localize(frame, wrong)
     no_fix(res, Reason.ALTITUDE_MISMATCH)
     assert res.gates['altitude_error_m'] == pytest.approx(abs(factor - 1.0) * agl, abs=3.0)
 

@@ -10,6 +10,7 @@ from anyvisloc_ros.config import ConfigError, build_config
 from anyvisloc_ros.core import query, screen
 from anyvisloc_ros.core.camera import Pose
 from anyvisloc_ros.core.covisible import covisible
+from anyvisloc_ros.core.features import Features, Matches
 from anyvisloc_ros.core.localizer import Localizer
 from anyvisloc_ros.core.screen import Correspondences
 from anyvisloc_ros.data.synthetic import render
@@ -88,8 +89,9 @@ def test_merged_holds_each_point_pair_once():
 
 
 def test_merged_keeps_the_pose_pairs_repeats_and_all():
-    """SIFT puts several keypoints at one place (one per orientation), so a candidate's inliers can
-    repeat a pair; the union keeps each of them, or the solve would see fewer than the pose had."""
+    """The union never drops one of the pose's pairs, even a repeated one (screen.correspondences
+    keeps each pair once, but a merge must not depend on that), or the solve would see fewer than
+    the pose had."""
     rng = np.random.default_rng(4)
     uv, xyz = rng.uniform(0, 500, (10, 2)), rng.uniform(0, 100, (10, 3))
     pose_uv, pose_xyz = np.concatenate([uv[:6], uv[:2]]), np.concatenate([xyz[:6], xyz[:2]])   # 2 repeats
@@ -100,12 +102,21 @@ def test_merged_keeps_the_pose_pairs_repeats_and_all():
     assert rows.count(tuple(np.concatenate([uv[0], xyz[0]]))) == 2
 
 
-def _localize(scene: Scene, refine_matcher: str | None = 'ratio', **over):
+class EveryOtherMatch(RecordingMatcher):
+    """A refine that finds half of what the real matcher finds: matches of its own that are
+    neither a superset nor a subset of the primary's (as LighterGlue's are of MNN's)."""
+
+    def match(self, a: Features, b: Features) -> Matches:
+        m = super().match(a, b)
+        return Matches(m.idx[::2], m.scores[::2])
+
+
+def _localize(scene: Scene, refine_matcher: str | None = 'ratio', refine_cls=RecordingMatcher, **over):
     x, y, agl, tilt, yaw = VIEWS[2]
     pose = scene.pose((x, y), agl, tilt, yaw)
     cfg = build_config({'localizer': {**BASE, 'strategy': 'topn', 'top_n': 3, 'search_radius_m': 150.0,
                                       'refine_top': 1, **over}}).localizer
-    refine = RecordingMatcher(refine_matcher) if refine_matcher else None
+    refine = refine_cls(refine_matcher) if refine_matcher else None
     loc = Localizer(scene.refmap, scene.gallery, scene.descriptor, scene.extractor, scene.matcher, cfg,
                     refine_matcher=refine)
     res = loc.localize(scene.frame(pose), prior_for(pose, agl, sigma_m=15.0))
@@ -124,11 +135,11 @@ def test_the_refine_matcher_gets_the_covisible_keypoints_and_the_fix_holds(scene
 
 
 def test_the_union_solve_keeps_the_primary_inliers_in_play(scene):
-    """With an MNN refine over the ratio test's matches, the winner is solved on both: more support
-    than its primary matches alone, and a solution of its own, not the refine's."""
+    """With a refine of its own matches over the ratio test's, the winner is solved on both: more
+    support than its primary matches alone, and a solution of its own, not the refine's."""
     primary, _ = _localize(scene, refine_matcher=None)
-    alone, _ = _localize(scene, refine_matcher='mnn')
-    res, _ = _localize(scene, refine_matcher='mnn', refine_union=True)
+    alone, _ = _localize(scene, refine_matcher='mnn', refine_cls=EveryOtherMatch)
+    res, _ = _localize(scene, refine_matcher='mnn', refine_cls=EveryOtherMatch, refine_union=True)
     best, first, refined = (max(r.candidates, key=lambda c: c.n_inliers) for r in (res, primary, alone))
     assert best.n_inliers >= best.primary_inliers > 0
     assert best.n_matches >= best.n_inliers

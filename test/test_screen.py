@@ -128,3 +128,36 @@ def test_defer_same_place_keeps_one_per_place_unless_close_in_agreement():
     assert screen.defer_same_place([0, 3, 1, 2, 4], ranked, agree, g, 0.0) == ([0, 3, 1, 2, 4], [])
     # a deferred tile does not defer others: only those kept now count
     assert screen.defer_same_place([0, 2, 1], ranked, np.array([100, 60, 70, 0, 0]), g, 0.8) == ([0], [2, 1])
+
+
+def test_each_matched_point_pair_counts_once():
+    """OpenCV SIFT puts one keypoint per dominant orientation, so a place can match the same tile
+    point twice; the correspondences, and the match count the gates read, hold each pair once."""
+    from anyvisloc_ros.core.features import FeatureConfig, create_extractor, create_matcher
+    from anyvisloc_ros.tools.benchkit import procedural_texture
+    texture = procedural_texture(TILE_PX + 40, TILE_PX + 40, seed=3)
+    sift = create_extractor('sift', FeatureConfig(max_size=None, top_k=4096))
+    fq, ft = sift.extract(texture[:TILE_PX, :TILE_PX]), sift.extract(texture[17:TILE_PX + 17, 23:TILE_PX + 23])
+    m = create_matcher('ratio', FeatureConfig()).match(fq, ft)
+    raw = np.concatenate(m.points(fq, ft), axis=1)
+    distinct = np.unique(raw, axis=0)
+    assert len(distinct) < len(raw)                   # the repeats this guards against are real
+    refmap = ReferenceMap.from_arrays(np.full((400, 400, 3), 90, np.uint8), np.full((200, 200), 30.0, np.float32),
+                                      0.5, 1.0)
+    view = QueryView(image=np.zeros((TILE_PX, TILE_PX, 3), np.uint8), mask=np.ones((TILE_PX, TILE_PX), bool),
+                     gsd=0.5, origin_xy=np.zeros(2), kind='baseline', camera=Camera.from_fov(640, 480, 60.0),
+                     R_wc=None, height=100.0, affine=np.array([[1.0, 0.0, 0.0], [0.0, 1.0, 0.0]]))
+    c = screen.correspondences(m, fq, view, ft, GRID, refmap, LocalizerConfig(verify_2d=False))
+    rows = np.concatenate([c.uv, c.xyz], axis=1)
+    assert c.n_matches == len(distinct) == len(rows) == len(np.unique(rows, axis=0))
+    # in first-seen order, so a learned extractor's rows (never repeated) are untouched
+    q_xy, t_xy = screen.distinct_pairs(*m.points(fq, ft))
+    first = sorted(np.unique(raw, axis=0, return_index=True)[1])
+    np.testing.assert_array_equal(np.concatenate([q_xy, t_xy], axis=1), raw[first])
+    fx = _features(*_unique_pair())
+    assert screen.distinct_pairs(fx.keypoints, fx.keypoints)[0] is fx.keypoints
+
+
+def _unique_pair():
+    rng = np.random.default_rng(9)
+    return rng.uniform(0, TILE_PX, (50, 2)), rng.normal(size=(50, 64)).astype(np.float32)

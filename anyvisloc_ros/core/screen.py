@@ -24,8 +24,8 @@ from anyvisloc_ros.core.refmap import RasterGrid, ReferenceMap
 @dataclass(frozen=True)
 class Correspondences:
     """A query view matched to one map image: raw-pixel points ``uv`` (N, 2) and their map points
-    ``xyz`` (N, 3); ``n_matches`` before the 2D check and the DSM lookup; ``n_agree`` the matches
-    agreeing on one 2D similarity (-1: not checked)."""
+    ``xyz`` (N, 3); ``n_matches`` the distinct point pairs matched, before the 2D check and the DSM
+    lookup; ``n_agree`` the matches agreeing on one 2D similarity (-1: not checked)."""
 
     uv: np.ndarray
     xyz: np.ndarray
@@ -126,22 +126,39 @@ def correspondences(m: Matches, feats: Features, view: QueryView, tile_feats: Fe
     none = (np.zeros((0, 2)), np.zeros((0, 3)))
     if len(m) == 0:
         return Correspondences(*none, n_matches=0)
-    q_xy, t_xy = m.points(feats, tile_feats)
+    q_xy, t_xy = distinct_pairs(*m.points(feats, tile_feats))
     agree = agreement_2d(q_xy, t_xy, grid.shape[0]) if checks_2d(cfg) else -1
     if agree >= 0 and agree < min_agreement(cfg):
-        return Correspondences(*none, n_matches=len(m), n_agree=agree)
+        return Correspondences(*none, n_matches=len(q_xy), n_agree=agree)
     XY = grid.pixel_to_map(t_xy.astype(np.float64))
     Z = refmap.dsm_height(XY)
     ok = np.isfinite(Z)
     uv = view.to_raw(q_xy[ok])
-    return Correspondences(uv, np.concatenate([XY[ok], Z[ok, None]], axis=1), n_matches=len(m), n_agree=agree)
+    return Correspondences(uv, np.concatenate([XY[ok], Z[ok, None]], axis=1), n_matches=len(q_xy),
+                           n_agree=agree)
+
+
+def distinct_pairs(q_xy: np.ndarray, t_xy: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Each matched point pair once, in first-seen order.
+
+    SIFT gives one keypoint per dominant orientation, so a quarter to a third of its keypoints
+    share a place with another (docs/design.md, Matching); two of them matched to the same tile
+    point are one piece of evidence, and counted twice they would inflate every inlier count the
+    gates compare.  Learned extractors place no two keypoints alike, so this keeps all their rows."""
+    rows = np.concatenate([q_xy, t_xy], axis=1)
+    _, first = np.unique(rows, axis=0, return_index=True)
+    if len(first) == len(rows):
+        return q_xy, t_xy
+    keep = np.sort(first)
+    return q_xy[keep], t_xy[keep]
 
 
 def merged(corr: Correspondences, uv: np.ndarray, xyz: np.ndarray) -> Correspondences:
     """The point pairs (``uv``, ``xyz``) a candidate's pose rests on, and those of ``corr`` that are
-    not among them.  Every pair of the first stays, repeats included (SIFT's same-place keypoints),
-    so the solve sees a superset of the candidate's inliers; rows in lexicographic order, so the
-    same pairs give the same RANSAC whichever side they came from."""
+    not among them.  Every pair of the first stays, repeats included (none come from
+    :func:`correspondences`, which keeps each pair once), so the solve sees a superset of the
+    candidate's inliers; rows in lexicographic order, so the same pairs give the same RANSAC
+    whichever side they came from."""
     base = np.concatenate([uv, xyz], axis=1)
     new = np.concatenate([corr.uv, corr.xyz], axis=1)
     known = {r.tobytes() for r in base}
