@@ -1,6 +1,6 @@
 # gps_input bridge parameters (ros2 run anyvisloc_ros gps_input --ros-args --params-file config/gps_input.yaml).
 #
-# The localizer's ~/fix -> MAVLink GPS_INPUT; with publish_telemetry, the autopilot's ATTITUDE and
+# The localizer's ~/fix -> MAVLink GPS_INPUT (ArduPilot) or GLOBAL_POSITION_SENSOR (PX4); with publish_telemetry, the autopilot's ATTITUDE and
 # GLOBAL_POSITION_INT -> the localizer's /imu/data and /altitude.  README "Feeding the flight
 # controller" says which autopilot parameters go with it.  Every key is a declared ROS parameter.
 
@@ -17,10 +17,16 @@
     source_system: 1
     # Our MAVLink component id (191 = MAV_COMP_ID_ONBOARD_COMPUTER).
     source_component: 191
+    # What carries the fix: 'gps_input' (GPS_INPUT: ArduPilot's GPS_TYPE 14) or 'global_position_sensor'
+    # (GLOBAL_POSITION_SENSOR: PX4's auxiliary global position, EKF2_AGP*; a NO_FIX is never sent,
+    # whatever no_fix says, as PX4 reads no health flag). One of: gps_input, global_position_sensor.
+    message: 'gps_input'
+    # GLOBAL_POSITION_SENSOR id: the autopilot's EKF2_AGP0_ID.
+    sensor_id: 1
     # On a NO_FIX send GPS_INPUT with fix_type 0 ('send': the autopilot sees the GPS lose its fix at
     # once) or nothing ('skip': it times the GPS out). One of: send, skip.
     no_fix: 'send'
-    # satellites_visible of a FIX (ArduPilot and PX4 check it).
+    # satellites_visible of a GPS_INPUT FIX (ArduPilot checks it).
     satellites_visible: 10
     # GPS_INPUT gps_id (0 = the first GPS).
     gps_id: 0
@@ -33,7 +39,7 @@
     # widened).
     geoid_undulation: .nan
     # nav_msgs/Odometry whose twist gives GPS_INPUT velocity ('' = none: velocity flagged ignored).
-    # Its world frame must be true-north ENU.
+    # Its world frame must be true-north ENU.  GLOBAL_POSITION_SENSOR has no velocity.
     velocity_topic: ''
     # Odometry older than this (to the fix stamp) is not used.
     velocity_max_age_s: 0.5

@@ -5,6 +5,7 @@
     ros2 launch anyvisloc_ros anyvisloc.launch.py map_path:=/data/town models_dir:=/data/models
     ros2 launch anyvisloc_ros anyvisloc.launch.py namespace:=uav1 use_sim_time:=true \\
         gps_input:=true connection:=/dev/ttyACM0 publish_telemetry:=true
+    ros2 launch anyvisloc_ros anyvisloc.launch.py gps_input:=true message:=global_position_sensor   # PX4
 
 ``map_path`` / ``models_dir`` override the params files only when given.  The params files' root
 keys are ``/**/<node>``, so they apply under any namespace.  ``camera_tf:=true`` publishes
@@ -45,6 +46,8 @@ def _nodes(context):
                   in ('true', '1')}
         if arg('connection'):
             bridge['connection'] = arg('connection')
+        if arg('message'):
+            bridge['message'] = arg('message')
         actions.append(Node(package='anyvisloc_ros', executable='gps_input', name='gps_input', namespace=namespace,
                             parameters=[arg('gps_input_params'), bridge], output='screen', emulate_tty=True))
     if arg('camera_tf').lower() in ('true', '1'):
@@ -70,6 +73,8 @@ def generate_launch_description():
         ('use_sim_time', 'false', 'Use /clock (bag playback with --clock).'),
         ('gps_input', 'false', 'Also start the gps_input MAVLink bridge.'),
         ('connection', '', "pymavlink connection string for the bridge ('' = gps_input.yaml's)."),
+        ('message', '', "The bridge's message: gps_input (ArduPilot) or global_position_sensor (PX4) "
+                        "('' = gps_input.yaml's)."),
         ('publish_telemetry', 'false', "The bridge publishes the autopilot's attitude and altitude."),
         ('camera_tf', 'true', 'Publish the static transform base_frame -> fix_frame_id.'),
         ('base_frame', 'base_link', 'Parent frame of the camera transform (the Imu frame).'),

@@ -156,7 +156,7 @@ def test_link_survives_garbage_loss_and_decodes_gps_input():
         _wait(lambda: any(m.get_type() == 'ATTITUDE' for m in got), 5, 'the ATTITUDE after garbage')
         assert link.status().bad_data >= 1 and any('garbage' in t for _, t in logs)
         fix = Fix(stamp_s=1700000000.0, ok=True, latitude=47.5, longitude=14.25, altitude=600.0, covariance_enu=COV)
-        assert link.send_gps_input(fix_to_gps_input(fix, GpsInputOptions(), MSL_47))
+        assert link.send(fix_to_gps_input(fix, GpsInputOptions(), MSL_47))
         m = autopilot.recv_match(type='GPS_INPUT', blocking=True, timeout=5)
         assert m.lat == 475000000 and m.lon == 142500000 and m.fix_type == 3
         # No heartbeat any more: lost, with a log line; a heartbeat again: back.
@@ -169,7 +169,7 @@ def test_link_survives_garbage_loss_and_decodes_gps_input():
         link.close()
         autopilot.close()
     assert link.status().state == 'closed'
-    assert not link.send_gps_input(fix_to_gps_input(Fix(stamp_s=1700000000.0, ok=False), GpsInputOptions(), MSL_47))
+    assert not link.send(fix_to_gps_input(Fix(stamp_s=1700000000.0, ok=False), GpsInputOptions(), MSL_47))
 
 
 def test_link_reports_an_unopenable_device_and_keeps_trying():

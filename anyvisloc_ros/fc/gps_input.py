@@ -1,7 +1,7 @@
 """A localizer fix -> the field values of MAVLink ``GPS_INPUT`` (ROS-free).
 
-What ArduPilot (``AP_GPS_MAV``) and PX4 read from it, and the parameters each needs, are in the
-README ("Feeding the flight controller").  The rules here:
+What ArduPilot (``AP_GPS_MAV``) reads from it, and the parameters it needs, are in the README
+("Feeding the flight controller"); PX4 has no GPS_INPUT handler (fc/global_position.py).  The rules here:
 
 * ``time_usec`` is the image stamp (Unix epoch, us); ``time_week`` / ``time_week_ms`` are the same
   instant in GPS time (GPS = UTC + leap seconds; ArduPilot uses them for its jitter correction).
@@ -89,7 +89,7 @@ class Velocity:
 
 @dataclass(frozen=True)
 class GpsInputOptions:
-    satellites_visible: int = 10   # ArduPilot and PX4 check it (e.g. >= 6 to arm)
+    satellites_visible: int = 10   # ArduPilot checks it (e.g. >= 6 to arm)
     gps_id: int = 0
     uere_m: float = 5.0            # 1-sigma per unit DOP: hdop = horiz_accuracy / uere_m
     no_fix: str = 'send'           # 'send': fix_type 0; 'skip': no message
@@ -119,12 +119,18 @@ class GpsInputFields:
     satellites_visible: int
     yaw: int = 0
 
+    @property
+    def is_fix(self) -> bool:
+        return self.fix_type >= 3
+
     def send(self, mav) -> None:
         """Send on a pymavlink ``MAVLink`` object (``connection.mav``)."""
         mav.gps_input_send(**asdict(self))
 
 
-def _accuracies(fix: Fix, msl: MslModel) -> tuple[float, float]:
+def accuracies(fix: Fix, msl: MslModel) -> tuple[float, float]:
+    """(horizontal, vertical) 1-sigma in metres: the largest of the horizontal covariance's axes,
+    and the vertical one widened by the MSL model's own uncertainty."""
     cov = np.asarray(fix.covariance_enu, dtype=np.float64)
     if cov.size != 9 or not np.all(np.isfinite(cov)):
         raise GpsInputError(f"position_covariance must be 9 finite values, got {list(fix.covariance_enu)}")
@@ -135,6 +141,15 @@ def _accuracies(fix: Fix, msl: MslModel) -> tuple[float, float]:
     if lam <= 0.0 or var_u <= 0.0:
         raise GpsInputError(f"position_covariance must be positive, got diag {np.diag(cov).tolist()}")
     return math.sqrt(lam), math.sqrt(var_u)
+
+
+def check_position(fix: Fix) -> None:
+    """Raise :class:`GpsInputError` naming the field unless the FIX's position is finite and in range."""
+    for name in ('latitude', 'longitude', 'altitude'):
+        if not math.isfinite(getattr(fix, name)):
+            raise GpsInputError(f"{name} of a FIX must be finite, got {getattr(fix, name)!r}")
+    if not (-90.0 <= fix.latitude <= 90.0 and -180.0 <= fix.longitude <= 180.0):
+        raise GpsInputError(f"latitude/longitude {fix.latitude}, {fix.longitude} are out of range")
 
 
 def fix_to_gps_input(fix: Fix, options: GpsInputOptions, msl: MslModel,
@@ -151,12 +166,8 @@ def fix_to_gps_input(fix: Fix, options: GpsInputOptions, msl: MslModel,
                               time_week_ms=week_ms, time_week=week, fix_type=0, lat=0, lon=0, alt=0.0,
                               hdop=0.0, vdop=0.0, vn=0.0, ve=0.0, vd=0.0, speed_accuracy=0.0,
                               horiz_accuracy=0.0, vert_accuracy=0.0, satellites_visible=0)
-    for name in ('latitude', 'longitude', 'altitude'):
-        if not math.isfinite(getattr(fix, name)):
-            raise GpsInputError(f"{name} of a FIX must be finite, got {getattr(fix, name)!r}")
-    if not (-90.0 <= fix.latitude <= 90.0 and -180.0 <= fix.longitude <= 180.0):
-        raise GpsInputError(f"latitude/longitude {fix.latitude}, {fix.longitude} are out of range")
-    h_acc, v_acc = _accuracies(fix, msl)
+    check_position(fix)
+    h_acc, v_acc = accuracies(fix, msl)
     ignore = IGNORE_VELOCITY
     vn = ve = vd = s_acc = 0.0
     if velocity is not None:

@@ -20,6 +20,7 @@ from dataclasses import dataclass
 os.environ.setdefault('MAVLINK20', '1')
 from pymavlink import mavutil  # noqa: E402
 
+from anyvisloc_ros.fc.global_position import GlobalPositionFields  # noqa: E402
 from anyvisloc_ros.fc.gps_input import GpsInputFields  # noqa: E402
 
 if mavutil.mavlink.WIRE_PROTOCOL_VERSION != '2.0':   # mavutil was imported before us without it
@@ -84,8 +85,9 @@ class MavLink:
             s.heartbeat_age_s = time.monotonic() - self._last_hb
         return s
 
-    def send_gps_input(self, fields: GpsInputFields) -> bool:
-        """Send one GPS_INPUT; False (and no exception) when there is no connection."""
+    def send(self, fields: GpsInputFields | GlobalPositionFields) -> bool:
+        """Send one message (its fields' own ``send``); False (and no exception) when there is no
+        connection."""
         return self._write(lambda mav: fields.send(mav))
 
     # -- internals ----------------------------------------------------------------------------

@@ -1,10 +1,11 @@
-"""gps_input bridge: the localizer's ``~/fix`` -> MAVLink GPS_INPUT; optionally the autopilot's
-ATTITUDE / GLOBAL_POSITION_INT -> ``/imu/data`` and ``/altitude`` for the localizer.
+"""gps_input bridge: the localizer's ``~/fix`` -> MAVLink GPS_INPUT (ArduPilot) or
+GLOBAL_POSITION_SENSOR (PX4, ``message``); optionally the autopilot's ATTITUDE /
+GLOBAL_POSITION_INT -> ``/imu/data`` and ``/altitude`` for the localizer.
 
 A thin adapter over :mod:`anyvisloc_ros.fc`: the callbacks convert ROS messages to the fc
 dataclasses and back, the :class:`~anyvisloc_ros.fc.MavLink` thread owns the connection.  A fix
 the bridge cannot convert (NaN fields, no covariance) is logged and sent as ``fix_type`` 0 (or
-not at all): never as a 3D fix.  ``/diagnostics`` carries the link state.
+not at all; never anything for PX4, which ignores the unhealthy flag): never as a 3D fix.  ``/diagnostics`` carries the link state.
 """
 from __future__ import annotations
 
@@ -25,7 +26,8 @@ from anyvisloc_ros import interfaces as itf
 from anyvisloc_ros.config import ConfigError
 from anyvisloc_ros.core.vertical import GeoidError, MslModel
 from anyvisloc_ros.fc import (AltitudeReference, Fix, GpsInputError, GpsInputOptions, LinkOptions, MavLink,
-                              TelemetryError, Velocity, attitude_quaternion_xyzw, fix_to_gps_input)
+                              TelemetryError, Velocity, attitude_quaternion_xyzw, fix_to_global_position,
+                              fix_to_gps_input)
 from anyvisloc_ros.codec import stamp_to_sec
 from anyvisloc_ros.nodes.gallery_node import run
 from anyvisloc_ros.nodes.params import NodeParam, declare_own, read_own
@@ -39,9 +41,14 @@ GPS_INPUT_PARAMS = [
               lo=1, hi=255),
     NodeParam('source_component', 191, "Our MAVLink component id (191 = MAV_COMP_ID_ONBOARD_COMPUTER).",
               lo=1, hi=255),
+    NodeParam('message', 'gps_input', "What carries the fix: 'gps_input' (GPS_INPUT: ArduPilot's GPS_TYPE 14) or "
+              "'global_position_sensor' (GLOBAL_POSITION_SENSOR: PX4's auxiliary global position, EKF2_AGP*; a "
+              "NO_FIX is never sent, whatever no_fix says, as PX4 reads no health flag).",
+              choices=('gps_input', 'global_position_sensor')),
+    NodeParam('sensor_id', 1, "GLOBAL_POSITION_SENSOR id: the autopilot's EKF2_AGP0_ID.", lo=0, hi=255),
     NodeParam('no_fix', 'send', "On a NO_FIX send GPS_INPUT with fix_type 0 ('send': the autopilot sees the "
               "GPS lose its fix at once) or nothing ('skip': it times the GPS out).", choices=('send', 'skip')),
-    NodeParam('satellites_visible', 10, "satellites_visible of a FIX (ArduPilot and PX4 check it).", lo=0, hi=255),
+    NodeParam('satellites_visible', 10, "satellites_visible of a GPS_INPUT FIX (ArduPilot checks it).", lo=0, hi=255),
     NodeParam('gps_id', 0, "GPS_INPUT gps_id (0 = the first GPS).", lo=0, hi=255),
     NodeParam('uere_m', 5.0, "Metres of 1-sigma per unit DOP: hdop = horiz_accuracy / uere_m (so DOP checks "
               "agree with the accuracies).", lo=0.01),
@@ -49,7 +56,7 @@ GPS_INPUT_PARAMS = [
     NodeParam('geoid_undulation', float('nan'), "Geoid height N used for MSL without a grid (NaN = none: MSL = "
               "ellipsoidal height, vert_accuracy widened).", allow_nan=True, lo=-120.0, hi=120.0),
     NodeParam('velocity_topic', '', "nav_msgs/Odometry whose twist gives GPS_INPUT velocity ('' = none: velocity "
-              "flagged ignored).  Its world frame must be true-north ENU."),
+              "flagged ignored).  Its world frame must be true-north ENU.  GLOBAL_POSITION_SENSOR has no velocity."),
     NodeParam('velocity_max_age_s', 0.5, "Odometry older than this (to the fix stamp) is not used.", lo=0.0),
     NodeParam('publish_telemetry', False, "Publish the autopilot's ATTITUDE as Imu and GLOBAL_POSITION_INT as "
               "the localizer's altitude."),
@@ -131,7 +138,8 @@ class GpsInputNode(Node):
                            stream_rate_hz=self.p['stream_rate_hz'] if self.p['publish_telemetry'] else 0.0)
         self.link = MavLink(self.p['connection'], self._on_mavlink, self._log_link, opts)
         self.link.start()
-        self.get_logger().info(f"gps_input: {self.p['fix_topic']} -> GPS_INPUT on {self.p['connection']}"
+        self.get_logger().info(f"gps_input: {self.p['fix_topic']} -> {self.p['message'].upper()} on "
+                               f"{self.p['connection']}"
                                + (f"; telemetry -> {self.p['imu_topic']}, {self.p['altitude_topic']}"
                                   if self.p['publish_telemetry'] else ''))
 
@@ -166,25 +174,31 @@ class GpsInputNode(Node):
                 self.p['velocity_max_age_s']:
             velocity = self._velocity[1]
         try:
-            fields = fix_to_gps_input(navsatfix_to_fix(msg), self.options, self.msl, velocity)
+            fields = self._fields(navsatfix_to_fix(msg), velocity)
         except GpsInputError as e:
             self._count('bad_fixes')
             self._warn_throttled('bad_fix', f"{e}; sent as no fix")
             try:
-                fields = fix_to_gps_input(Fix(stamp_s=stamp_to_sec(msg.header.stamp), ok=False), self.options,
-                                          self.msl)
+                fields = self._fields(Fix(stamp_s=stamp_to_sec(msg.header.stamp), ok=False), None)
             except GpsInputError as e2:
                 self._warn_throttled('bad_stamp', str(e2))
                 return
         if fields is None:
             self._count('no_fix_skipped')
             return
-        if not self.link.send_gps_input(fields):
+        if not self.link.send(fields):
             self._count('not_sent')
-            self._warn_throttled('not_sent', "GPS_INPUT not sent: no MAVLink connection "
+            self._warn_throttled('not_sent', f"{self.p['message'].upper()} not sent: no MAVLink connection "
                                              f"({self.link.status().last_error})")
             return
-        self._count('fixes_sent' if fields.fix_type == 3 else 'no_fix_sent')
+        self._count('fixes_sent' if fields.is_fix else 'no_fix_sent')
+
+    def _fields(self, fix: Fix, velocity: Velocity | None):
+        if self.p['message'] == 'global_position_sensor':
+            now_s = self.get_clock().now().nanoseconds * 1e-9     # the stamps' clock (sim time too)
+            return fix_to_global_position(fix, self.p['sensor_id'], self.msl, now_s,
+                                          self.link.status().autopilot_system)
+        return fix_to_gps_input(fix, self.options, self.msl, velocity)
 
     # -- telemetry -> localizer inputs -------------------------------------------------------------
     def _on_mavlink(self, msg):
