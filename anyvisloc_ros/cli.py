@@ -18,6 +18,7 @@ COMMANDS = {
     'evaluate': ('anyvisloc_ros.tools.evaluate', 'localize every sample and score it'),
     'sweep': ('anyvisloc_ros.tools.sweep', 'run a grid of config overrides over the same samples, one table'),
     'calibrate': ('anyvisloc_ros.tools.calibrate', 'refit a covariance-model term on an evaluation run'),
+    'gallery-cache': ('anyvisloc_ros.tools.gallery_cache', "list a map's gallery caches; prune those nothing can use"),
     'bench': ('anyvisloc_ros.tools.bench', 'benchmarks (models, localizer, prior noise)'),
     'demo': ('anyvisloc_ros.tools.demo', 'run the main job on the embedded demo scene'),
 }

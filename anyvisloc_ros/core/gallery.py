@@ -273,9 +273,14 @@ def read_tile(refmap: ReferenceMap, centre, level: TileLevel) -> np.ndarray:
     return img
 
 
+def cache_glob(refmap: ReferenceMap) -> str:
+    """The file names of every cache of this map and mode, whatever their key."""
+    return f"gallery_{refmap.name}_{refmap.mode}_*.npz"
+
+
 def default_cache_path(refmap: ReferenceMap, cfg: GalleryConfig, key: GalleryKey) -> Path:
     """``cache_dir`` if set; else ``<map folder>/.anyvisloc_cache`` when writable; else the user cache."""
-    name = f"gallery_{refmap.name}_{refmap.mode}_{hashlib.sha256(key.to_json().encode()).hexdigest()[:12]}.npz"
+    name = cache_glob(refmap).replace('*', hashlib.sha256(key.to_json().encode()).hexdigest()[:12])
     if cfg.cache_dir:
         return Path(cfg.cache_dir) / name
     src = getattr(refmap, 'ortho_path', None)

@@ -10,13 +10,14 @@ from pathlib import Path
 import numpy as np
 
 from anyvisloc_ros.config import GalleryConfig
-from anyvisloc_ros.core.gallery import (CACHE_VERSION, Gallery, GalleryKey, TileLevel, default_cache_path,
-                                        levels_array, plan_levels, read_tile, tile_centres, tiling_hash)
+from anyvisloc_ros.core.gallery import (CACHE_VERSION, Gallery, GalleryKey, TileLevel, cache_glob,
+                                        default_cache_path, levels_array, plan_levels, read_tile, tile_centres,
+                                        tiling_hash)
 from anyvisloc_ros.core.gallery_chunks import CHUNK_TILES, ChunkArrays, PartialBuild, build_lock
 from anyvisloc_ros.core.refmap import ReferenceMap
 from anyvisloc_ros.errors import GalleryCacheError
 
-__all__ = ['build_gallery']
+__all__ = ['build_gallery', 'cache_plan']
 
 log = logging.getLogger(__name__)
 
@@ -59,10 +60,8 @@ def build_gallery(refmap: ReferenceMap, cfg: GalleryConfig, descriptor, extracto
     """
     levels = plan_levels(refmap, cfg)
     want_features = bool(cfg.cache_local_features and extractor is not None)
-    key = GalleryKey(version=CACHE_VERSION, map_hash=refmap.content_hash(), descriptor_id=descriptor.model_id,
-                     extractor_id=_extractor_id(extractor) if want_features else '',
-                     tiling=tiling_hash(cfg, levels))
-    path = Path(cache_path) if cache_path else default_cache_path(refmap, cfg, key)
+    key, default = cache_plan(refmap, cfg, descriptor, extractor)
+    path = Path(cache_path) if cache_path else default
     g = _load_cached(path, key, descriptor)
     if g is not None:
         return g
@@ -71,6 +70,15 @@ def build_gallery(refmap: ReferenceMap, cfg: GalleryConfig, descriptor, extracto
         g = _load_cached(path, key, descriptor, quiet=True)
         return g if g is not None else _build(refmap, cfg, levels, key, path, descriptor, extractor, want_features,
                                               progress, batch, chunk_tiles)
+
+
+def cache_plan(refmap: ReferenceMap, cfg: GalleryConfig, descriptor, extractor=None) -> tuple[GalleryKey, Path]:
+    """The key of this map's gallery under this configuration, and where its cache file goes."""
+    want_features = bool(cfg.cache_local_features and extractor is not None)
+    key = GalleryKey(version=CACHE_VERSION, map_hash=refmap.content_hash(), descriptor_id=descriptor.model_id,
+                     extractor_id=_extractor_id(extractor) if want_features else '',
+                     tiling=tiling_hash(cfg, plan_levels(refmap, cfg)))
+    return key, default_cache_path(refmap, cfg, key)
 
 
 def _load_cached(path: Path, key: GalleryKey, descriptor, quiet: bool = False) -> Gallery | None:
@@ -128,13 +136,14 @@ def _build(refmap, cfg: GalleryConfig, levels, key: GalleryKey, path: Path, desc
 
 def _tell_other_caches(path: Path, refmap) -> None:
     """Caches are named by their key, so a new model, tiling or map leaves the old file beside
-    the new one (a city's is gigabytes). Nothing is deleted (another configuration may use it);
-    the log names them."""
-    others = sorted(p for p in path.parent.glob(f"gallery_{refmap.name}_{refmap.mode}_*.npz") if p != path)
+    the new one (a city's is gigabytes). A build deletes nothing (another configuration may use
+    it); the log names them and the command that prunes those nothing can use."""
+    others = sorted(p for p in path.parent.glob(cache_glob(refmap)) if p != path)
     if others:
         mib = sum(p.stat().st_size for p in others) / 2 ** 20
         log.warning("other gallery caches of %s/%s in %s, not used by this configuration: %s (%.0f MiB); "
-                    "delete those no configuration uses", refmap.name, refmap.mode, path.parent,
+                    "`anyvisloc gallery-cache MAP` tells which no configuration can use, and --prune deletes "
+                    "them", refmap.name, refmap.mode, path.parent,
                     ', '.join(p.name for p in others), mib)
 
 
