@@ -19,7 +19,7 @@ from anyvisloc_ros import interfaces as itf
 from anyvisloc_ros.core.vertical import find_grid
 
 __all__ = ['FALLBACK_N', 'NADIR_MOUNT_RPY_DEG', 'MavReceiver', 'NodeProc', 'camera_to_attitude', 'chi2_2dof',
-           'declare_vertical_datum', 'free_udp_port', 'horizontal_error_m', 'ros_env', 'wait_for']
+           'declare_vertical_datum', 'decoded', 'free_udp_port', 'horizontal_error_m', 'ros_env', 'wait_for']
 
 #: A camera looking straight down from a level body, image top towards the nose.
 NADIR_MOUNT_RPY_DEG = (180.0, 0.0, -90.0)
@@ -38,6 +38,17 @@ def declare_vertical_datum(scene: Path) -> dict:
         data['geo']['geoid_undulation'] = FALLBACK_N
     ref.write_text(json.dumps(data))
     return data['geo']
+
+
+def decoded(fields, message: str):
+    """``fields`` packed as ``message`` (e.g. 'gps_input') by pymavlink, then parsed back by
+    pymavlink's own parser: what an autopilot's MAVLink library would read."""
+    from pymavlink import mavutil
+    out = mavutil.mavlink.MAVLink(None, srcSystem=1, srcComponent=191)
+    buf = getattr(out, f'{message}_encode')(**vars(fields)).pack(out)
+    msgs = mavutil.mavlink.MAVLink(None).parse_buffer(buf)
+    assert len(msgs) == 1 and msgs[0].get_type() == message.upper(), msgs
+    return msgs[0]
 
 
 def free_udp_port() -> int:

@@ -14,6 +14,7 @@ from anyvisloc_ros.fc import (AltitudeReference, Fix, GpsInputError, GpsInputOpt
                               TelemetryError, Velocity, attitude_quaternion_xyzw, attitude_to_enu_flu,
                               fix_to_gps_input, gps_week_ms, leap_seconds)
 from anyvisloc_ros.fc.gps_input import IGNORE_VELOCITY
+from fc_helpers import decoded
 
 mavlink = mavutil.mavlink
 MSL_47 = MslModel(None, 47.0)   # a fixed N: no grid needed for these tests
@@ -21,12 +22,7 @@ COV = (4.0, 1.0, 0.0, 1.0, 9.0, 0.0, 0.0, 0.0, 16.0)
 
 
 def _decode(fields):
-    """Pack with pymavlink, then parse the bytes back with pymavlink's own parser."""
-    out = mavlink.MAVLink(None, srcSystem=1, srcComponent=191)
-    buf = out.gps_input_encode(**vars(fields)).pack(out)
-    msgs = mavlink.MAVLink(None).parse_buffer(buf)
-    assert len(msgs) == 1 and msgs[0].get_type() == 'GPS_INPUT'
-    return msgs[0]
+    return decoded(fields, 'gps_input')
 
 
 def test_gps_time_with_leap_seconds():

@@ -14,7 +14,7 @@ from pymavlink import mavutil
 
 from anyvisloc_ros.core.vertical import MslModel
 from anyvisloc_ros.fc import Fix, GpsInputError, fix_to_global_position
-from fc_helpers import MavReceiver, NodeProc, free_udp_port, ros_env, wait_for
+from fc_helpers import MavReceiver, NodeProc, decoded, free_udp_port, ros_env, wait_for
 from ros_helpers import ros_context
 
 mavlink = mavutil.mavlink
@@ -24,11 +24,7 @@ STAMP = 1700000000.25
 
 
 def _decode(fields):
-    out = mavlink.MAVLink(None, srcSystem=1, srcComponent=191)
-    buf = out.global_position_sensor_encode(**vars(fields)).pack(out)
-    msgs = mavlink.MAVLink(None).parse_buffer(buf)
-    assert len(msgs) == 1 and msgs[0].get_type() == 'GLOBAL_POSITION_SENSOR'
-    return msgs[0]
+    return decoded(fields, 'global_position_sensor')
 
 
 def test_fix_fields_decoded_by_pymavlink():
