@@ -121,4 +121,5 @@ def test_the_node_sends_fixes_only_as_global_position_sensor(tmp_path):
         assert m.alt == pytest.approx(msl.msl(f.latitude, f.longitude, f.altitude), abs=1e-3)
         assert (m.id, m.source, m.flags, m.target_system) == (7, mavlink.GLOBAL_POSITION_SRC_VISION, 0, 1)
         assert abs(m.time_usec - (f.header.stamp.sec * 1_000_000 + f.header.stamp.nanosec / 1000)) <= 1
-    assert 'latitude of a FIX must be finite' in bridge.log()
+    assert 'latitude of a FIX must be finite' in bridge.log() and 'not sent' in bridge.log()
+    assert 'a NO_FIX sends nothing' in bridge.log()

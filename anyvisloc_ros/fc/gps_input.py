@@ -1,7 +1,8 @@
 """A localizer fix -> the field values of MAVLink ``GPS_INPUT`` (ROS-free).
 
 What ArduPilot (``AP_GPS_MAV``) reads from it, and the parameters it needs, are in the README
-("Feeding the flight controller"); PX4 has no GPS_INPUT handler (fc/global_position.py).  The rules here:
+("Feeding the flight controller"); PX4 has no GPS_INPUT handler (fc/global_position.py).
+The rules here:
 
 * ``time_usec`` is the image stamp (Unix epoch, us); ``time_week`` / ``time_week_ms`` are the same
   instant in GPS time (GPS = UTC + leap seconds; ArduPilot uses them for its jitter correction).

@@ -15,8 +15,8 @@ import time
 from collections.abc import Callable
 from dataclasses import dataclass
 
-# MAVLink 2: GPS_INPUT's yaw is a v2 extension, and ArduPilot and PX4 both speak v2.  pymavlink
-# picks the wire version from this variable when it loads a dialect (its documented switch).
+# MAVLink 2: GPS_INPUT's yaw is a v2 extension, and GLOBAL_POSITION_SENSOR (id 296) exists only in
+# v2.  pymavlink picks the wire version from this variable when it loads a dialect (its documented switch).
 os.environ.setdefault('MAVLINK20', '1')
 from pymavlink import mavutil  # noqa: E402
 

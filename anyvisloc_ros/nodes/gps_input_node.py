@@ -136,6 +136,12 @@ class GpsInputNode(Node):
                            heartbeat_period_s=self.p['heartbeat_period_s'], link_timeout_s=self.p['link_timeout_s'],
                            reconnect_period_s=self.p['reconnect_period_s'], baud=self.p['baud'],
                            stream_rate_hz=self.p['stream_rate_hz'] if self.p['publish_telemetry'] else 0.0)
+        if self.p['message'] == 'global_position_sensor':
+            self.get_logger().info("GLOBAL_POSITION_SENSOR (PX4): a NO_FIX sends nothing (PX4 reads no health "
+                                   "flag), so no_fix does not apply; EKF2 drops the source after 5 s of silence")
+            if self.p['velocity_topic']:
+                self.get_logger().warning(f"velocity_topic {self.p['velocity_topic']!r} is not used: "
+                                          "GLOBAL_POSITION_SENSOR carries no velocity")
         self.link = MavLink(self.p['connection'], self._on_mavlink, self._log_link, opts)
         self.link.start()
         self.get_logger().info(f"gps_input: {self.p['fix_topic']} -> {self.p['message'].upper()} on "
@@ -177,7 +183,8 @@ class GpsInputNode(Node):
             fields = self._fields(navsatfix_to_fix(msg), velocity)
         except GpsInputError as e:
             self._count('bad_fixes')
-            self._warn_throttled('bad_fix', f"{e}; sent as no fix")
+            self._warn_throttled('bad_fix', f"{e}; " + ('not sent' if self.p['message'] == 'global_position_sensor'
+                                                        else 'sent as no fix'))
             try:
                 fields = self._fields(Fix(stamp_s=stamp_to_sec(msg.header.stamp), ok=False), None)
             except GpsInputError as e2:
