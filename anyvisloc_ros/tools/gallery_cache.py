@@ -70,9 +70,10 @@ def _size(path: Path) -> int:
 
 def _partial_key(folder: Path) -> dict | None:
     try:
-        return json.loads(json.loads((folder / 'plan.json').read_text())['key'])
+        key = json.loads(json.loads((folder / 'plan.json').read_text())['key'])
     except (OSError, ValueError, KeyError, TypeError):
         return None
+    return key if isinstance(key, dict) else None
 
 
 def scan(folder: Path, pattern: str, current: dict) -> list[CacheEntry]:
