@@ -72,6 +72,9 @@ def test_no_fix_is_fix_type_0_or_nothing():
     (dict(covariance_enu=(0.0,) * 9), 'positive'),
     (dict(covariance_enu=()), 'position_covariance'),
     (dict(latitude=95.0), 'out of range'),
+    (dict(covariance_enu=(1e308, 0.0, 0.0, 0.0, 1e308, 0.0, 0.0, 0.0, 1.0)), 'not a fix'),
+    (dict(covariance_enu=(1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1e11)), 'not a fix'),
+    (dict(stamp_s=1e308), 'GPS epoch'),
 ])
 def test_bad_fix_is_refused_with_the_field(bad, match):
     kw = dict(stamp_s=1700000000.0, ok=True, latitude=1.0, longitude=2.0, altitude=3.0, covariance_enu=COV)

@@ -20,7 +20,7 @@ from dataclasses import asdict, dataclass
 from pymavlink.dialects.v20 import common as mavlink   # the enum values only
 
 from anyvisloc_ros.core.vertical import MslModel
-from anyvisloc_ros.fc.gps_input import Fix, GpsInputError, accuracies, check_position
+from anyvisloc_ros.fc.gps_input import Fix, GpsInputError, accuracies, check_position, check_stamp
 
 UINT32_MAX = 2 ** 32 - 1
 
@@ -63,6 +63,7 @@ def fix_to_global_position(fix: Fix, sensor_id: int, msl: MslModel, now_s: float
         return None
     if not 0 <= sensor_id <= 255:
         raise GpsInputError(f"sensor id must be 0..255, got {sensor_id}")
+    check_stamp(fix.stamp_s)
     check_position(fix)
     h_acc, v_acc = accuracies(fix, msl)
     processing_us = min(max(int(round((now_s - fix.stamp_s) * 1e6)), 0), UINT32_MAX)

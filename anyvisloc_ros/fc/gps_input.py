@@ -28,6 +28,8 @@ from anyvisloc_ros.core.vertical import MslModel
 
 GPS_EPOCH_UNIX_S = 315964800          # 1980-01-06T00:00:00Z
 SECONDS_PER_WEEK = 7 * 86400
+LAST_STAMP_UNIX_S = 2 ** 32            # 2106-02-07: a ROS stamp's seconds are a uint32
+MAX_ACCURACY_M = 1e5
 
 #: GPS - UTC in seconds from each Unix time on (IERS Bulletin C; unchanged since 2017-01-01).
 LEAP_SECONDS = ((362793600, 1), (394329600, 2), (425865600, 3), (489024000, 4), (567993600, 5),
@@ -57,10 +59,16 @@ def leap_seconds(unix_s: float) -> int:
     return n
 
 
+def check_stamp(unix_s: float) -> None:
+    """Raise :class:`GpsInputError` unless ``unix_s`` lies between the GPS epoch and 2106 (where a
+    ROS stamp's unsigned seconds end); beyond, the week and microsecond fields would overflow."""
+    if not (math.isfinite(unix_s) and GPS_EPOCH_UNIX_S <= unix_s < LAST_STAMP_UNIX_S):
+        raise GpsInputError(f"stamp {unix_s!r} s is not between the GPS epoch (1980-01-06) and 2106")
+
+
 def gps_week_ms(unix_s: float) -> tuple[int, int]:
     """(GPS week, milliseconds of the week) of the UTC instant ``unix_s``."""
-    if not math.isfinite(unix_s) or unix_s < GPS_EPOCH_UNIX_S:
-        raise GpsInputError(f"stamp {unix_s!r} s is before the GPS epoch (1980-01-06) or not finite")
+    check_stamp(unix_s)
     gps_ms = int(round((unix_s - GPS_EPOCH_UNIX_S + leap_seconds(unix_s)) * 1000.0))
     week, ms = divmod(gps_ms, SECONDS_PER_WEEK * 1000)
     return int(week), int(ms)
@@ -136,12 +144,18 @@ def accuracies(fix: Fix, msl: MslModel) -> tuple[float, float]:
     if cov.size != 9 or not np.all(np.isfinite(cov)):
         raise GpsInputError(f"position_covariance must be 9 finite values, got {list(fix.covariance_enu)}")
     cov = cov.reshape(3, 3)
-    en = 0.5 * (cov[:2, :2] + cov[:2, :2].T)
+    en = 0.5 * cov[:2, :2] + 0.5 * cov[:2, :2].T       # halves first: a sum of two 1e308 overflows
     lam = float(np.linalg.eigvalsh(en)[-1])
     var_u = float(cov[2, 2]) + msl.extra_variance
-    if lam <= 0.0 or var_u <= 0.0:
+    if not (lam > 0.0 and var_u > 0.0):
         raise GpsInputError(f"position_covariance must be positive, got diag {np.diag(cov).tolist()}")
-    return math.sqrt(lam), math.sqrt(var_u)
+    h_acc, v_acc = math.sqrt(lam), math.sqrt(var_u)
+    # A 1-sigma past 100 km says nothing about where the drone is, and the float32 fields of
+    # both messages end near 3e38: such a "fix" goes out as no fix instead.
+    if not (h_acc <= MAX_ACCURACY_M and v_acc <= MAX_ACCURACY_M):
+        raise GpsInputError(f"position_covariance gives a 1-sigma of {h_acc:.3g} m horizontal, {v_acc:.3g} m "
+                            f"vertical (> {MAX_ACCURACY_M:.0f} m): not a fix")
+    return h_acc, v_acc
 
 
 def check_position(fix: Fix) -> None:
