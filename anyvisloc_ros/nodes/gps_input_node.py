@@ -5,7 +5,8 @@ GLOBAL_POSITION_INT -> ``/imu/data`` and ``/altitude`` for the localizer.
 A thin adapter over :mod:`anyvisloc_ros.fc`: the callbacks convert ROS messages to the fc
 dataclasses and back, the :class:`~anyvisloc_ros.fc.MavLink` thread owns the connection.  A fix
 the bridge cannot convert (NaN fields, no covariance) is logged and sent as ``fix_type`` 0 (or
-not at all; never anything for PX4, which ignores the unhealthy flag): never as a 3D fix.  ``/diagnostics`` carries the link state.
+not at all, and never anything to PX4, which reads no health flag): never as a 3D fix.
+``/diagnostics`` carries the link state.
 """
 from __future__ import annotations
 
