@@ -22,3 +22,19 @@ def test_import_contracts_are_kept():
     for name in CONTRACTS:
         assert f"{name} KEPT" in out, out
     assert f"Contracts: {len(CONTRACTS)} kept, 0 broken." in out, out
+
+
+def test_every_tool_entry_point_is_under_the_independence_contract():
+    """A subcommand or benchmark module missing from setup.cfg's list would be free to import
+    another entry point without the contract noticing."""
+    import configparser
+
+    from anyvisloc_ros import cli
+    from anyvisloc_ros.tools import bench
+    cfg = configparser.ConfigParser()
+    cfg.read(ROOT / 'setup.cfg')
+    listed = set(cfg['importlinter:contract:tool-entry-points']['modules'].split())
+    entry_points = ({m for m, _ in cli.COMMANDS.values()} | set(cli.ROUTES.values())
+                    | {m.split(':')[0] for m, _ in bench.BENCHMARKS.values()})   # 'module:variant'
+    tools = {m for m in entry_points if m.startswith('anyvisloc_ros.tools.')}
+    assert len(tools) >= 15 and tools <= listed, sorted(tools - listed)
