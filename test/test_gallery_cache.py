@@ -11,6 +11,7 @@ import pytest
 
 from anyvisloc_ros import cli
 from anyvisloc_ros.core.gallery import Gallery
+from anyvisloc_ros.core.gallery_chunks import lock_path
 from anyvisloc_ros.core.onnx_models import ModelError, load_manifest
 from anyvisloc_ros.core.pipeline import make_gallery
 from anyvisloc_ros.data.maps import open_map
@@ -81,7 +82,7 @@ def test_prune_deletes_only_what_nothing_can_load(caches, capsys):
 def test_other_configurations_only_when_asked_and_never_while_built(caches, capsys):
     scene, sets, files = caches
     other = files['other configuration']
-    lock = other.with_name(other.name + '.lock')
+    lock = lock_path(other)
     with open(lock, 'a+') as fh:                   # a builder of that configuration, running now
         fcntl.flock(fh, fcntl.LOCK_EX)
         out = _run(capsys, scene, sets, '--prune', '--prune-other-configs')

@@ -23,7 +23,7 @@ import numpy as np
 from anyvisloc_ros.core.npz import StreamedArray, load_npz, write_npz
 from anyvisloc_ros.errors import GalleryCacheError
 
-__all__ = ['CHUNK_TILES', 'ChunkArrays', 'PartialBuild', 'build_lock']
+__all__ = ['CHUNK_TILES', 'ChunkArrays', 'PartialBuild', 'build_lock', 'lock_path']
 
 log = logging.getLogger(__name__)
 
@@ -45,22 +45,33 @@ class ChunkArrays:
     feature_kind: str = ''
 
 
+def lock_path(cache_path) -> Path:
+    """The lock file ``<cache>.lock`` of one cache file's build."""
+    return Path(cache_path).with_name(Path(cache_path).name + '.lock')
+
+
 @contextlib.contextmanager
-def build_lock(cache_path):
+def build_lock(cache_path, wait: bool = True):
     """Hold the build of one cache file for this process: two builders of the same file (a gallery
     node and an evaluation sharing a cache folder) would resume from each other's chunks and
     remove them under each other.  A second one waits here; the lock file ``<cache>.lock``
-    stays beside the cache (an advisory ``flock``, released when the process dies)."""
-    lock_path = Path(cache_path).with_name(Path(cache_path).name + '.lock')
-    lock_path.parent.mkdir(parents=True, exist_ok=True)
-    with open(lock_path, 'a+') as fh:
+    stays beside the cache (an advisory ``flock``, released when the process dies).
+
+    Yields True once held.  With ``wait=False`` it yields False at once, holding nothing, when
+    another process holds it (the cache pruner leaves such a cache alone)."""
+    path = lock_path(cache_path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    with open(path, 'a+') as fh:
         try:
             fcntl.flock(fh, fcntl.LOCK_EX | fcntl.LOCK_NB)
         except BlockingIOError:
+            if not wait:
+                yield False
+                return
             log.info("gallery cache %s: another process is building it; waiting", cache_path)
             fcntl.flock(fh, fcntl.LOCK_EX)
         try:
-            yield
+            yield True
         finally:
             fcntl.flock(fh, fcntl.LOCK_UN)
 

@@ -19,7 +19,6 @@ is safe on Linux: the mapping keeps the inode until it is closed.
 from __future__ import annotations
 
 import contextlib
-import fcntl
 import json
 import logging
 import shutil
@@ -30,6 +29,7 @@ from pathlib import Path
 
 from anyvisloc_ros.core.gallery import CACHE_VERSION, cache_glob
 from anyvisloc_ros.core.gallery_build import cache_plan
+from anyvisloc_ros.core.gallery_chunks import build_lock, lock_path
 from anyvisloc_ros.core.gallery_file import read_cache_key
 from anyvisloc_ros.core.pipeline import make_descriptor, make_extractor
 from anyvisloc_ros.data.maps import open_map
@@ -92,23 +92,13 @@ def scan(folder: Path, pattern: str, current: dict) -> list[CacheEntry]:
 
 @contextlib.contextmanager
 def _unless_building(path: Path):
-    """Yield True holding the build lock of this entry's cache (docs/design.md: one builder per
-    cache file), or False when a builder holds it now."""
+    """Yield True holding the build lock of this entry's cache, or False when a build holds it now."""
     cache = path.with_name(path.name.removesuffix('.partial'))
-    lock = cache.with_name(cache.name + '.lock')
-    if not lock.exists():          # never built under a lock, and no build running: nothing to hold
+    if not lock_path(cache).exists():   # never built under a lock, and no build running: nothing to hold
         yield True
         return
-    with open(lock, 'a+') as fh:
-        try:
-            fcntl.flock(fh, fcntl.LOCK_EX | fcntl.LOCK_NB)
-        except BlockingIOError:
-            yield False
-            return
-        try:
-            yield True
-        finally:
-            fcntl.flock(fh, fcntl.LOCK_UN)
+    with build_lock(cache, wait=False) as held:
+        yield held
 
 
 def prune(entries: list[CacheEntry], kinds: tuple[str, ...]) -> tuple[list[CacheEntry], list[CacheEntry]]:
