@@ -33,7 +33,7 @@ from anyvisloc_ros.errors import ExportError
 EXPORT_DIR = Path(__file__).resolve().parent / 'export'
 MODEL_NAMES = ('xfeat_2048', 'xfeat_4096', 'xfeat_dense', 'lighterglue', 'aliked_n16rot',
                'aliked_t16', 'aliked_lightglue', 'effnet_lite0_gem')
-# Worst |ONNX - PyTorch| an export may record, per model kind (see docs/design.md, "Model export").
+# Worst |ONNX - PyTorch| an export may record, per model kind (docs/design.md, Model manifest).
 # Extractors and the global descriptor are compared value by value. A matcher is judged first by
 # its match set (the export stops when more than 0.5 % of matches flip); its assignment
 # probabilities go through six attention layers in float32, sit near 6e-4 and once reached 5.8e-3
