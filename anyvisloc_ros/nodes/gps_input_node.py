@@ -137,7 +137,8 @@ class GpsInputNode(Node):
                            heartbeat_period_s=self.p['heartbeat_period_s'], link_timeout_s=self.p['link_timeout_s'],
                            reconnect_period_s=self.p['reconnect_period_s'], baud=self.p['baud'],
                            stream_rate_hz=self.p['stream_rate_hz'] if self.p['publish_telemetry'] else 0.0)
-        if self.p['message'] == 'global_position_sensor':
+        self._px4 = self.p['message'] == 'global_position_sensor'   # never a NO_FIX on the wire
+        if self._px4:
             self.get_logger().info("GLOBAL_POSITION_SENSOR (PX4): a NO_FIX sends nothing (PX4 reads no health "
                                    "flag), so no_fix does not apply; EKF2 drops the source after 5 s of silence")
             if self.p['velocity_topic']:
@@ -184,8 +185,7 @@ class GpsInputNode(Node):
             fields = self._fields(navsatfix_to_fix(msg), velocity)
         except GpsInputError as e:
             self._count('bad_fixes')
-            self._warn_throttled('bad_fix', f"{e}; " + ('not sent' if self.p['message'] == 'global_position_sensor'
-                                                        else 'sent as no fix'))
+            self._warn_throttled('bad_fix', f"{e}; {'not sent' if self._px4 else 'sent as no fix'}")
             try:
                 fields = self._fields(Fix(stamp_s=stamp_to_sec(msg.header.stamp), ok=False), None)
             except GpsInputError as e2:
@@ -202,7 +202,7 @@ class GpsInputNode(Node):
         self._count('fixes_sent' if fields.is_fix else 'no_fix_sent')
 
     def _fields(self, fix: Fix, velocity: Velocity | None):
-        if self.p['message'] == 'global_position_sensor':
+        if self._px4:
             now_s = self.get_clock().now().nanoseconds * 1e-9     # the stamps' clock (sim time too)
             return fix_to_global_position(fix, self.p['sensor_id'], self.msl, now_s,
                                           self.link.status().autopilot_system)
