@@ -78,8 +78,9 @@ class GateConfig:
 
 @dataclass
 class TrackingConfig:
-    enabled: bool = _f(False, "Track the fixes: search near the predicted position (constant velocity, or the "
-                       "odometry prior), globally when the track is lost; estimate the heading bias.")
+    enabled: bool = _f(True, "Track the fixes: search near the predicted position (constant velocity, or the "
+                       "odometry prior), globally when the track is lost; estimate the heading bias (the nodes; "
+                       "the offline evaluation of independent samples never tracks).")
     max_misses: int = _f(5, "NO_FIX frames in a row after which the track is lost (global search).", lo=1)
     max_sigma_m: float = _f(100.0, "The track is lost when the predicted 1-sigma position error exceeds this.",
                             lo=1.0)
@@ -95,6 +96,8 @@ class TrackingConfig:
     heading_noise_deg: float = _f(2.0, "1-sigma of one fix's heading-bias measurement (PnP yaw minus Imu yaw).",
                                   lo=0.01, hi=90.0)
     heading_drift_deg_s: float = _f(0.05, "1-sigma drift of the heading bias per second.", lo=0.0)
+    heading_bias_warn_deg: float = _f(10.0, "The tracking status WARNs that the compass needs calibrating when the "
+                                      "estimated heading bias is larger than this.", lo=0.0, hi=180.0)
 
 
 @dataclass

@@ -210,8 +210,9 @@
     # heading or tilt uncertainty.
     localizer.gates.prior_sigmas: 3.0
     # Track the fixes: search near the predicted position (constant velocity, or the odometry prior),
-    # globally when the track is lost; estimate the heading bias.
-    localizer.tracking.enabled: false
+    # globally when the track is lost; estimate the heading bias (the nodes; the offline evaluation
+    # of independent samples never tracks).
+    localizer.tracking.enabled: true
     # NO_FIX frames in a row after which the track is lost (global search).
     localizer.tracking.max_misses: 5
     # The track is lost when the predicted 1-sigma position error exceeds this.
@@ -231,3 +232,6 @@
     localizer.tracking.heading_noise_deg: 2.0
     # 1-sigma drift of the heading bias per second.
     localizer.tracking.heading_drift_deg_s: 0.05
+    # The tracking status WARNs that the compass needs calibrating when the estimated heading bias
+    # is larger than this.
+    localizer.tracking.heading_bias_warn_deg: 10.0

@@ -51,8 +51,17 @@
     altitude_topic: '/altitude'
     # frame_id of the Imu (the autopilot's body, FLU).
     imu_frame_id: 'base_link'
-    # 1-sigma put in the Imu orientation_covariance.
-    attitude_sigma_deg: 1.0
+    # Tilt 1-sigma the Imu declares (about both horizontal axes) when the autopilot gives none
+    # (ATTITUDE carries no covariance).
+    tilt_sigma_deg: 1.0
+    # Heading 1-sigma the Imu declares (about the up axis) when the autopilot gives none: a
+    # calibrated magnetometer in flight is good to a few degrees, near motors or steel 5-30;
+    # ArduPilot streams no attitude covariance.
+    heading_sigma_deg: 10.0
+    # Ask for ODOMETRY and declare the EKF's own roll/pitch/yaw variances while they are fresher
+    # than 2 s (PX4 streams them; ArduPilot denies the stream, and the parameters stand).  The
+    # localizer floors the heading at its imu_heading_sigma_floor_deg.
+    sigmas_from_autopilot: true
     # Rate asked of the autopilot for ATTITUDE and GLOBAL_POSITION_INT (publish_telemetry).
     stream_rate_hz: 20.0
     # 'msl': GLOBAL_POSITION_INT.alt + msl_to_datum_m - height_offset; 'relative': relative_alt +

@@ -59,6 +59,14 @@
     # (default: REP-103 camera_link -> optical, i.e. the Imu reports the camera head's forward-left-
     # up frame).
     camera_mount_rpy_deg: [-90.0, 0.0, -90.0]
+    # Take each frame's heading 1-sigma from the Imu's declared orientation covariance (its variance
+    # about the up axis), never below imu_heading_sigma_floor_deg; false: localizer.heading_sigma_deg
+    # for every frame (independent views, as the dataset samples).
+    heading_from_imu: true
+    # Floor on the Imu's declared heading 1-sigma: an ordinary magnetometer claims a degree or two
+    # and is 5-30 deg off in flight (near motors, after a battery swap, in a city); 0 = trust the
+    # Imu's declaration.
+    imu_heading_sigma_floor_deg: 15.0
     # Largest stamp difference between an image and the attitude/altitude used for it; beyond it the
     # frame is a NO_FIX (no_attitude / no_altitude).
     sync_tolerance_s: 0.05
@@ -255,8 +263,9 @@
     # heading or tilt uncertainty.
     localizer.gates.prior_sigmas: 3.0
     # Track the fixes: search near the predicted position (constant velocity, or the odometry prior),
-    # globally when the track is lost; estimate the heading bias.
-    localizer.tracking.enabled: false
+    # globally when the track is lost; estimate the heading bias (the nodes; the offline evaluation
+    # of independent samples never tracks).
+    localizer.tracking.enabled: true
     # NO_FIX frames in a row after which the track is lost (global search).
     localizer.tracking.max_misses: 5
     # The track is lost when the predicted 1-sigma position error exceeds this.
@@ -276,3 +285,6 @@
     localizer.tracking.heading_noise_deg: 2.0
     # 1-sigma drift of the heading bias per second.
     localizer.tracking.heading_drift_deg_s: 0.05
+    # The tracking status WARNs that the compass needs calibrating when the estimated heading bias
+    # is larger than this.
+    localizer.tracking.heading_bias_warn_deg: 10.0

@@ -167,10 +167,10 @@ def test_split_gate_needs_a_yaw_prior():
 
 
 def test_default_config_keeps_the_combined_gate():
-    """At the defaults (heading_sigma_deg 0, tracking off) the attitude decision is today's:
-    the combined angle, no heading check, over random attitude pairs and both prior modes."""
+    """At the defaults (heading_sigma_deg 0: the offline samples' exact prior) the attitude decision
+    is the combined angle, no heading check, over random attitude pairs and both prior modes."""
     cfg = build_config().localizer
-    assert cfg.heading_sigma_deg == 0.0 and cfg.tilt_sigma_deg == 0.0 and cfg.tracking.enabled is False
+    assert cfg.heading_sigma_deg == 0.0 and cfg.tilt_sigma_deg == 0.0
     assert Prior(None, 1.0).heading_sigma_deg is None
     rng = np.random.default_rng(3)
     for _ in range(200):

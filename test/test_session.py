@@ -273,7 +273,7 @@ def test_inputs_status_levels():
     st = s.inputs_status('i')
     assert st.level is Level.STALE and st.message == 'no image for 3.5 s'
     names = [x.name for x in s.diagnostics('localizer', 'L01/aerial')]
-    assert names == ['localizer: inputs', 'localizer: gallery', 'localizer: fix quality']
+    assert names == ['localizer: inputs', 'localizer: gallery', 'localizer: fix quality', 'localizer: tracking']
 
 
 def test_rate_window_is_bounded():

@@ -204,14 +204,14 @@ def test_glue_prior_and_records():
     assert ft.prior(raw, 3.0).attitude is raw.attitude
 
 
-def test_session_default_has_no_tracking_and_on_adds_a_status():
+def test_session_tracks_by_default_and_off_has_no_tracking_status():
     def factory(gallery):
         raise AssertionError('no gallery is published here')
     log = logging.getLogger('test_tracking')
-    off = LocalizerSession(SessionSettings(), None, factory, logger=log)
+    tracking = build_config({'localizer': {'tracking': {'enabled': False}}}).localizer.tracking
+    off = LocalizerSession(SessionSettings(tracking=tracking), None, factory, logger=log)
     assert off.tracking is None and len(off.diagnostics('loc')) == 3
-    tracking = build_config({'localizer': {'tracking': {'enabled': True}}}).localizer.tracking
-    on = LocalizerSession(SessionSettings(tracking=tracking), None, factory, logger=log)
+    on = LocalizerSession(SessionSettings(), None, factory, logger=log)
     statuses = on.diagnostics('loc')
     assert [s.name for s in statuses][-1] == 'loc: tracking' and len(statuses) == 4
     assert statuses[-1].message == 'no track yet: searching globally'
@@ -256,9 +256,10 @@ def test_session_hook_gives_the_localizer_the_tracked_prior():
     loc = s.localizer = _Answering()
     out = _session_frame(s, 10.0)
     first = loc.priors[-1]
-    # lost at start: searched globally although the odometry is fresh, Imu heading as given
+    # lost at start: searched globally although the odometry is fresh, Imu heading as given, its
+    # sigma the floor (the Imu declares no covariance)
     assert out.kind == 'fix' and out.result.track.state is TrackState.LOST
-    assert first.position is None and first.heading_sigma_deg is None
+    assert first.position is None and first.heading_sigma_deg == SessionSettings().imu_heading_sigma_floor_deg
     assert heading_offset_deg(attitude_to_R(0.0, 30.0, 100.0), first.camera_R) == pytest.approx(0.0, abs=1e-6)
     out = _session_frame(s, 11.0)
     second = loc.priors[-1]

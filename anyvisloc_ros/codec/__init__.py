@@ -17,8 +17,8 @@ from anyvisloc_ros.codec.gallery_cloud import (MANIFEST_FORMAT, cloud_to_gallery
                                                gallery_manifest, manifest_mismatches, parse_manifest)
 from anyvisloc_ros.codec.image import (JPEG_FORMAT, MAX_DECODED_PX, RAW_ENCODINGS, compressed_image_fields,
                                        decode_compressed, decode_image, decode_raw, encode_jpeg, raw_image_fields)
-from anyvisloc_ros.codec.imu import (imu_fields, imu_orientation_cov, imu_rotation, quaternion_fields,
-                                     quaternion_to_R)
+from anyvisloc_ros.codec.imu import (imu_fields, imu_heading_sigma_deg, imu_orientation_cov, imu_rotation,
+                                     quaternion_fields, quaternion_to_R)
 from anyvisloc_ros.codec.odometry import PositionPrior, odometry_position
 from anyvisloc_ros.codec.outputs import (COVARIANCE_TYPE_APPROXIMATED, COVARIANCE_TYPE_UNKNOWN, POSE_FRAMES,
                                          STATUS_FIX, STATUS_NO_FIX, navsatfix_fields, no_fix_navsatfix_fields,
@@ -31,8 +31,9 @@ __all__ = [
     'altitude_fields', 'altitude_ref_of', 'altitude_value', 'camera_from_info', 'camera_info_fields',
     'cloud_to_gallery', 'compressed_image_fields', 'decode_compressed', 'decode_image', 'decode_raw',
     'distortion_fields', 'draw_debug', 'encode_jpeg', 'fill', 'gallery_cloud_fields', 'gallery_manifest',
-    'header_fields', 'header_stamp_ns', 'imu_fields', 'imu_orientation_cov', 'imu_rotation',
-    'manifest_mismatches', 'navsatfix_fields', 'no_fix_navsatfix_fields', 'odometry_position', 'output_rotation', 'parse_manifest',
+    'header_fields', 'header_stamp_ns', 'imu_fields', 'imu_heading_sigma_deg', 'imu_orientation_cov',
+    'imu_rotation', 'manifest_mismatches', 'navsatfix_fields', 'no_fix_navsatfix_fields', 'odometry_position',
+    'output_rotation', 'parse_manifest',
     'pose_fields', 'quaternion_fields', 'quaternion_to_R', 'raw_image_fields', 'stamp_fields', 'stamp_fields_ns',
     'stamp_to_ns', 'stamp_to_sec',
 ]

@@ -29,6 +29,20 @@ def imu_orientation_cov(msg) -> np.ndarray:
     return c.reshape(3, 3)
 
 
+def imu_heading_sigma_deg(msg) -> float | None:
+    """The heading 1-sigma the Imu declares (degrees): the root of its orientation variance about the
+    up axis (REP-145 covariances are about the fixed ENU axes).  None when it declares nothing (an
+    all-zero covariance means "unknown", REP-145) or something unusable (NaN, negative)."""
+    try:
+        c = imu_orientation_cov(msg)
+    except InputError:
+        return None
+    var = float(c[2, 2])
+    if not np.any(c) or not var > 0.0:
+        return None
+    return float(np.degrees(np.sqrt(var)))
+
+
 def quaternion_fields(R: np.ndarray) -> dict:
     x, y, z, w = (float(v) for v in R_to_quat_xyzw(R))
     return {'x': x, 'y': y, 'z': z, 'w': w}

@@ -51,6 +51,7 @@ class LinkOptions:
     link_timeout_s: float = 3.0
     reconnect_period_s: float = 2.0
     stream_rate_hz: float = 0.0      # > 0: ask for ATTITUDE and GLOBAL_POSITION_INT at this rate
+    odometry_rate_hz: float = 0.0    # > 0: ask for ODOMETRY (the EKF's attitude variances) at this rate
     baud: int = 921600               # serial devices without ",BAUD" in the URL
 
 
@@ -130,12 +131,16 @@ class MavLink:
         self._status.state = state
 
     def _request_streams(self, target: int) -> None:
-        if self.opts.stream_rate_hz <= 0:
-            return
-        interval_us = 1e6 / self.opts.stream_rate_hz
-        for msg_id in (mavlink.MAVLINK_MSG_ID_ATTITUDE, mavlink.MAVLINK_MSG_ID_GLOBAL_POSITION_INT):
-            self._write(lambda mav, m=msg_id: mav.command_long_send(
-                target, 0, mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, 0, m, interval_us, 0, 0, 0, 0, 0))
+        streams = []
+        if self.opts.stream_rate_hz > 0:
+            streams += [(m, self.opts.stream_rate_hz) for m in (mavlink.MAVLINK_MSG_ID_ATTITUDE,
+                                                              mavlink.MAVLINK_MSG_ID_GLOBAL_POSITION_INT)]
+        if self.opts.odometry_rate_hz > 0:
+            # A slow stream: the variances change slowly, and ODOMETRY is 230 bytes on a radio link.
+            streams.append((mavlink.MAVLINK_MSG_ID_ODOMETRY, self.opts.odometry_rate_hz))
+        for msg_id, rate_hz in streams:
+            self._write(lambda mav, m=msg_id, us=1e6 / rate_hz: mav.command_long_send(
+                target, 0, mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, 0, m, us, 0, 0, 0, 0, 0))
 
     def _heartbeat_due(self, now: float) -> None:
         if now - self._last_sent_hb >= self.opts.heartbeat_period_s:

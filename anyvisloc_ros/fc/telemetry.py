@@ -4,12 +4,21 @@ MAVLink ``ATTITUDE`` is the body FRD frame in local NED (roll, pitch, yaw; yaw f
 The localizer wants the ``base_link`` FLU frame in true-north ENU (REP-103/145).  With ``T`` the
 NED<->ENU axis swap and ``F`` = diag(1, -1, -1) the FRD<->FLU flip, ``R_enu_flu = T R_ned_frd F``.
 
+The Imu's orientation covariance says what the autopilot knows (docs/design.md, Attitude priors in
+flight): ATTITUDE carries none, so the tilt and heading 1-sigmas are parameters, unless the
+autopilot streams ``ODOMETRY`` with its EKF's attitude variances.  PX4 does (EKF2's roll, pitch
+and yaw variance, seen on the SITL: about 1 deg of tilt and 10 deg of heading before the heading
+converges); ArduPilot 4.7 denies the ODOMETRY stream, and its EKF_STATUS_REPORT has only a
+compass test ratio, no sigma.
+
 ``GLOBAL_POSITION_INT`` gives ``alt`` (MSL, mm) and ``relative_alt`` (above home, mm); the
 localizer's ``/altitude`` is the height above the map datum (docs/design.md, Frames).
 """
 from __future__ import annotations
 
 from dataclasses import dataclass
+
+import math
 
 import numpy as np
 from scipy.spatial.transform import Rotation
@@ -59,3 +68,61 @@ class AltitudeReference:
         if self.source == 'msl':
             return alt_mm / 1000.0 + self.msl_to_datum_m - self.height_offset
         return relative_alt_mm / 1000.0 + self.home_datum_height_m
+
+
+#: ODOMETRY.pose_covariance is the upper triangle of the 6x6 over (x, y, z, roll, pitch, yaw),
+#: row by row: the roll, pitch and yaw variances are its entries 15, 18 and 20.
+_ROLL_VAR, _PITCH_VAR, _YAW_VAR = 15, 18, 20
+
+
+def odometry_attitude_sigmas_deg(pose_covariance) -> tuple[float, float] | None:
+    """(tilt, heading) 1-sigma in degrees from MAVLink ODOMETRY's ``pose_covariance``; None when
+    the autopilot declares none (NaN first element, as the message defines "unknown") or gives
+    variances that are not finite and positive."""
+    c = [float(v) for v in pose_covariance]
+    if len(c) != 21 or math.isnan(c[0]):
+        return None
+    roll, pitch, yaw = c[_ROLL_VAR], c[_PITCH_VAR], c[_YAW_VAR]
+    if not all(math.isfinite(v) and v > 0.0 for v in (roll, pitch, yaw)):
+        return None
+    return math.degrees(math.sqrt(max(roll, pitch))), math.degrees(math.sqrt(yaw))
+
+
+class AttitudeUncertainty:
+    """The orientation covariance the bridge's Imu declares.
+
+    The autopilot's own estimate (:meth:`on_odometry`) while it is fresher than ``max_age_s``,
+    else the parameters.  The tilt is about a horizontal axis that turns with the heading, so both
+    horizontal axes of the fixed ENU frame get its variance (REP-145 covariances are about the
+    fixed axes); the heading variance is about the up axis."""
+
+    def __init__(self, tilt_sigma_deg: float, heading_sigma_deg: float, use_autopilot: bool = True,
+                 max_age_s: float = 2.0):
+        for name, v in (('tilt', tilt_sigma_deg), ('heading', heading_sigma_deg)):
+            if not (math.isfinite(v) and v > 0.0):
+                raise TelemetryError(f"the {name} 1-sigma must be finite and > 0, got {v!r}")
+        self.parameters = (float(tilt_sigma_deg), float(heading_sigma_deg))
+        self.use_autopilot = bool(use_autopilot)
+        self.max_age_s = float(max_age_s)
+        self._estimate: tuple[float, float] | None = None
+        self._estimate_t = -math.inf
+
+    def on_odometry(self, pose_covariance, now: float) -> bool:
+        """Take the autopilot's ODOMETRY attitude variances; False when they say nothing usable."""
+        sig = odometry_attitude_sigmas_deg(pose_covariance)
+        if sig is None:
+            return False
+        self._estimate, self._estimate_t = sig, float(now)
+        return True
+
+    def sigmas_deg(self, now: float) -> tuple[float, float, str]:
+        """(tilt, heading, source) with source 'autopilot' or 'parameters'."""
+        if self.use_autopilot and self._estimate is not None and now - self._estimate_t <= self.max_age_s:
+            return self._estimate[0], self._estimate[1], 'autopilot'
+        return self.parameters[0], self.parameters[1], 'parameters'
+
+    def covariance(self, now: float) -> list[float]:
+        """The Imu's 9 orientation_covariance values (rad^2, row-major, about fixed ENU axes)."""
+        tilt, heading, _ = self.sigmas_deg(now)
+        t, h = math.radians(tilt) ** 2, math.radians(heading) ** 2
+        return [t, 0.0, 0.0, 0.0, t, 0.0, 0.0, 0.0, h]

@@ -26,12 +26,15 @@ from sensor_msgs.msg import Imu, NavSatFix, NavSatStatus
 from anyvisloc_ros import interfaces as itf
 from anyvisloc_ros.config import ConfigError
 from anyvisloc_ros.core.vertical import GeoidError, MslModel
-from anyvisloc_ros.fc import (AltitudeReference, Fix, GpsInputError, GpsInputOptions, LinkOptions, MavLink,
+from anyvisloc_ros.fc import (AltitudeReference, AttitudeUncertainty, Fix, GpsInputError, GpsInputOptions, LinkOptions, MavLink,
                               TelemetryError, Velocity, attitude_quaternion_xyzw, fix_to_global_position,
                               fix_to_gps_input)
 from anyvisloc_ros.codec import stamp_to_sec
 from anyvisloc_ros.nodes.gallery_node import run
 from anyvisloc_ros.nodes.params import NodeParam, declare_own, read_own
+
+#: Rate asked of the autopilot for ODOMETRY (sigmas_from_autopilot).
+ODOMETRY_RATE_HZ = 2.0
 
 GPS_INPUT_PARAMS = [
     NodeParam('fix_topic', '/localizer/fix', "sensor_msgs/NavSatFix from the localizer."),
@@ -64,7 +67,14 @@ GPS_INPUT_PARAMS = [
     NodeParam('imu_topic', itf.TOPIC_IMU, "Where the Imu from ATTITUDE goes."),
     NodeParam('altitude_topic', itf.TOPIC_ALTITUDE, "Where the PointStamped altitude (map datum) goes."),
     NodeParam('imu_frame_id', itf.FRAME_BASE, "frame_id of the Imu (the autopilot's body, FLU)."),
-    NodeParam('attitude_sigma_deg', 1.0, "1-sigma put in the Imu orientation_covariance.", lo=0.01),
+    NodeParam('tilt_sigma_deg', 1.0, "Tilt 1-sigma the Imu declares (about both horizontal axes) when the "
+              "autopilot gives none (ATTITUDE carries no covariance).", lo=0.01, hi=45.0),
+    NodeParam('heading_sigma_deg', 10.0, "Heading 1-sigma the Imu declares (about the up axis) when the autopilot "
+              "gives none: a calibrated magnetometer in flight is good to a few degrees, near motors or steel "
+              "5-30; ArduPilot streams no attitude covariance.", lo=0.01, hi=180.0),
+    NodeParam('sigmas_from_autopilot', True, "Ask for ODOMETRY and declare the EKF's own roll/pitch/yaw variances "
+              "while they are fresher than 2 s (PX4 streams them; ArduPilot denies the stream, and the "
+              "parameters stand).  The localizer floors the heading at its imu_heading_sigma_floor_deg."),
     NodeParam('stream_rate_hz', 20.0, "Rate asked of the autopilot for ATTITUDE and GLOBAL_POSITION_INT "
               "(publish_telemetry).", lo=0.1, hi=200.0),
     NodeParam('altitude_source', 'msl', "'msl': GLOBAL_POSITION_INT.alt + msl_to_datum_m - height_offset; "
@@ -126,6 +136,8 @@ class GpsInputNode(Node):
         self._velocity: tuple[float, Velocity] | None = None
         self.pub_diag = self.create_publisher(DiagnosticArray, '/diagnostics', 10)
         self.pub_imu = self.pub_alt = None
+        self.attitude_sigmas = AttitudeUncertainty(self.p['tilt_sigma_deg'], self.p['heading_sigma_deg'],
+                                                   self.p['sigmas_from_autopilot'])
         if self.p['publish_telemetry']:
             self.pub_imu = self.create_publisher(Imu, self.p['imu_topic'], qos_profile_sensor_data)
             self.pub_alt = self.create_publisher(PointStamped, self.p['altitude_topic'], qos_profile_sensor_data)
@@ -136,7 +148,9 @@ class GpsInputNode(Node):
         opts = LinkOptions(source_system=self.p['source_system'], source_component=self.p['source_component'],
                            heartbeat_period_s=self.p['heartbeat_period_s'], link_timeout_s=self.p['link_timeout_s'],
                            reconnect_period_s=self.p['reconnect_period_s'], baud=self.p['baud'],
-                           stream_rate_hz=self.p['stream_rate_hz'] if self.p['publish_telemetry'] else 0.0)
+                           stream_rate_hz=self.p['stream_rate_hz'] if self.p['publish_telemetry'] else 0.0,
+                           odometry_rate_hz=ODOMETRY_RATE_HZ if self.p['publish_telemetry']
+                           and self.p['sigmas_from_autopilot'] else 0.0)
         self._px4 = self.p['message'] == 'global_position_sensor'   # never a NO_FIX on the wire
         if self._px4:
             self.get_logger().info("GLOBAL_POSITION_SENSOR (PX4): a NO_FIX sends nothing (PX4 reads no health "
@@ -220,12 +234,15 @@ class GpsInputNode(Node):
                 imu.header.stamp = self.get_clock().now().to_msg()
                 imu.header.frame_id = self.p['imu_frame_id']
                 imu.orientation.x, imu.orientation.y, imu.orientation.z, imu.orientation.w = (float(v) for v in q)
-                var = math.radians(self.p['attitude_sigma_deg']) ** 2
-                imu.orientation_covariance = [var, 0.0, 0.0, 0.0, var, 0.0, 0.0, 0.0, var]
+                imu.orientation_covariance = self.attitude_sigmas.covariance(time.monotonic())
                 imu.angular_velocity_covariance[0] = -1.0      # REP-145: not provided
                 imu.linear_acceleration_covariance[0] = -1.0
                 self.pub_imu.publish(imu)
                 self._count('imu_published')
+            elif kind == 'ODOMETRY':
+                if not self.attitude_sigmas.on_odometry(msg.pose_covariance, time.monotonic()):
+                    self._warn_throttled('odometry_covariance', "ODOMETRY declares no attitude variance: the Imu "
+                                                                "declares tilt_sigma_deg and heading_sigma_deg")
             elif kind == 'GLOBAL_POSITION_INT':
                 pt = PointStamped()
                 pt.header.stamp = self.get_clock().now().to_msg()
@@ -258,6 +275,10 @@ class GpsInputNode(Node):
                   'messages_received': str(s.messages), 'bad_data': str(s.bad_data), 'sent': str(s.sent),
                   'reconnects': str(s.reconnects), 'last_error': s.last_error}
         values.update({k: str(v) for k, v in counts.items()})
+        if self.pub_imu is not None:
+            tilt, heading, source = self.attitude_sigmas.sigmas_deg(time.monotonic())
+            values.update({'imu_tilt_sigma_deg': f"{tilt:.2f}", 'imu_heading_sigma_deg': f"{heading:.2f}",
+                           'imu_sigma_source': source})
         st.values = [KeyValue(key=k, value=v) for k, v in values.items()]
         return st
 

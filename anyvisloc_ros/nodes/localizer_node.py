@@ -25,6 +25,9 @@ Outputs (conventions in :mod:`anyvisloc_ros.codec`):
   as status -1 with NaN lat/lon/alt when ``publish_no_fix`` is true, else not at all.  Without a
   geo anchor it is not published (said once in the log).
 * ``~/pose`` geometry_msgs/PoseWithCovarianceStamped in ``map``, on a FIX only.
+* ``~/outcome`` diagnostic_msgs/DiagnosticArray stamped with the image stamp, one status "<node>:
+  frame" per processed frame: ``fix``, or the NO_FIX or drop reason with its detail
+  (:mod:`anyvisloc_ros.session.outcome`).
 * ``/diagnostics`` diagnostic_msgs/DiagnosticArray every ``diagnostics_period_s``: "<node>: inputs"
   (input rate and bad inputs; STALE when images stop), "<node>: gallery", "<node>: fix quality",
   "<node>: tracking" with ``localizer.tracking.enabled``, and the faults' "<node>: models",
@@ -54,7 +57,7 @@ from anyvisloc_ros.nodes.clock_watch import on_back_jump, session_clock, uses_si
 from anyvisloc_ros.nodes.gallery_node import LATCHED_QOS, bridge_core_logging, run
 from anyvisloc_ros.nodes.params import MAP_PARAMS, NodeParam, declare_all, open_reference_map, read_all
 from anyvisloc_ros.session import (FIX, NO_FIX, ClockJumps, FileWatch, LocalizerSession, MapGuard, ModelLoader,
-                                   SessionSettings, load_localizer_models)
+                                   SessionSettings, load_localizer_models, outcome_status)
 
 LOCALIZER_PARAMS = MAP_PARAMS + [
     NodeParam('image_transport', 'compressed', "Camera input: CompressedImage (jpeg/png) or raw Image.",
@@ -73,6 +76,12 @@ LOCALIZER_PARAMS = MAP_PARAMS + [
     NodeParam('camera_mount_rpy_deg', list(itf.DEFAULT_MOUNT_RPY_DEG), "Rotation base_link (the Imu frame) -> "
               "camera optical frame as ROS roll, pitch, yaw in degrees (default: REP-103 camera_link -> "
               "optical, i.e. the Imu reports the camera head's forward-left-up frame).", length=3),
+    NodeParam('heading_from_imu', True, "Take each frame's heading 1-sigma from the Imu's declared orientation "
+              "covariance (its variance about the up axis), never below imu_heading_sigma_floor_deg; false: "
+              "localizer.heading_sigma_deg for every frame (independent views, as the dataset samples)."),
+    NodeParam('imu_heading_sigma_floor_deg', 15.0, "Floor on the Imu's declared heading 1-sigma: an ordinary "
+              "magnetometer claims a degree or two and is 5-30 deg off in flight (near motors, after a battery "
+              "swap, in a city); 0 = trust the Imu's declaration.", lo=0.0, hi=90.0),
     NodeParam('sync_tolerance_s', 0.05, "Largest stamp difference between an image and the attitude/altitude "
               "used for it; beyond it the frame is a NO_FIX (no_attitude / no_altitude).", lo=0.0),
     NodeParam('buffer_length', 400, "Attitude and altitude samples kept (ring buffers).", lo=2),
@@ -127,7 +136,9 @@ class LocalizerNode(Node):
             position_prior_max_age_s=self.p['position_prior_max_age_s'], map_frame=self.p['map_frame'],
             convergence_deg=convergence_deg, mount=self.mount, warn_hold_s=self.p['diagnostics_warn_hold_s'],
             frame_timeout_s=self.p['frame_timeout_s'], log_throttle_s=self.p['log_throttle_s'],
-            camera_info_topic=self.p['camera_info_topic'], tracking=self.cfg.localizer.tracking)
+            camera_info_topic=self.p['camera_info_topic'], tracking=self.cfg.localizer.tracking,
+            heading_from_imu=self.p['heading_from_imu'],
+            imu_heading_sigma_floor_deg=self.p['imu_heading_sigma_floor_deg'])
 
         def localizer_for(gallery):
             m = self.models.models
@@ -151,11 +162,13 @@ class LocalizerNode(Node):
                 jumps.jumped(delta_s)
             self._jump_handle = on_back_jump(self, jumped)
         self._said_no_anchor = False
+        self._hardware_id = f"{self.refmap.name}/{self.refmap.mode}"
 
         # -- outputs
         self.pub_fix = self.create_publisher(NavSatFix, '~/fix', 10)
         self.pub_pose = self.create_publisher(PoseWithCovarianceStamped, '~/pose', 10)
         self.pub_diag = self.create_publisher(DiagnosticArray, '/diagnostics', 10)
+        self.pub_outcome = self.create_publisher(DiagnosticArray, '~/outcome', 10)
         self.pub_debug = self.create_publisher(Image, '~/debug_image', 2) if self.p['debug_image'] else None
 
         # -- inputs
@@ -207,6 +220,8 @@ class LocalizerNode(Node):
                 s.bad_input('internal_error', f"{type(e).__name__}: {e}")
 
     def _publish(self, out):
+        status = outcome_status(out, f"{self.get_name()}: frame", self._hardware_id)
+        self.pub_outcome.publish(messages.diagnostic_array([status], out.stamp))
         if out.kind == FIX:
             self.pub_pose.publish(messages.pose(out.result, self.mount, self.p['pose_frame'], out.stamp,
                                                 self.p['map_frame']))
@@ -226,7 +241,7 @@ class LocalizerNode(Node):
     def _publish_diagnostics(self):
         s = self.session
         s.gallery.publishers_seen(self.count_publishers(self.p['manifest_topic']))
-        statuses = s.diagnostics(self.get_name(), f"{self.refmap.name}/{self.refmap.mode}")
+        statuses = s.diagnostics(self.get_name(), self._hardware_id)
         self.pub_diag.publish(messages.diagnostic_array(statuses, self.get_clock().now().to_msg()))
 
 

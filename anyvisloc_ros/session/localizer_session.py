@@ -10,6 +10,7 @@ with which reason, FIX) is made here, so it is unit-tested without DDS (``test/t
 from __future__ import annotations
 
 import logging
+import math
 import threading
 import time
 from collections import Counter, deque
@@ -19,10 +20,11 @@ import numpy as np
 
 from anyvisloc_ros import codec
 from anyvisloc_ros.config import TrackingConfig
-from anyvisloc_ros.core.localizer import Frame, Prior, Reason, Result
+from anyvisloc_ros.core.localizer import Frame, Prior, Reason
 from anyvisloc_ros.interfaces import AltitudeRef, default_mount, true_to_grid
 from anyvisloc_ros.session.diagnostics import Guard, Level, RateWindow, Status, counts_text
 from anyvisloc_ros.session.gallery import GalleryAcceptance
+from anyvisloc_ros.session.outcome import DROPPED, FIX, NO_FIX, Outcome
 from anyvisloc_ros.session.sync import AttitudeBuffer, LatestSlot, ScalarBuffer
 from anyvisloc_ros.session.throttle import ThrottledLog
 from anyvisloc_ros.session.tracking import FrameTracking
@@ -33,7 +35,6 @@ log = logging.getLogger(__name__)
 BAD_INPUT_REASONS = (Reason.BAD_IMAGE, Reason.BAD_PRIOR)
 #: The NO_FIX reason of a frame that arrives before any gallery was accepted.
 NO_GALLERY = 'no_gallery'
-FIX, NO_FIX, DROPPED = 'fix', 'no_fix', 'dropped'
 
 #: Longest wall-clock wait for the attitude and altitude of an image that overtook them.
 INPUT_WAIT_S = 0.25
@@ -54,18 +55,11 @@ class SessionSettings:
     log_throttle_s: float = 2.0
     camera_info_topic: str = '/camera/camera_info'
     tracking: TrackingConfig = field(default_factory=TrackingConfig)
-
-
-@dataclass(frozen=True)
-class Outcome:
-    """What to publish for one image.  ``stamp`` is the image's header stamp object."""
-
-    kind: str                        # FIX, NO_FIX or DROPPED (nothing published)
-    stamp: object
-    reason: str = ''
-    detail: str = ''
-    result: Result | None = None
-    image: np.ndarray | None = None  # the decoded query, when there is one
+    # The heading 1-sigma of each frame's prior: the Imu's declared one, never below the floor,
+    # since an ordinary magnetometer claims far less than its real 5-30 deg error (docs/design.md,
+    # Attitude priors in flight).  Off: the localizer's own heading_sigma_deg, as for dataset samples.
+    heading_from_imu: bool = True
+    imu_heading_sigma_floor_deg: float = 15.0
 
 
 @dataclass
@@ -105,6 +99,8 @@ class LocalizerSession:
         self.slot: LatestSlot = LatestSlot()
         self.attitudes = AttitudeBuffer(maxlen=int(settings.buffer_length))
         self.altitudes = ScalarBuffer(maxlen=int(settings.buffer_length))
+        # The Imu's declared heading 1-sigma (deg, NaN = declares none), on the attitudes' stamps.
+        self.heading_sigmas = ScalarBuffer(maxlen=int(settings.buffer_length))
         self.camera = None
         self.camera_error: str | None = None
         self.odometry: codec.PositionPrior | None = None
@@ -149,7 +145,9 @@ class LocalizerSession:
             R = codec.imu_rotation(msg)
         except codec.InputError as e:
             return self.bad_input(e.reason, str(e))
-        self._push(self.attitudes, msg, R, 'imu', 'Imu')
+        if self._push(self.attitudes, msg, R, 'imu', 'Imu'):
+            sigma = codec.imu_heading_sigma_deg(msg)
+            self.heading_sigmas.push(codec.stamp_to_sec(msg.header.stamp), math.nan if sigma is None else sigma)
 
     def on_altitude(self, msg):
         try:
@@ -161,10 +159,11 @@ class LocalizerSession:
                                                   f"altitude_type {self.s.altitude_ref.value!r}")
         self._push(self.altitudes, msg, z, 'altitude', 'altitude')
 
-    def _push(self, buffer, msg, value, key: str, what: str):
+    def _push(self, buffer, msg, value, key: str, what: str) -> bool:
         r = buffer.push(codec.stamp_to_sec(msg.header.stamp), value)
         if not r.accepted:
             self.bad_input(f'{key}_out_of_order', f"{what} {r.reason}")
+        return r.accepted
 
     def on_odometry(self, msg):
         try:
@@ -181,6 +180,7 @@ class LocalizerSession:
         any thread; the image-side state is reset by the worker before its next frame."""
         self.attitudes.clear()
         self.altitudes.clear()
+        self.heading_sigmas.clear()
         self.odometry = None
         self.gallery.restart_liveness()
         with self._lock:
@@ -319,7 +319,20 @@ class LocalizerSession:
         use = odom is not None and abs(odom.stamp - t) <= self.s.position_prior_max_age_s
         return Prior(attitude=true_to_grid(self.s.convergence_deg) @ R_imu, altitude=alt,
                      altitude_ref=self.s.altitude_ref.value, mount=self.s.mount,
-                     position=odom.xy if use else None, position_cov=odom.cov if use else None)
+                     position=odom.xy if use else None, position_cov=odom.cov if use else None,
+                     heading_sigma_deg=self.heading_sigma_at(t))
+
+    def heading_sigma_at(self, t: float) -> float | None:
+        """The prior's heading 1-sigma at ``t``: the Imu's declared one floored by
+        ``imu_heading_sigma_floor_deg``; None (the localizer's own) when ``heading_from_imu`` is off,
+        or when the Imu declares none and there is no floor."""
+        if not self.s.heading_from_imu:
+            return None
+        declared = self.heading_sigmas.at(t, self.s.sync_tolerance_s)
+        floor = float(self.s.imu_heading_sigma_floor_deg)
+        if declared is None or not math.isfinite(declared):
+            return floor if floor > 0.0 else None
+        return max(float(declared), floor)
 
     # -- diagnostics ------------------------------------------------------------------------------
     def diagnostics(self, node: str, hardware_id: str = '') -> list[Status]:

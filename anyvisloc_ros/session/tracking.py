@@ -85,8 +85,13 @@ class FrameTracking:
             'heading_bias_deg': _fmt(i.heading_bias_deg), 'heading_bias_sigma_deg': _fmt(i.heading_bias_sigma_deg),
             'heading_bias_restarts': str(self.bias.restarts),
         }
+        compass = self._compass(i)
+        if compass is not None:
+            values['compass'] = compass[1]
         if i.state is TrackState.TRACKING:
             level, msg = Level.OK, 'tracking'
+            if compass is not None:
+                level, msg = max(level, compass[0]), f"tracking; {compass[1]}"
         elif i.state is TrackState.RELOCALIZING:
             level, msg = Level.OK, f"relocalizing ({i.fixes} of {self.cfg.confirm_fixes} fixes)"
         elif i.losses:
@@ -94,3 +99,15 @@ class FrameTracking:
         else:
             level, msg = Level.OK, 'no track yet: searching globally'
         return Status(name, level, msg, hardware_id, values)
+
+    def _compass(self, i: TrackInfo) -> tuple[Level, str] | None:
+        """What the fixes say of the IMU's heading: its offset and sigma, and WARN past
+        ``heading_bias_warn_deg`` (a compass that needs calibrating); None before an estimate."""
+        if i.heading_bias_deg is None or i.heading_bias_sigma_deg is None:
+            return None
+        b = i.heading_bias_deg      # the turn, clockwise, that takes the IMU's heading to the fixes'
+        side = 'anticlockwise' if b > 0 else 'clockwise'
+        text = f"IMU heading {abs(b):.1f} ± {i.heading_bias_sigma_deg:.1f} deg off the fixes ({side} of them)"
+        if abs(i.heading_bias_deg) > self.cfg.heading_bias_warn_deg:
+            return Level.WARN, f"{text}: calibrate the compass"
+        return Level.OK, text

@@ -4,16 +4,12 @@ DDS (:mod:`anyvisloc_ros.tools.dds_eval`), reported like the offline evaluation.
 (:mod:`~anyvisloc_ros.tools.flight_metrics`, :mod:`~anyvisloc_ros.tools.flight_report`)."""
 from __future__ import annotations
 
-import dataclasses
 import sys
 import time
 from pathlib import Path
 
-from anyvisloc_ros.errors import BagReadError
-from anyvisloc_ros.tools.bagio import read_replay_info
 from anyvisloc_ros.tools.dds_eval import evaluate_bag, map_from_bag
-from anyvisloc_ros.tools.flight_metrics import flight_metrics
-from anyvisloc_ros.tools.flight_report import flight_frames, flight_lines, flight_segments, write_flight_report
+from anyvisloc_ros.tools.flight_report import flight_info, report_flight
 from anyvisloc_ros.tools.report import compare_table, print_summary
 from anyvisloc_ros.tools.runner import config_from_args
 
@@ -52,9 +48,11 @@ def run(args) -> int:
         if s.get('latency_dds_ms'):
             print(f"  latency over DDS (image published -> NavSatFix received): p50 {s['latency_dds_ms']['p50']:.0f} "
                   f"ms, p95 {s['latency_dds_ms']['p95']:.0f} ms")
-        flight = _flight_info(b)
+        if s.get('compass'):
+            print(f"  compass (the localizer's tracking status at the end): {s['compass']}")
+        flight = flight_info(b)
         if flight is not None:
-            s['flight'] = _flight_report(sub, flight, stamped, map_path, args.mode, track)
+            s['flight'] = report_flight(sub, flight, stamped, map_path, args.mode, track)
         summaries.append(s)
     if len(summaries) == 2:
         table = compare_table(*summaries)
@@ -63,29 +61,3 @@ def run(args) -> int:
     print(f"report: {out}  (node outputs recorded in outputs/ beside each report)")
     return 0
 
-
-def _flight_info(bag: Path) -> dict | None:
-    try:
-        return read_replay_info(bag).get('flight')
-    except BagReadError:
-        return None
-
-
-def _flight_report(out: Path, flight: dict, stamped: list, map_path, mode: str, track: list) -> dict:
-    """The flight metrics of one evaluated bag: printed, and written beside its report."""
-    from anyvisloc_ros.data.maps import open_map
-    frames = flight_frames(stamped, int(flight['start_time_ns']))
-    segments = flight_segments(flight)
-    # the track log counts from the first frame sent; the flight's clock from its start
-    first = (min(int(st) for st, _ in stamped) - int(flight['start_time_ns'])) / 1e9 if stamped else 0.0
-    track = [dataclasses.replace(r, t_s=r.t_s + first) for r in track]
-    m = flight_metrics(frames, float(flight['duration_s']), segments, track=track)
-    for line in flight_lines(m):
-        print(line)
-    refmap = None
-    try:
-        refmap = open_map(Path(map_path), mode=mode)
-    except Exception:  # noqa: BLE001 -- the plot backdrop is optional
-        pass
-    write_flight_report(out, m, frames, segments, refmap)
-    return m.to_json()

@@ -25,6 +25,7 @@ BENCHMARKS: dict[str, tuple[str, str]] = {
     'ray-overhead': ('anyvisloc_ros.tools.bench_ray', 'what Ray adds per sample of evaluate --ray (no localization)'),
     'integrity': ('anyvisloc_ros.tools.bench_integrity', 'false fixes and covariance coverage over the hard cases'),
     'city': ('anyvisloc_ros.tools.bench_city', 'a 40000 px city map: gallery build and localizer memory and start-up'),
+    'compass': ('anyvisloc_ros.tools.bench_compass', 'flights flown again with compass errors, shipped defaults'),
     'scale': ('anyvisloc_ros.tools.bench_scale', 'per-frame time and memory against the number of tiles (1k-100k)'),
 }
 

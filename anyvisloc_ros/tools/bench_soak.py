@@ -35,7 +35,8 @@ import numpy as np
 
 from anyvisloc_ros import interfaces as itf
 from anyvisloc_ros.config import Config
-from anyvisloc_ros.tools.dds_eval import is_dataset_replay, params_file, ros_env, spawn_node, stop_nodes
+from anyvisloc_ros.tools.dds_eval import (INDEPENDENT_SAMPLES, is_dataset_replay, params_file, ros_env, spawn_node,
+                                          stop_nodes)
 from anyvisloc_ros.tools.soak_in_process import soak_in_process
 from anyvisloc_ros.tools.soak_metrics import Sample, close_last_window, plot, process_probe, verdict, write_csv
 
@@ -98,9 +99,7 @@ def _node_params(cfg: Config, bag: Path, map_path: str, mode: str, path: Path) -
     common = {'map_path': str(map_path), 'map_mode': mode}
     loc = {**common, 'publish_no_fix': True}
     if is_dataset_replay(bag):
-        # The replayer's views are independent samples, not a trajectory: the jump gate would
-        # reject every other frame (the evaluator resets the localizer per sample likewise).
-        loc['localizer.gates.max_speed_mps'] = 1e6
+        loc.update(INDEPENDENT_SAMPLES)
     params_file(cfg, {'gallery': common, 'localizer': loc}, path)
 
 

@@ -29,14 +29,15 @@ from anyvisloc_ros.tools.bagio import pose_stamped_to_pose, read_replay_info
 from anyvisloc_ros.tools.dds_domain import claim_domain
 from anyvisloc_ros.tools.report import SampleRecord, summarize, write_report
 
-__all__ = ['bag_anchor', 'evaluate_bag', 'is_dataset_replay', 'map_from_bag', 'params_file', 'ros_env',
-           'spawn_node', 'stop_nodes']
+__all__ = ['INDEPENDENT_SAMPLES', 'bag_anchor', 'evaluate_bag', 'is_dataset_replay', 'map_from_bag', 'no_fix_reason', 'params_file',
+           'ros_env', 'spawn_node', 'stop_nodes']
 
 # Inputs first, image last: the localizer syncs each image with attitude/altitude already received.
 _ORDER = {itf.TOPIC_CAMERA_INFO: 0, itf.TOPIC_IMU: 1, itf.TOPIC_ALTITUDE: 2, itf.TOPIC_IMAGE_RAW: 3,
           itf.TOPIC_IMAGE_COMPRESSED: 3}
 _OUTPUTS = {'/localizer/fix': 'sensor_msgs/msg/NavSatFix',
             '/localizer/pose': 'geometry_msgs/msg/PoseWithCovarianceStamped',
+            '/localizer/outcome': 'diagnostic_msgs/msg/DiagnosticArray',
             '/diagnostics': 'diagnostic_msgs/msg/DiagnosticArray'}
 
 
@@ -78,6 +79,14 @@ def _message_class(msgtype: str):
     pkg, _, name = msgtype.split('/')
     import importlib
     return getattr(importlib.import_module(f"{pkg}.msg"), name)
+
+
+#: The localizer's parameters for a bag of independent dataset samples, not a flight: the
+#: jump-from-last-fix gate would reject every other frame, and a track or a heading-bias estimate
+#: would carry one view's pose into the next.  The offline evaluator likewise resets the localizer
+#: per sample and takes the prior as exact (localizer.heading_sigma_deg, not the Imu's declared one).
+INDEPENDENT_SAMPLES = {'localizer.gates.max_speed_mps': 1e6, 'localizer.tracking.enabled': False,
+                       'heading_from_imu': False}
 
 
 def params_file(cfg: Config, node_params: dict, path: Path):
@@ -154,9 +163,7 @@ def evaluate_bag(bag: Path, cfg: Config, out: Path, *, map_path: str, mode: str 
                                  'image_transport': 'raw' if raw_images else 'compressed',
                                  'max_latency_s': 1e6}}
     if independent_samples:
-        # Dataset samples are independent views, not a flight: the jump-from-last-fix gate would
-        # reject every other frame.  The offline evaluator likewise resets the localizer per sample.
-        node_params['localizer']['localizer.gates.max_speed_mps'] = 1e6
+        node_params['localizer'].update(INDEPENDENT_SAMPLES)
     params = out / 'nodes_params.yaml'
     params_file(cfg, node_params, params)
     procs = [spawn_node('gallery', params, env, out / 'gallery_node.log'),
@@ -167,6 +174,7 @@ def evaluate_bag(bag: Path, cfg: Config, out: Path, *, map_path: str, mode: str 
             for t, mt in types.items()}
     answers: dict[int, tuple[object, float]] = {}
     poses: dict[int, object] = {}
+    outcomes: dict[int, tuple[str, str]] = {}    # stamp -> (reason, detail) of a NO_FIX or a drop
     recorded: list[tuple[str, int, bytes]] = []
     lock = threading.Condition()
     diag_ok = threading.Event()
@@ -184,7 +192,17 @@ def evaluate_bag(bag: Path, cfg: Config, out: Path, *, map_path: str, mode: str 
             poses[st] = msg
             recorded.append(('/localizer/pose', time.time_ns(), serialize_message(msg)))
 
+    def on_outcome(msg):
+        st = msg.header.stamp.sec * 1_000_000_000 + msg.header.stamp.nanosec
+        with lock:
+            recorded.append(('/localizer/outcome', time.time_ns(), serialize_message(msg)))
+            for s in msg.status:
+                kv = {v.key: v.value for v in s.values}
+                if kv.get('kind') != 'fix':
+                    outcomes[st] = (kv.get('reason') or s.message, kv.get('detail', ''))
+
     track_raw: list[tuple[float, str, int]] = []
+    compass: list[str] = []      # the tracking status's last word on the IMU heading
 
     def on_diag(msg):
         with lock:
@@ -194,6 +212,8 @@ def evaluate_bag(bag: Path, cfg: Config, out: Path, *, map_path: str, mode: str 
                 kv = {v.key: v.value for v in s.values}
                 with lock:
                     track_raw.append((time.perf_counter(), kv.get('state', ''), int(kv.get('track_losses', 0))))
+                    if kv.get('compass'):
+                        compass[:] = [kv['compass']]
             if s.name.startswith('localizer') and any(kv.key == 'gallery' and kv.value == 'ok' for kv in s.values):
                 diag_ok.set()
 
@@ -203,6 +223,7 @@ def evaluate_bag(bag: Path, cfg: Config, out: Path, *, map_path: str, mode: str 
     node.create_subscription(NavSatFix, '/localizer/fix', on_fix, 50)
     node.create_subscription(PoseWithCovarianceStamped, '/localizer/pose', on_pose, 50)
     node.create_subscription(DiagnosticArray, '/diagnostics', on_diag, 50)
+    node.create_subscription(DiagnosticArray, '/localizer/outcome', on_outcome, 50)
     spin = threading.Thread(target=rclpy.spin, args=(node,), daemon=True)
     spin.start()
     sent_at: dict[int, float] = {}
@@ -271,7 +292,8 @@ def evaluate_bag(bag: Path, cfg: Config, out: Path, *, map_path: str, mode: str 
         _, tilt, yaw = R_to_attitude(gt.R)
         records.append(SampleRecord(
             sample_id=f"frame_{i:04d}", scene='bag', status='FIX' if fixed else 'NO_FIX',
-            reason='' if fixed else ('no_answer' if ans is None else 'no_fix'), detail='',
+            reason='' if fixed else no_fix_reason(ans is not None, outcomes.get(s.stamp_ns)),
+            detail='' if fixed else outcomes.get(s.stamp_ns, ('', ''))[1],
             error_m=err, error_ungated_m=err, pred_x=float(pred[0]), pred_y=float(pred[1]),
             true_x=float(gt.C[0]), true_y=float(gt.C[1]), altitude_m=float(gt.C[2]), pitch_deg=90.0 - tilt,
             yaw_deg=yaw, n_inliers=0, n_matches=0, reproj_rms=float('nan'),
@@ -285,6 +307,8 @@ def evaluate_bag(bag: Path, cfg: Config, out: Path, *, map_path: str, mode: str 
                          if pc >= start_wall)
     summary = summarize(records, cfg, {'name': 'bag', 'bag': str(bag), 'transport': 'DDS (real nodes)',
                                        'rate': rate, 'map': str(map_path), 'map_mode': mode})
+    if compass:
+        summary['compass'] = compass[0]
     summary['latency_dds_ms'] = ({'p50': float(np.percentile(lat, 50)), 'p95': float(np.percentile(lat, 95))}
                                  if lat else {})
     # The nodes publish gated output only; each record's error_ungated_m equals error_m, so the
@@ -296,6 +320,15 @@ def evaluate_bag(bag: Path, cfg: Config, out: Path, *, map_path: str, mode: str 
         pass
     write_report(out, records, summary, refmap)
     return summary
+
+
+def no_fix_reason(answered: bool, outcome: tuple[str, str] | None) -> str:
+    """Why a frame has no fix in the report: the reason the localizer gave on ``~/outcome`` (a
+    NO_FIX or a drop), ``no_fix`` for a NO_FIX NavSatFix whose outcome never arrived, and
+    ``no_answer`` for a frame the localizer never answered (dropped while it was busy)."""
+    if outcome is not None and outcome[0]:
+        return outcome[0]
+    return 'no_fix' if answered else 'no_answer'
 
 
 def is_dataset_replay(bag: Path) -> bool:

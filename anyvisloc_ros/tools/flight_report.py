@@ -2,6 +2,7 @@
 and the printed lines (:mod:`~anyvisloc_ros.tools.flight_metrics` computes the numbers)."""
 from __future__ import annotations
 
+import dataclasses
 import json
 import logging
 import math
@@ -11,10 +12,41 @@ from pathlib import Path
 import numpy as np
 
 from anyvisloc_ros.data.synthetic.flight import Segment
-from anyvisloc_ros.tools.flight_metrics import BAD_FIX_M, GOOD_FIX_M, FlightMetrics, FrameResult
+from anyvisloc_ros.errors import BagReadError
+from anyvisloc_ros.tools.bagio import read_replay_info
+from anyvisloc_ros.tools.flight_metrics import BAD_FIX_M, GOOD_FIX_M, FlightMetrics, FrameResult, flight_metrics
 
 log = logging.getLogger(__name__)
 _SEGMENT_COLOURS = {'camera_loss': 'tab:grey', 'horizon': 'tab:orange', 'water': 'tab:blue', 'kidnap': 'tab:red'}
+
+
+def flight_info(bag: Path) -> dict | None:
+    """The flight block a replayed flight's info topic carries; None for a bag of samples."""
+    try:
+        return read_replay_info(bag).get('flight')
+    except BagReadError:
+        return None
+
+
+def report_flight(out: Path, flight: dict, stamped: list, map_path, mode: str, track: list) -> dict:
+    """The flight metrics of one evaluated bag (:func:`~anyvisloc_ros.tools.dds_eval.evaluate_bag`'s
+    stamped records and track log): printed, and written beside its report."""
+    from anyvisloc_ros.data.maps import open_map
+    frames = flight_frames(stamped, int(flight['start_time_ns']))
+    segments = flight_segments(flight)
+    # the track log counts from the first frame sent; the flight's clock from its start
+    first = (min(int(st) for st, _ in stamped) - int(flight['start_time_ns'])) / 1e9 if stamped else 0.0
+    track = [dataclasses.replace(r, t_s=r.t_s + first) for r in track]
+    m = flight_metrics(frames, float(flight['duration_s']), segments, track=track)
+    for line in flight_lines(m):
+        print(line)
+    refmap = None
+    try:
+        refmap = open_map(Path(map_path), mode=mode)
+    except Exception:  # noqa: BLE001 -- the plot backdrop is optional
+        pass
+    write_flight_report(out, m, frames, segments, refmap)
+    return m.to_json()
 
 
 def flight_frames(stamped_records, start_time_ns: int) -> list[FrameResult]:
@@ -134,4 +166,5 @@ def flight_lines(m: FlightMetrics) -> list[str]:
     return lines
 
 
-__all__ = ['flight_frames', 'flight_lines', 'flight_segments', 'plot_flight', 'write_flight_report']
+__all__ = ['flight_frames', 'flight_info', 'flight_lines', 'flight_segments', 'plot_flight', 'report_flight',
+           'write_flight_report']

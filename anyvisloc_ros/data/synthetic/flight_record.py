@@ -135,10 +135,13 @@ def write_flight_json(path: Path, flight: Flight, scene_id: str, sensor: SensorM
     body = {'format': FLIGHT_FORMAT, 'rate_hz': flight.spec.rate_hz, 'duration_s': flight.spec.duration_s,
             'segments': [s.to_json() for s in flight.segments], 'water_xy': flight.water_xy,
             'spec': spec, 'sensor': asdict(sensor)}
+    return _dump(Path(path), body, frames)
+
+
+def _dump(path: Path, body: dict, frames: list) -> Path:
     # one frame a line: the file stays readable at thousands of frames
     head = json.dumps(body, indent=1)[:-2]
     lines = ',\n'.join('  ' + json.dumps(f) for f in frames)
-    path = Path(path)
     path.write_text(f"{head},\n \"frames\": [\n{lines}\n ]\n}}\n")
     return path
 
@@ -175,5 +178,22 @@ def read_flight_json(path: Path) -> FlightRecord:
     return FlightRecord(rate_hz=rate, duration_s=duration, frames=frames, segments=segs, sensor=sensor, spec=spec)
 
 
+def rebias_flight_json(src: Path, dst: Path, heading_bias_deg: float) -> Path:
+    """``src``'s ``flight.json`` written to ``dst`` with another heading bias at t = 0: every
+    frame's heading error moves by the difference, so the drift and the noise stay the frame's
+    own and only the compass's bias changes (the same flight flown with another compass)."""
+    if not math.isfinite(heading_bias_deg):
+        raise ValueError(f"heading bias must be finite, got {heading_bias_deg!r}")
+    record = read_flight_json(src)     # validates the file first
+    body = json.loads(Path(src).read_text())
+    shift = float(heading_bias_deg) - record.sensor.heading_bias_deg
+    body['sensor']['heading_bias_deg'] = float(heading_bias_deg)
+    for f in body['frames']:
+        f['heading_error_deg'] = float(f['heading_error_deg']) + shift
+    frames = body.pop('frames')
+    return _dump(Path(dst), body, frames)
+
+
 __all__ = ['FLIGHT_FILE', 'FLIGHT_FORMAT', 'FlightFrame', 'FlightRecord', 'SensorErrors',
-           'SensorModel', 'apply_attitude_error', 'read_flight_json', 'sample_ids', 'write_flight_json']
+           'SensorModel', 'apply_attitude_error', 'read_flight_json', 'rebias_flight_json', 'sample_ids',
+           'write_flight_json']
