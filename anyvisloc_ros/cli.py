@@ -13,18 +13,18 @@ __all__ = ['COMMANDS', 'ROUTES', 'build_parser', 'main']
 # subcommand -> module.  Each module defines ``configure(parser)`` and ``run(args) -> int``.
 COMMANDS = {
     'synth': ('anyvisloc_ros.data.synthetic.cli', 'generate a synthetic town scene and views'),
-    'export-models': ('anyvisloc_ros.tools.export_models', 'export the ONNX models from PyPI weights'),
-    'replay': ('anyvisloc_ros.tools.replay', 'convert AnyVisLoc scenes to an MCAP bag'),
-    'evaluate': ('anyvisloc_ros.tools.evaluate', 'localize every sample and score it'),
-    'sweep': ('anyvisloc_ros.tools.sweep', 'run a grid of config overrides over the same samples, one table'),
-    'calibrate': ('anyvisloc_ros.tools.calibrate', 'refit a covariance-model term on an evaluation run'),
-    'gallery-cache': ('anyvisloc_ros.tools.gallery_cache', "list a map's gallery caches; prune those nothing can use"),
-    'bench': ('anyvisloc_ros.tools.bench', 'benchmarks (models, localizer, prior noise)'),
-    'demo': ('anyvisloc_ros.tools.demo', 'run the main job on the embedded demo scene'),
+    'export-models': ('anyvisloc_ros.tools.export.models', 'export the ONNX models from PyPI weights'),
+    'replay': ('anyvisloc_ros.tools.replay.cli', 'convert AnyVisLoc scenes to an MCAP bag'),
+    'evaluate': ('anyvisloc_ros.tools.evaluation.evaluate', 'localize every sample and score it'),
+    'sweep': ('anyvisloc_ros.tools.evaluation.sweep', 'run a grid of config overrides over the same samples, one table'),
+    'calibrate': ('anyvisloc_ros.tools.evaluation.calibrate', 'refit a covariance-model term on an evaluation run'),
+    'gallery-cache': ('anyvisloc_ros.tools.gallery.cache', "list a map's gallery caches; prune those nothing can use"),
+    'bench': ('anyvisloc_ros.tools.bench.cli', 'benchmarks (models, localizer, prior noise)'),
+    'demo': ('anyvisloc_ros.tools.demo.cli', 'run the main job on the embedded demo scene'),
 }
 #: (subcommand, option) -> the module that runs the subcommand when the option is given:
 #: ``evaluate --bag`` goes through the real nodes instead of the in-process core.
-ROUTES = {('evaluate', 'bag'): 'anyvisloc_ros.tools.bag_eval'}
+ROUTES = {('evaluate', 'bag'): 'anyvisloc_ros.tools.evaluation.bag_eval'}
 
 
 def build_parser() -> argparse.ArgumentParser:

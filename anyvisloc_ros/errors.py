@@ -6,7 +6,7 @@ parameter at fault, so a caller can report it without a traceback.  They all der
 callers caught before these classes were gathered here (``ValueError`` for bad input,
 ``RuntimeError`` for a step that cannot run).
 
-One error stays outside: ``tools/export/common.CheckError`` (an exported model disagrees with
+One error stays outside: ``tools/export/scripts/common.CheckError`` (an exported model disagrees with
 PyTorch), because that module runs inside the export step's own venv, which has torch but not
 this package.
 """

@@ -65,7 +65,7 @@ def town_bag(root):
     from anyvisloc_ros.data.maps import open_anyvisloc
     from anyvisloc_ros.data.synthetic.town import TownSpec, generate_town
     from anyvisloc_ros.data.synthetic.views import ViewSamplingConfig, render_views, sample_views
-    from anyvisloc_ros.tools.replay_writer import ReplayOptions, replay
+    from anyvisloc_ros.tools.replay.writer import ReplayOptions, replay
 
     require_global_descriptor()
     scene = generate_town(TownSpec(seed=4, size_px=800, gsd=0.5, dsm_gsd=1.0), root / 'scene')

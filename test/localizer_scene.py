@@ -1,6 +1,6 @@
 """The localizer tests' scene (not a test module): a textured synthetic map with rendered views.
 
-The map is a procedural aerial texture (project code: tools.benchkit.procedural_texture) draped on
+The map is a procedural aerial texture (project code: tools.bench.benchkit.procedural_texture) draped on
 gentle terrain, 640 m square at 0.5 m/px.  Views are rendered by the project's ray caster
 (data/synthetic/render.py) with lens distortion, nadir and oblique, at 100-200 m above ground.
 Features are SIFT + ratio test and the global descriptor a grey thumbnail
@@ -19,7 +19,7 @@ from anyvisloc_ros.core.gallery_build import build_gallery
 from anyvisloc_ros.core.localizer import Frame, Localizer, Prior, Reason, Result, Status
 from anyvisloc_ros.core.refmap import ReferenceMap
 from anyvisloc_ros.data.synthetic import render
-from anyvisloc_ros.tools.benchkit import procedural_texture
+from anyvisloc_ros.tools.bench.benchkit import procedural_texture
 
 MAP_PX, MAP_GSD = 1280, 0.5          # 640 m square
 CAMERA = Camera.from_fov(480, 360, 60.0, dist=[-0.06, 0.012, 0.0004, -0.0003, 0.0])

@@ -22,7 +22,7 @@ from std_msgs.msg import Header
 
 from anyvisloc_ros import interfaces as itf
 from anyvisloc_ros.nodes import messages
-from anyvisloc_ros.tools.dds_domain import claim_domain
+from anyvisloc_ros.tools.common.dds_domain import claim_domain
 
 __all__ = ['BIN', 'NodeProc', 'Player', 'keep_logs', 'node_command', 'ros_context', 'ros_env', 'wait_for']
 

@@ -24,9 +24,9 @@ def bag_setup(tmp_path_factory):
 
 
 def test_bag_through_the_nodes(bag_setup, monkeypatch):
-    from anyvisloc_ros.tools.dds_domain import claim_domain
-    from anyvisloc_ros.tools.dds_eval import evaluate_bag
-    from anyvisloc_ros.tools.runner import config_from_args
+    from anyvisloc_ros.tools.common.dds_domain import claim_domain
+    from anyvisloc_ros.tools.common.runner import config_from_args
+    from anyvisloc_ros.tools.evaluation.dds_eval import evaluate_bag
 
     root, scene, bag, views = bag_setup
     monkeypatch.setenv('ROS_DOMAIN_ID', str(claim_domain()))
@@ -44,7 +44,7 @@ def test_bag_through_the_nodes(bag_setup, monkeypatch):
     for name in ('summary.json', 'samples.csv', 'failed.jsonl', 'success_rate.png', 'positions.png'):
         assert (out / name).exists(), name
     # The node outputs were recorded to an MCAP that reads back.
-    from anyvisloc_ros.tools.bagio import bag_topics
+    from anyvisloc_ros.tools.common.bagio import bag_topics
     topics = bag_topics(out / 'outputs')
     assert topics['/localizer/fix'][1] == len(views)
     assert topics['/localizer/pose'][1] == s['fixes']

@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from anyvisloc_ros.cli import main
-from anyvisloc_ros.tools.calibrate import Fixes, coverage, fit, load_fixes
+from anyvisloc_ros.tools.evaluation.calibrate import Fixes, coverage, fit, load_fixes
 
 
 def _fixes(n: int, sigma_true: float, cell: float, base: float, seed: int = 0) -> Fixes:

@@ -1,12 +1,12 @@
-"""DDS domains for the tools' own node graphs (tools/dds_domain.py): claims never repeat on one
+"""DDS domains for the tools' own node graphs (tools/common/dds_domain.py): claims never repeat on one
 host, their RTPS ports stay out of Linux's ephemeral range, and a user's ROS_DOMAIN_ID wins."""
 from __future__ import annotations
 
 import subprocess
 import sys
 
-from anyvisloc_ros.tools import dds_eval
-from anyvisloc_ros.tools.dds_domain import claim_domain
+from anyvisloc_ros.tools.common.dds_domain import claim_domain
+from anyvisloc_ros.tools.evaluation import dds_eval
 
 EPHEMERAL = range(32768, 61000)          # Linux's default net.ipv4.ip_local_port_range
 
@@ -20,7 +20,7 @@ def _rtps_ports(domain: int, participants: int = 120) -> set[int]:
 def test_claims_differ_within_a_process_and_across_processes():
     mine = {claim_domain(), claim_domain()}
     assert len(mine) == 2
-    other = subprocess.run([sys.executable, '-c', 'from anyvisloc_ros.tools.dds_domain import claim_domain; '
+    other = subprocess.run([sys.executable, '-c', 'from anyvisloc_ros.tools.common.dds_domain import claim_domain; '
                                                   'print(claim_domain(), claim_domain())'],
                            capture_output=True, text=True, timeout=60, check=True).stdout.split()
     theirs = {int(d) for d in other}

@@ -16,7 +16,7 @@ import pytest
 
 from anyvisloc_ros.core import onnx_models as om
 from anyvisloc_ros.core import onnx_session as osn
-from anyvisloc_ros.tools import export_models as em
+from anyvisloc_ros.tools.export import models as em
 
 MODELS_DIR = om.default_models_dir()
 pytestmark = pytest.mark.skipif(

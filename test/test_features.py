@@ -15,7 +15,7 @@ from anyvisloc_ros import catalog
 from anyvisloc_ros.config import ConfigError, LocalizerConfig, build_config
 from anyvisloc_ros.core import features as F
 from anyvisloc_ros.core.features import FeatureConfig, Features, create_extractor, create_matcher, registry
-from anyvisloc_ros.tools.benchkit import procedural_texture
+from anyvisloc_ros.tools.bench.benchkit import procedural_texture
 
 
 @pytest.fixture(scope='module')

@@ -15,8 +15,8 @@ from anyvisloc_ros.core.camera import angle_between_rotations_deg
 from anyvisloc_ros.core.geo import GeoAnchor
 from anyvisloc_ros.data.anyvisloc import MapMode, read_sample, write_reference
 from anyvisloc_ros.data.synthetic.flight_record import apply_attitude_error, read_flight_json
-from anyvisloc_ros.tools import bagio
-from anyvisloc_ros.tools.dds_eval import is_dataset_replay
+from anyvisloc_ros.tools.common import bagio
+from anyvisloc_ros.tools.evaluation.dds_eval import is_dataset_replay
 
 # 200 km west of the UTM 33 central meridian: a grid convergence of about -1.8 deg
 GEO = {'crs': 'EPSG:32633', 'origin_easting': 300000.0, 'origin_northing': 5000000.0}

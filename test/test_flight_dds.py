@@ -19,7 +19,7 @@ rclpy = pytest.importorskip('rclpy', reason='rclpy (ros-jazzy-rclpy) is not inst
 def test_flight_bag_through_the_nodes(tmp_path, monkeypatch, capsys):
     from anyvisloc_ros import cli
     from anyvisloc_ros.data.synthetic.town import TownSpec, generate_town
-    from anyvisloc_ros.tools.dds_domain import claim_domain
+    from anyvisloc_ros.tools.common.dds_domain import claim_domain
 
     require_global_descriptor()
     scene = generate_town(TownSpec(seed=4, size_px=800, gsd=0.5, dsm_gsd=1.0), tmp_path / 'scene')

@@ -1,4 +1,4 @@
-"""The flight metrics on hand-made answer sequences (tools/flight_metrics.py, flight_report.py)."""
+"""The flight metrics on hand-made answer sequences (tools/flight/metrics.py, report.py)."""
 from __future__ import annotations
 
 import json
@@ -7,9 +7,9 @@ import math
 import pytest
 
 from anyvisloc_ros.data.synthetic.flight import Segment
-from anyvisloc_ros.tools.flight_metrics import FrameResult, Relocalization, TrackReport, flight_metrics
-from anyvisloc_ros.tools.flight_report import flight_frames, flight_lines, flight_segments, write_flight_report
-from anyvisloc_ros.tools.report import SampleRecord
+from anyvisloc_ros.tools.common.report import SampleRecord
+from anyvisloc_ros.tools.flight.metrics import FrameResult, Relocalization, TrackReport, flight_metrics
+from anyvisloc_ros.tools.flight.report import flight_frames, flight_lines, flight_segments, write_flight_report
 
 INF = math.inf
 

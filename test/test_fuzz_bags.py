@@ -19,7 +19,7 @@ from rosbags.typesys import Stores, get_typestore
 
 from anyvisloc_ros import interfaces as itf
 from anyvisloc_ros.errors import BagReadError
-from anyvisloc_ros.tools import bagio
+from anyvisloc_ros.tools.common import bagio
 from fuzz_helpers import mutated
 
 DEMO = Path(__file__).resolve().parents[1] / 'bags' / 'demo_town'

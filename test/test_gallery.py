@@ -20,7 +20,7 @@ from anyvisloc_ros.core.gallery import (CACHE_VERSION, OBLIQUE_FOOTPRINT_FACTOR,
                                         plan_levels, read_tile, tile_centres)
 from anyvisloc_ros.core.gallery_build import build_gallery
 from anyvisloc_ros.core.refmap import ReferenceMap
-from anyvisloc_ros.tools.benchkit import procedural_texture
+from anyvisloc_ros.tools.bench.benchkit import procedural_texture
 
 MAP_PX, MAP_GSD = 320, 0.5      # 160 m square
 

@@ -1,4 +1,4 @@
-"""``anyvisloc gallery-cache`` (tools/gallery_cache.py) on a small generated town: each cache of the
+"""``anyvisloc gallery-cache`` (tools/gallery/cache.py) on a small generated town: each cache of the
 map told by its key, --prune deleting only what nothing can load, the other configurations only
 when asked, and never a cache whose build lock is held or the one in use."""
 from __future__ import annotations
@@ -15,7 +15,7 @@ from anyvisloc_ros.core.gallery_chunks import lock_path
 from anyvisloc_ros.core.onnx_models import ModelError, load_manifest
 from anyvisloc_ros.core.pipeline import make_gallery
 from anyvisloc_ros.data.maps import open_map
-from anyvisloc_ros.tools.runner import config_from_args
+from anyvisloc_ros.tools.common.runner import config_from_args
 
 SETS = ['gallery.altitude_min_m=90', 'gallery.altitude_max_m=130']
 

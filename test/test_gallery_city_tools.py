@@ -1,4 +1,4 @@
-"""The city benchmarks' own parts (tools/citykit.py, tools/bench_scale.py): the upsampled city map
+"""The city benchmarks' own parts (tools/bench/citykit.py, tools/bench/scale.py): the upsampled city map
 lies where the town it comes from lies, and a scaled gallery is made of the city's real tiles."""
 from __future__ import annotations
 
@@ -10,8 +10,8 @@ from anyvisloc_ros.core.features import FeatureConfig, create_extractor
 from anyvisloc_ros.core.gallery import Gallery
 from anyvisloc_ros.core.gallery_build import build_gallery
 from anyvisloc_ros.data.maps import open_map
-from anyvisloc_ros.tools.bench_scale import COPY_STEP_M, scaled_cache
-from anyvisloc_ros.tools.citykit import CitySpec, make_city
+from anyvisloc_ros.tools.bench.citykit import CitySpec, make_city
+from anyvisloc_ros.tools.bench.scale import COPY_STEP_M, scaled_cache
 from test_gallery import gallery_cfg, make_map
 
 

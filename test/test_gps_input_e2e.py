@@ -44,7 +44,7 @@ def town(tmp_path_factory):
     from anyvisloc_ros.data.anyvisloc import read_reference
     from anyvisloc_ros.data.synthetic.town import TownSpec, generate_town
     from anyvisloc_ros.data.synthetic.views import ViewSamplingConfig, render_views, sample_views
-    from anyvisloc_ros.tools.replay_writer import ReplayOptions, replay
+    from anyvisloc_ros.tools.replay.writer import ReplayOptions, replay
 
     root = tmp_path_factory.mktemp('gps_input_e2e')
     scene = generate_town(TownSpec(seed=4, size_px=800, gsd=0.5, dsm_gsd=1.0), root / 'scene')
@@ -77,8 +77,9 @@ def test_replayed_bag_through_nodes_and_bridge(town, monkeypatch):
     from rosbags.highlevel import AnyReader
     from rosbags.typesys import Stores, get_typestore
 
-    from anyvisloc_ros.tools import bag_eval, bagio
-    from anyvisloc_ros.tools.evaluate import config_from_args
+    from anyvisloc_ros.tools.common import bagio
+    from anyvisloc_ros.tools.evaluation import bag_eval
+    from anyvisloc_ros.tools.evaluation.evaluate import config_from_args
 
     root, anchor = town['root'], town['anchor']
     env = ros_env()
@@ -177,7 +178,7 @@ def test_localizes_from_autopilot_telemetry(town):
     from anyvisloc_ros import interfaces as itf
     from anyvisloc_ros import codec
     from anyvisloc_ros.nodes import messages
-    from anyvisloc_ros.tools import bagio
+    from anyvisloc_ros.tools.common import bagio
 
     root, anchor, refmap = town['root'], town['anchor'], town['refmap']
     env = ros_env()

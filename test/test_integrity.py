@@ -1,4 +1,4 @@
-"""Integrity statistics per hard case (tools/integrity.py) and ``anyvisloc bench integrity``."""
+"""Integrity statistics per hard case (tools/evaluation/integrity.py) and ``anyvisloc bench integrity``."""
 from __future__ import annotations
 
 import csv
@@ -10,10 +10,10 @@ from scipy.stats import binom
 
 from anyvisloc_ros.cli import main
 from anyvisloc_ros.errors import AnyVisLocFormatError
-from anyvisloc_ros.tools.integrity import (NO_CASE, OVERALL, Outcome, annotate_run, case_labels, declared_map_sigma_m,
-                                           clopper_pearson_lower, clopper_pearson_upper, group_stats,
-                                           outcomes_from_csv, per_case)
-from anyvisloc_ros.tools.report import SampleRecord, write_report
+from anyvisloc_ros.tools.common.report import SampleRecord, write_report
+from anyvisloc_ros.tools.evaluation.integrity import (NO_CASE, OVERALL, Outcome, annotate_run, case_labels,
+                                                      declared_map_sigma_m, clopper_pearson_lower,
+                                                      clopper_pearson_upper, group_stats, outcomes_from_csv, per_case)
 
 
 def _no_nan(name):

@@ -30,7 +30,7 @@ def test_every_tool_entry_point_is_under_the_independence_contract():
     import configparser
 
     from anyvisloc_ros import cli
-    from anyvisloc_ros.tools import bench
+    from anyvisloc_ros.tools.bench import cli as bench
     cfg = configparser.ConfigParser()
     cfg.read(ROOT / 'setup.cfg')
     listed = set(cfg['importlinter:contract:tool-entry-points']['modules'].split())

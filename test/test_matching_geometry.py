@@ -18,7 +18,7 @@ from anyvisloc_ros.core.features import FeatureConfig, Features, Matches, create
 from anyvisloc_ros.core.refmap import ReferenceMap
 from anyvisloc_ros.data.maps import open_anyvisloc
 from anyvisloc_ros.data.synthetic import render
-from anyvisloc_ros.tools.benchkit import procedural_texture
+from anyvisloc_ros.tools.bench.benchkit import procedural_texture
 
 TILT = 30.0
 ALTITUDE = 120.0     # above the ground at the view centre, metres

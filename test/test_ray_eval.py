@@ -22,10 +22,10 @@ import pytest
 
 from anyvisloc_ros.cli import main
 from anyvisloc_ros.core.onnx_models import ModelError, load_manifest
-from anyvisloc_ros.tools.checkpoint import RECORDS_FILE
-from anyvisloc_ros.tools.evaljob import RunSpec, evaluate_runs
-from anyvisloc_ros.tools.ray_eval import INSTALL_HINT, RayPool, ray_installed
-from anyvisloc_ros.tools.runner import RunOptions, collect_sample_paths, config_from_args
+from anyvisloc_ros.tools.common.runner import RunOptions, collect_sample_paths, config_from_args
+from anyvisloc_ros.tools.evaluation.checkpoint import RECORDS_FILE
+from anyvisloc_ros.tools.evaluation.evaljob import RunSpec, evaluate_runs
+from anyvisloc_ros.tools.evaluation.ray_eval import INSTALL_HINT, RayPool, ray_installed
 
 pytestmark = pytest.mark.models
 
@@ -211,8 +211,8 @@ def test_a_checkpoint_record_reads_back_bit_for_bit():
 
     import numpy as np
 
-    from anyvisloc_ros.tools.checkpoint import record_from_json, record_to_json
-    from anyvisloc_ros.tools.report import SampleRecord, json_text
+    from anyvisloc_ros.tools.common.report import SampleRecord, json_text
+    from anyvisloc_ros.tools.evaluation.checkpoint import record_from_json, record_to_json
     rec = SampleRecord(sample_id='L01_0007', scene='L01', status='NO_FIX', reason='few_inliers', detail='12 < 35',
                        error_m=math.inf, error_ungated_m=0.1 + 0.2, pred_x=np.float64(1 / 3), pred_y=-math.inf,
                        true_x=2.5, true_y=-7.25, altitude_m=120.0, pitch_deg=61.0, yaw_deg=359.9, n_inliers=np.int64(12),

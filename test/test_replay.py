@@ -23,9 +23,9 @@ from anyvisloc_ros import interfaces as itf
 from anyvisloc_ros.core.camera import Camera, Pose, R_to_attitude, angle_between_rotations_deg, attitude_to_R
 from anyvisloc_ros.core.geo import GeoAnchor
 from anyvisloc_ros.data.anyvisloc import MapMode, read_sample, sample_from_pose, write_reference, write_sample
-from anyvisloc_ros.tools import bagio
+from anyvisloc_ros.tools.common import bagio
 from anyvisloc_ros.core.camera import perturb_attitude
-from anyvisloc_ros.tools.replay import TOPIC_REPLAY_INFO
+from anyvisloc_ros.tools.replay.cli import TOPIC_REPLAY_INFO
 
 W, H = 64, 48
 MAP_PX, MAP_RES = 400, 0.5          # 200 m x 200 m map
@@ -308,7 +308,7 @@ def test_corrupt_sample_is_skipped_and_named(tmp_path, caplog):
     scene = write_scene(tmp_path / 'L01', default_poses(4))
     bad = scene / 'L01_0003.npz'
     bad.write_bytes(bad.read_bytes()[:200])          # truncated mid-archive
-    with caplog.at_level(logging.WARNING, logger='anyvisloc_ros.tools.replay_writer'):
+    with caplog.at_level(logging.WARNING, logger='anyvisloc_ros.tools.replay.writer'):
         assert replay(scene, tmp_path / 'bag') == 0
     assert 'L01_0003' in caplog.text
     counts = {t: c for t, (_, c) in bagio.bag_topics(tmp_path / 'bag').items()}
@@ -433,7 +433,7 @@ def test_existing_output_and_bad_options_are_refused(tmp_path, scene, capsys):
 
 
 def test_altitude_vocabulary_is_datum_or_agl():
-    from anyvisloc_ros.tools.replay import ReplayError, ReplayOptions
+    from anyvisloc_ros.tools.replay.cli import ReplayError, ReplayOptions
     assert ReplayOptions(altitude='agl').altitude is itf.AltitudeRef.AGL
     assert ReplayOptions().to_json()['altitude'] == 'datum'
     with pytest.raises(ReplayError, match="'range' is not one of \\['datum', 'agl'\\].*'agl'"):

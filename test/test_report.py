@@ -14,9 +14,9 @@ from anyvisloc_ros.core.refmap import ReferenceMap
 from anyvisloc_ros.data.anyvisloc import sample_from_pose
 from anyvisloc_ros.data.priors import PriorNoise, make_prior
 from anyvisloc_ros.errors import ConfigError
-from anyvisloc_ros.tools.report import (CHI2_2DOF_2SIGMA, SampleRecord, compare_table, json_text, score_sample,
-                                        strict_json, summarize, write_report)
-from anyvisloc_ros.tools.runner import config_from_args
+from anyvisloc_ros.tools.common.report import (CHI2_2DOF_2SIGMA, SampleRecord, compare_table, json_text, score_sample,
+                                               strict_json, summarize, write_report)
+from anyvisloc_ros.tools.common.runner import config_from_args
 
 
 def _no_nan(name):

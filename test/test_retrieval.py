@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from anyvisloc_ros.core import retrieval as R
-from anyvisloc_ros.tools.benchkit import procedural_texture
+from anyvisloc_ros.tools.bench.benchkit import procedural_texture
 
 
 def unit_rows(n: int, d: int, seed: int = 0) -> np.ndarray:

@@ -134,7 +134,7 @@ def test_each_matched_point_pair_counts_once():
     """OpenCV SIFT puts one keypoint per dominant orientation, so a place can match the same tile
     point twice; the correspondences, and the match count the gates read, hold each pair once."""
     from anyvisloc_ros.core.features import FeatureConfig, create_extractor, create_matcher
-    from anyvisloc_ros.tools.benchkit import procedural_texture
+    from anyvisloc_ros.tools.bench.benchkit import procedural_texture
     texture = procedural_texture(TILE_PX + 40, TILE_PX + 40, seed=3)
     sift = create_extractor('sift', FeatureConfig(max_size=None, top_k=4096))
     fq, ft = sift.extract(texture[:TILE_PX, :TILE_PX]), sift.extract(texture[17:TILE_PX + 17, 23:TILE_PX + 23])

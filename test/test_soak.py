@@ -19,8 +19,9 @@ pytestmark = pytest.mark.ros
 rclpy = pytest.importorskip('rclpy', reason='rclpy (ros-jazzy-rclpy) is not installed')
 
 from helpers import town_bag  # noqa: E402
-from anyvisloc_ros.tools import bench_soak, soak_metrics  # noqa: E402
-from anyvisloc_ros.tools.dds_domain import claim_domain  # noqa: E402
+from anyvisloc_ros.tools.bench import soak as bench_soak  # noqa: E402
+from anyvisloc_ros.tools.bench import soak_metrics  # noqa: E402
+from anyvisloc_ros.tools.common.dds_domain import claim_domain  # noqa: E402
 
 SOAK_S = 60.0
 SAMPLE_S = 5.0
@@ -29,7 +30,7 @@ WARMUP_S = 20.0
 
 @pytest.fixture(scope='module')
 def soak_run(tmp_path_factory):
-    from anyvisloc_ros.tools.evaluate import config_from_args
+    from anyvisloc_ros.tools.evaluation.evaluate import config_from_args
 
     root, scene, bag, views = town_bag(tmp_path_factory.mktemp('soak'))
     cfg = config_from_args('sift', None, ['gallery.altitude_min_m=90', 'gallery.altitude_max_m=150',

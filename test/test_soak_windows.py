@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import math
 
-from anyvisloc_ros.tools.soak_metrics import Sample, close_last_window
+from anyvisloc_ros.tools.bench.soak_metrics import Sample, close_last_window
 
 
 def _s(t, answers, p50, frames):

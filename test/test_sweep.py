@@ -11,10 +11,10 @@ import pytest
 from anyvisloc_ros.cli import main
 from anyvisloc_ros.core.onnx_models import ModelError, load_manifest
 from anyvisloc_ros.errors import ConfigError
-from anyvisloc_ros.tools.ray_eval import ray_installed
-from anyvisloc_ros.tools.report import SampleRecord, compare_rows, compare_table, summarize
-from anyvisloc_ros.tools.runner import config_from_args
-from anyvisloc_ros.tools.sweep import read_grid
+from anyvisloc_ros.tools.common.report import SampleRecord, compare_rows, compare_table, summarize
+from anyvisloc_ros.tools.common.runner import config_from_args
+from anyvisloc_ros.tools.evaluation.ray_eval import ray_installed
+from anyvisloc_ros.tools.evaluation.sweep import read_grid
 
 
 def _write(tmp_path, text: str):

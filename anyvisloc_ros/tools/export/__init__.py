@@ -1,6 +1,5 @@
-"""Export-side scripts of ``anyvisloc export-models``.
+"""``anyvisloc export-models``: the ONNX models built from the weights in PyPI wheels.  The driver
+(:mod:`.models`, runtime side: build venv, freshness, manifest) runs the torch-side scripts in
+:mod:`.scripts` inside the isolated build venv; runtime code never imports those."""
 
-Everything in this folder imports torch and runs ONLY inside the isolated build venv
-(``.build/export-venv``), started as ``python -m`` -less scripts by
-:mod:`anyvisloc_ros.tools.export_models`.  Runtime code must never import these modules.
-"""
+__all__ = ['models']
