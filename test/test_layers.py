@@ -1,5 +1,5 @@
 """The import contracts in setup.cfg hold (layers one-way, no ROS under the node adapters, no tool
-entry point importing another), checked by import-linter on this tree."""
+entry point importing another, the tool groups layered), checked by import-linter on this tree."""
 from __future__ import annotations
 
 import os
@@ -9,7 +9,7 @@ from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
 CONTRACTS = ('layers are one-way', 'the layers under the adapters import no ROS',
-             'no tool entry point imports another')
+             'no tool entry point imports another', 'tool groups are layered')
 
 
 def test_import_contracts_are_kept():
