@@ -1,5 +1,5 @@
 """The import contracts in setup.cfg hold (layers one-way, no ROS under the node adapters, no tool
-entry point importing another), checked by import-linter on this tree."""
+entry point importing another, the tool groups layered), checked by import-linter on this tree."""
 from __future__ import annotations
 
 import os
@@ -9,7 +9,7 @@ from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
 CONTRACTS = ('layers are one-way', 'the layers under the adapters import no ROS',
-             'no tool entry point imports another')
+             'no tool entry point imports another', 'tool groups are layered')
 
 
 def test_import_contracts_are_kept():
@@ -30,7 +30,7 @@ def test_every_tool_entry_point_is_under_the_independence_contract():
     import configparser
 
     from anyvisloc_ros import cli
-    from anyvisloc_ros.tools import bench
+    from anyvisloc_ros.tools.bench import cli as bench
     cfg = configparser.ConfigParser()
     cfg.read(ROOT / 'setup.cfg')
     listed = set(cfg['importlinter:contract:tool-entry-points']['modules'].split())
