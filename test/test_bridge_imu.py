@@ -87,6 +87,10 @@ def test_the_bridge_imu_declares_the_parameters_then_the_autopilot_estimate(tmp_
             if k % 10 == 0:
                 mav.heartbeat_send(mavutil.mavlink.MAV_TYPE_QUADROTOR, mavutil.mavlink.MAV_AUTOPILOT_PX4, 0, 0, 0)
             k += 1
+            if k in (40, 41, 42):
+                # Garbage on the link: the bridge warns after its info lines, from one call site;
+                # rclpy once refused that and the link's thread died with the Imu.
+                ap.conn.write(b'\xfd\x09\x00\x00garbage-not-mavlink' * 4)
             mav.attitude_send(boot_ms, 0.02, -0.01, 1.2, 0.0, 0.0, 0.0)
             if odometry_yaw_deg and k % 5 == 0:
                 cov = [0.0] * 21
@@ -107,7 +111,7 @@ def test_the_bridge_imu_declares_the_parameters_then_the_autopilot_estimate(tmp_
                 node.create_subscription(Imu, itf.TOPIC_IMU, imus.append, qos_profile_sensor_data)
                 ex.add_node(node)
                 threading.Thread(target=ex.spin, daemon=True).start()
-                wait_for(lambda: len(imus) >= 5, 60, 'the Imu from ATTITUDE', [bridge])
+                wait_for(lambda: len(imus) >= 60, 60, 'the Imu from ATTITUDE, after the garbage too', [bridge])
                 first = imus[-1]
                 asked = [m.param1 for m in ap.of('COMMAND_LONG')
                          if m.command == mavutil.mavlink.MAV_CMD_SET_MESSAGE_INTERVAL]
@@ -127,6 +131,7 @@ def test_the_bridge_imu_declares_the_parameters_then_the_autopilot_estimate(tmp_
     assert cov[0] == pytest.approx(math.radians(1.0) ** 2) and cov[4] == pytest.approx(math.radians(1.0) ** 2)
     assert codec.imu_heading_sigma_deg(first) == pytest.approx(10.0)
     assert mavutil.mavlink.MAVLINK_MSG_ID_ODOMETRY in asked
+    assert 'garbage' in bridge.log() and 'Traceback' not in bridge.log()
     # With it: the EKF's own variances.
     cov = list(later.orientation_covariance)
     assert cov[0] == pytest.approx(math.radians(0.7) ** 2, rel=1e-3)

@@ -61,7 +61,7 @@ class MavLink:
 
     def __init__(self, url: str, on_message: Callable, log: Callable[[str, str], None],
                  options: LinkOptions = LinkOptions()):
-        self.url, self.opts, self._on_message, self._log = url, options, on_message, log
+        self.url, self.opts, self._on_message, self._log_fn = url, options, on_message, log
         self._conn = None
         self._write_lock = threading.Lock()
         self._status = LinkStatus(url=url)
@@ -70,6 +70,13 @@ class MavLink:
         self._last_bad_log = -1e9
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._run, name='mavlink-link', daemon=True)
+
+    def _log(self, level: str, text: str) -> None:
+        # The reader thread is the bridge: a logger that raises must not end it.
+        try:
+            self._log_fn(level, text)
+        except Exception:  # noqa: BLE001
+            pass
 
     # -- public ----------------------------------------------------------------------------------
     def start(self) -> None:

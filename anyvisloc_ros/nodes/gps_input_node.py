@@ -170,8 +170,16 @@ class GpsInputNode(Node):
 
     # -- logging ------------------------------------------------------------------------------
     def _log_link(self, level: str, text: str):
+        # One call site per severity: rclpy refuses a call site whose severity changes between
+        # calls ("Logger severity cannot be changed between calls"), which ended the link's thread
+        # at its first warning after an info line.
         log = self.get_logger()
-        {'info': log.info, 'warn': log.warning, 'error': log.error}[level](text)
+        if level == 'error':
+            log.error(text)
+        elif level == 'warn':
+            log.warning(text)
+        else:
+            log.info(text)
 
     def _warn_throttled(self, reason: str, text: str):
         now = time.monotonic()
