@@ -20,6 +20,7 @@ COMMANDS = {
     'calibrate': ('anyvisloc_ros.tools.evaluation.calibrate', 'refit a covariance-model term on an evaluation run'),
     'gallery-cache': ('anyvisloc_ros.tools.gallery.cache', "list a map's gallery caches; prune those nothing can use"),
     'bench': ('anyvisloc_ros.tools.bench.cli', 'benchmarks (models, localizer, prior noise)'),
+    'fly': ('anyvisloc_ros.tools.fly.cli', 'fly a GNSS-denied mission in closed loop with an autopilot in SITL'),
     'demo': ('anyvisloc_ros.tools.demo.cli', 'run the main job on the embedded demo scene'),
 }
 #: (subcommand, option) -> the module that runs the subcommand when the option is given:

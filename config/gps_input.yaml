@@ -58,9 +58,9 @@
     # calibrated magnetometer in flight is good to a few degrees, near motors or steel 5-30;
     # ArduPilot streams no attitude covariance.
     heading_sigma_deg: 10.0
-    # Ask for ODOMETRY and declare the EKF's own roll/pitch/yaw variances while they are fresher
-    # than 2 s (PX4 streams them; ArduPilot denies the stream, and the parameters stand).  The
-    # localizer floors the heading at its imu_heading_sigma_floor_deg.
+    # Ask a PX4 autopilot for ODOMETRY and declare its EKF's own roll/pitch/yaw variances while
+    # they are fresher than 2 s (ArduPilot is not asked: it denies the stream, and the parameters
+    # stand).  The localizer floors the heading at its imu_heading_sigma_floor_deg.
     sigmas_from_autopilot: true
     # Rate asked of the autopilot for ATTITUDE and GLOBAL_POSITION_INT (publish_telemetry).
     stream_rate_hz: 20.0

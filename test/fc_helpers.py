@@ -19,7 +19,8 @@ from anyvisloc_ros import interfaces as itf
 from anyvisloc_ros.core.vertical import find_grid
 
 __all__ = ['FALLBACK_N', 'NADIR_MOUNT_RPY_DEG', 'MavReceiver', 'NodeProc', 'camera_to_attitude', 'chi2_2dof',
-           'declare_vertical_datum', 'decoded', 'free_udp_port', 'horizontal_error_m', 'ros_env', 'wait_for']
+           'declare_vertical_datum', 'decoded', 'free_udp_port', 'horizontal_error_m', 'ros_env', 'sitl_skip_reason',
+           'wait_for']
 
 #: A camera looking straight down from a level body, image top towards the nose.
 NADIR_MOUNT_RPY_DEG = (180.0, 0.0, -90.0)
@@ -49,6 +50,25 @@ def decoded(fields, message: str):
     msgs = mavutil.mavlink.MAVLink(None).parse_buffer(buf)
     assert len(msgs) == 1 and msgs[0].get_type() == message.upper(), msgs
     return msgs[0]
+
+
+def sitl_skip_reason(folder: Path, binary: str) -> str | None:
+    """Why a closed loop with the SITL in ``folder`` cannot run here (None: it can): the build,
+    root for its network namespace, or the global descriptor model missing."""
+    import os
+    import shutil
+
+    from anyvisloc_ros.core.onnx_models import ModelError, load_manifest
+    if not (folder / binary).is_file() or not (folder / 'in-netns').is_file():
+        return f"the SITL is not at {folder} (../shared is absent)"
+    if os.geteuid() != 0 or shutil.which('unshare') is None:
+        return "in-netns needs root and util-linux unshare"
+    try:
+        if 'effnet_lite0_gem' not in load_manifest():
+            return "the global descriptor model effnet_lite0_gem is missing (run `anyvisloc export-models`)"
+    except ModelError as e:
+        return f"the global descriptor model is missing ({e})"
+    return None
 
 
 def free_udp_port() -> int:

@@ -15,15 +15,13 @@ from __future__ import annotations
 import json
 import math
 import os
-import shutil
 import subprocess
 import sys
 from pathlib import Path
 
 import numpy as np
 import pytest
-
-from anyvisloc_ros.core.onnx_models import ModelError, load_manifest
+from fc_helpers import sitl_skip_reason
 
 pytestmark = pytest.mark.ros
 
@@ -33,16 +31,7 @@ EKF_POS_HORIZ_ABS = 16      # MAVLink EKF_STATUS_FLAGS
 
 
 def _skip_reason() -> str | None:
-    if not (SITL_DIR / 'arducopter').is_file() or not (SITL_DIR / 'in-netns').is_file():
-        return f"ArduPilot SITL is not at {SITL_DIR} (../shared is absent)"
-    if os.geteuid() != 0 or shutil.which('unshare') is None:
-        return "in-netns needs root and util-linux unshare"
-    try:
-        if 'effnet_lite0_gem' not in load_manifest():
-            return "the global descriptor model effnet_lite0_gem is missing (run `anyvisloc export-models`)"
-    except ModelError as e:
-        return f"the global descriptor model is missing ({e})"
-    return None
+    return sitl_skip_reason(SITL_DIR, 'arducopter')
 
 
 def _metres(lat0: float, lon0: float, lat: float, lon: float) -> float:

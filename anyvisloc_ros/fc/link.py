@@ -137,12 +137,14 @@ class MavLink:
                 pass
         self._status.state = state
 
-    def _request_streams(self, target: int) -> None:
+    def _request_streams(self, target: int, autopilot: int) -> None:
         streams = []
         if self.opts.stream_rate_hz > 0:
             streams += [(m, self.opts.stream_rate_hz) for m in (mavlink.MAVLINK_MSG_ID_ATTITUDE,
                                                               mavlink.MAVLINK_MSG_ID_GLOBAL_POSITION_INT)]
-        if self.opts.odometry_rate_hz > 0:
+        if self.opts.odometry_rate_hz > 0 and autopilot == mavlink.MAV_AUTOPILOT_PX4:
+            # Only PX4 streams it.  ArduPilot denies it, then says "No ap_message for mavlink id
+            # (331)" in a STATUSTEXT every second for the rest of the flight.
             # A slow stream: the variances change slowly, and ODOMETRY is 230 bytes on a radio link.
             streams.append((mavlink.MAVLINK_MSG_ID_ODOMETRY, self.opts.odometry_rate_hz))
         for msg_id, rate_hz in streams:
@@ -166,7 +168,7 @@ class MavLink:
             found = was == 'waiting'
             self._log('info' if found else 'warn',
                       f"MAVLink autopilot {msg.get_srcSystem()} {'found' if found else 'back'} on {self.url}")
-            self._request_streams(msg.get_srcSystem())
+            self._request_streams(msg.get_srcSystem(), msg.autopilot)
 
     def _read_one(self, now: float) -> None:
         msg = self._conn.recv_match(blocking=True, timeout=0.1)

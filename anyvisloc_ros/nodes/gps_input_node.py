@@ -72,9 +72,10 @@ GPS_INPUT_PARAMS = [
     NodeParam('heading_sigma_deg', 10.0, "Heading 1-sigma the Imu declares (about the up axis) when the autopilot "
               "gives none: a calibrated magnetometer in flight is good to a few degrees, near motors or steel "
               "5-30; ArduPilot streams no attitude covariance.", lo=0.01, hi=180.0),
-    NodeParam('sigmas_from_autopilot', True, "Ask for ODOMETRY and declare the EKF's own roll/pitch/yaw variances "
-              "while they are fresher than 2 s (PX4 streams them; ArduPilot denies the stream, and the "
-              "parameters stand).  The localizer floors the heading at its imu_heading_sigma_floor_deg."),
+    NodeParam('sigmas_from_autopilot', True, "Ask a PX4 autopilot for ODOMETRY and declare its EKF's own "
+              "roll/pitch/yaw variances while they are fresher than 2 s (ArduPilot is not asked: it denies the "
+              "stream, and the parameters stand).  The localizer floors the heading at its "
+              "imu_heading_sigma_floor_deg."),
     NodeParam('stream_rate_hz', 20.0, "Rate asked of the autopilot for ATTITUDE and GLOBAL_POSITION_INT "
               "(publish_telemetry).", lo=0.1, hi=200.0),
     NodeParam('altitude_source', 'msl', "'msl': GLOBAL_POSITION_INT.alt + msl_to_datum_m - height_offset; "

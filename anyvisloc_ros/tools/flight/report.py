@@ -88,7 +88,7 @@ def plot_flight(out_dir: Path, frames: Sequence[FrameResult], segments: Sequence
 
     fig, ax = plt.subplots(figsize=(7, 7))
     if refmap is not None:
-        _backdrop(ax, refmap)
+        draw_backdrop(ax, refmap)
     ax.plot(true[:, 0], true[:, 1], '-', lw=1.2, color='k', label='true path')
     for lo, hi, colour, label in ((-1.0, GOOD_FIX_M, 'tab:green', f'FIX <= {GOOD_FIX_M:g} m'),
                                   (GOOD_FIX_M, BAD_FIX_M, 'tab:orange', f'FIX {GOOD_FIX_M:g}-{BAD_FIX_M:g} m'),
@@ -133,7 +133,8 @@ def plot_flight(out_dir: Path, frames: Sequence[FrameResult], segments: Sequence
     return [path_png, err_png]
 
 
-def _backdrop(ax, refmap):
+def draw_backdrop(ax, refmap):
+    """The map's ortho under a plot in map coordinates (nothing, with a warning, if it cannot be read)."""
     xmin, ymin, xmax, ymax = refmap.bounds
     try:
         img, _ = refmap.read_ortho_region(xmin, ymin, xmax, ymax, max(xmax - xmin, ymax - ymin) / 800.0)
@@ -166,5 +167,5 @@ def flight_lines(m: FlightMetrics) -> list[str]:
     return lines
 
 
-__all__ = ['flight_frames', 'flight_info', 'flight_lines', 'flight_segments', 'plot_flight', 'report_flight',
+__all__ = ['draw_backdrop', 'flight_frames', 'flight_info', 'flight_lines', 'flight_segments', 'plot_flight', 'report_flight',
            'write_flight_report']
