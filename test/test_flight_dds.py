@@ -67,9 +67,11 @@ def test_a_compass_15_degrees_off_gets_fixes_with_the_shipped_defaults(tmp_path,
                      '--altitude-max', '140', '--pitch-min', '70', '--heading-bias', '15', '--quiet']) == 0
     assert cli.main(['replay', str(views), '-o', str(bag), '--no-progress']) == 0
     monkeypatch.setenv('ROS_DOMAIN_ID', str(claim_domain()))
+    # At the recorded rate the 5 s flight spans several 1 s diagnostics periods, so a tracking
+    # status with the compass's word arrives before the nodes stop.
     assert cli.main(['evaluate', '--bag', str(bag), '--preset', 'sift', '--set', 'gallery.altitude_min_m=90',
                      '--set', 'gallery.altitude_max_m=150', '--set', f"gallery.cache_dir={tmp_path / 'cache'}",
-                     '--out', str(out), '--no-progress']) == 0
+                     '--rate', 'recorded', '--out', str(out), '--no-progress']) == 0
     summary = json.loads((out / 'summary.json').read_text())
     m = json.loads((out / 'flight_metrics.json').read_text())
     assert m['frames'] == 10 and m['fixes'] >= 8, (m['fixes'], summary['failures'])
