@@ -8,8 +8,8 @@ leg, and finishes the survey on the fixes.  The report judges the EKF against th
 
 - :mod:`.link`: the ground station's MAVLink link (parameters, modes, the mission, a message log);
 - :mod:`.ardupilot`: ArduCopter SITL with its second GPS fed by the bridge;
-- :mod:`.px4`: PX4 SITL (SIH) with the bridge as EKF2's auxiliary global position (written, not yet
-  flown in closed loop);
+- :mod:`.px4`: PX4 SITL (SIH) with the bridge as EKF2's auxiliary global position (it flies on
+  GNSS; at the GNSS loss PX4 blind-lands, not yet understood);
 - :mod:`.survey`: the mission over the map;
 - :mod:`.camera`: the camera simulator (truth -> Image, CameraInfo and /clock);
 - :mod:`.mission`: one flight, start to end;

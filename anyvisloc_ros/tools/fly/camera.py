@@ -123,6 +123,7 @@ class CameraSim:
         self._thread.start()
 
     def stop(self):
+        self.truth.on_time = None           # the link's thread outlives this node
         self._stop.set()
         self._thread.join(5)
 

@@ -24,8 +24,8 @@ _IN_NETNS = 'ANYVISLOC_FLY_IN_NETNS'
 
 def configure(parser: argparse.ArgumentParser) -> None:
     parser.add_argument('--autopilot', choices=('ardupilot', 'px4'), default='ardupilot',
-                        help='ArduCopter SITL with EKF3, or PX4 SITL (SIH) with EKF2 (default ardupilot; the PX4 '
-                             'path is written but not yet flown in closed loop)')
+                        help='ArduCopter SITL with EKF3, or PX4 SITL (SIH) with EKF2 (default ardupilot; with PX4 '
+                             'the vehicle flies on GNSS, but blind-lands at the GNSS loss: not yet working)')
     parser.add_argument('--autopilot-path', default=None, metavar='DIR',
                         help='the SITL folder with its in-netns (default ../shared/tools/ardupilot-sitl or '
                              '../shared/tools/px4-sitl)')

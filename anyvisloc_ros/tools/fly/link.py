@@ -143,7 +143,8 @@ class GroundLink:
         raise LinkError(f"no COMMAND_ACK for command {cmd}")
 
     def stream(self, msg_id: int, rate_hz: float):
-        self.command(self.mavutil.mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, msg_id, 1e6 / rate_hz, accept=(0, 2, 3))
+        # A stream the autopilot does not have (PX4: GPS2_RAW, EKF_STATUS_REPORT) is not an error.
+        self.command(self.mavutil.mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, msg_id, 1e6 / rate_hz, accept=(0, 2, 3, 4))
 
     def set_mode(self, name: str, timeout: float = 15.0):
         mode_id = self.conn.mode_mapping()[name]
