@@ -67,7 +67,7 @@ def test_the_report_judges_the_ekf_against_the_truth_after_the_gnss_loss():
             r.on_fix(SimpleNamespace(header=SimpleNamespace(stamp=stamp), status=SimpleNamespace(status=0),
                                      latitude=lat, longitude=-123.0, position_covariance=[4.0, 0, 0, 0, 4.0, 0, 0, 0, 9]))
     r.event('landed')
-    r.take(None, truth)
+    r.take(truth)
     s = analyse(r)
     e = s['ekf_error_denied_m']
     assert e['n'] == 150 and e['p50'] == pytest.approx(2.0, abs=0.05) and e['max'] == pytest.approx(2.0, abs=0.05)

@@ -113,7 +113,7 @@ def fly_mission(args, sitl_dir: Path, out: Path) -> dict:
     finally:
         # Each step on its own: the report is written whatever stopped the flight.
         for step in (lambda: cam and cam.stop(), lambda: ros and ros.close(), lambda: stop_nodes(procs),
-                     lambda: link and record.take(link, truth), lambda: link and link.close(), sitl.stop):
+                     lambda: link and record.take(truth), lambda: link and link.close(), sitl.stop):
             try:
                 step()
             except Exception as e:  # noqa: BLE001

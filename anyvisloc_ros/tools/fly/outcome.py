@@ -68,7 +68,7 @@ class FlightRecord:
         with self._lock:
             return [(t, d) for t, k, d in self.mavlink if k == kind]
 
-    def take(self, link, truth: TruthLog):
+    def take(self, truth: TruthLog):
         with truth.lock:
             self.truth = list(truth.samples)
 
