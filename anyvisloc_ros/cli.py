@@ -41,6 +41,9 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv=None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
+    # The command line as given (a command that re-runs itself elsewhere, as fly in its network
+    # namespace, needs it; sys.argv is the host program's when main() is called from Python).
+    args._argv = list(sys.argv[1:] if argv is None else argv)
     if not args.command:
         parser.print_help()
         return 2

@@ -68,7 +68,7 @@ def run(args) -> int:
     if os.geteuid() == 0 and not os.environ.get(_IN_NETNS):
         # The simulator binds every address: keep it and every node in a loopback-only namespace.
         env = dict(os.environ, **{_IN_NETNS: '1'})
-        argv = [a if a != args.out else str(out) for a in sys.argv[1:]]
+        argv = [a if a != args.out else str(out) for a in args._argv]
         if args.out is None:
             argv += ['--out', str(out)]
         return subprocess.call([str(sitl_dir / 'in-netns'), sys.executable, '-m', 'anyvisloc_ros.cli', *argv], env=env)
