@@ -24,11 +24,13 @@ from anyvisloc_ros import interfaces as itf
 from anyvisloc_ros.core.camera import Camera, Pose
 from anyvisloc_ros.fc import attitude_to_enu_flu
 
-__all__ = ['CameraSim', 'TruthLog', 'TruthSample', 'SIM_EPOCH_S']
+__all__ = ['CameraSim', 'SIM_EPOCH_S', 'TRUTH_TOLERANCE_S', 'TruthLog', 'TruthSample', 'nearest_truth']
 
 #: Simulated time 0 (the autopilot's boot) on the nodes' clock: 2023-11-14T22:13:20Z, so that
 #: stamps, GPS weeks and bag times look like a real flight's.
 SIM_EPOCH_S = 1_700_000_000.0
+#: Farthest a truth sample may be from the time it stands for (the truth streams at 25 Hz).
+TRUTH_TOLERANCE_S = 0.25
 
 
 @dataclass(frozen=True)
@@ -88,12 +90,17 @@ class TruthLog:
             return self.samples[-1] if self.samples else None
 
     def at(self, t: float) -> TruthSample | None:
-        """The sample nearest ``t`` (within 0.2 s), else None."""
+        """The sample nearest ``t`` (within :data:`TRUTH_TOLERANCE_S`), else None."""
         with self.lock:
-            i = bisect.bisect_left(self._ts, t)
-            near = [self.samples[j] for j in (i - 1, i) if 0 <= j < len(self.samples)]
-        near = [s for s in near if abs(s.t - t) <= 0.2]
-        return min(near, key=lambda s: abs(s.t - t)) if near else None
+            return nearest_truth(self.samples, self._ts, t)
+
+
+def nearest_truth(samples: list[TruthSample], ts, t: float) -> TruthSample | None:
+    """The sample of ``samples`` (times ``ts``, increasing) nearest ``t``, if within
+    :data:`TRUTH_TOLERANCE_S`."""
+    i = bisect.bisect_left(ts, t)
+    near = [samples[j] for j in (i - 1, i) if 0 <= j < len(samples) and abs(samples[j].t - t) <= TRUTH_TOLERANCE_S]
+    return min(near, key=lambda s: abs(s.t - t)) if near else None
 
 
 class CameraSim:

@@ -14,7 +14,7 @@ from pathlib import Path
 import numpy as np
 
 from anyvisloc_ros.tools.flight.report import draw_backdrop
-from anyvisloc_ros.tools.fly.camera import SIM_EPOCH_S, TruthLog
+from anyvisloc_ros.tools.fly.camera import SIM_EPOCH_S, TruthLog, nearest_truth
 from anyvisloc_ros.tools.fly.survey import Survey
 
 __all__ = ['FlightRecord', 'write_outcome']
@@ -78,15 +78,6 @@ def _geod():
     return Geod(ellps='WGS84')
 
 
-def _truth_at(truth: list, ts: np.ndarray, t: float):
-    i = int(np.searchsorted(ts, t))
-    cand = [j for j in (i - 1, i) if 0 <= j < len(truth)]
-    if not cand:
-        return None
-    j = min(cand, key=lambda j: abs(ts[j] - t))
-    return truth[j] if abs(ts[j] - t) <= 0.25 else None
-
-
 def _stats(v: list[float]) -> dict:
     a = np.asarray(v, dtype=np.float64)
     a = a[np.isfinite(a)]
@@ -99,7 +90,7 @@ def _stats(v: list[float]) -> dict:
 def analyse(r: FlightRecord) -> dict:
     geod = _geod()
     truth = r.truth
-    ts = np.array([s.t for s in truth])
+    ts = [s.t for s in truth]
     texts = [(t, d['text']) for t, d in r.of('STATUSTEXT')]
     t_loss = r.t('gnss_lost')
     # The flight ends at touchdown (ArduPilot's SITL says it; else the disarm): the EKF on the
@@ -108,7 +99,7 @@ def analyse(r: FlightRecord) -> dict:
     t_land = touchdown[0] if touchdown else r.t('landed')
     ekf = []
     for t, d in r.of('GLOBAL_POSITION_INT'):
-        s = _truth_at(truth, ts, d['time_boot_ms'] / 1000.0)
+        s = nearest_truth(truth, ts, d['time_boot_ms'] / 1000.0)
         if s is None or d['lat'] == 0:
             continue
         err = geod.inv(s.lon, s.lat, d['lon'] / 1e7, d['lat'] / 1e7)[2]
@@ -116,7 +107,7 @@ def analyse(r: FlightRecord) -> dict:
     denied = [e for t, e, *_ in ekf if t_loss is not None and t >= t_loss and (t_land is None or t <= t_land)]
     fixes = []
     for t, ok, lat, lon, sigma, _ in r.fixes:
-        s = _truth_at(truth, ts, t)
+        s = nearest_truth(truth, ts, t)
         err = geod.inv(s.lon, s.lat, lon, lat)[2] if ok and s is not None else math.nan
         fixes.append((t, ok, float(err), sigma))
     in_denied = [f for f in fixes if t_loss is not None and f[0] >= t_loss and (t_land is None or f[0] <= t_land)]
