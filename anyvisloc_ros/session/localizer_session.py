@@ -6,6 +6,8 @@ Callbacks only store: images go with their arrival time into a one-slot mailbox
 buffers, CameraInfo and odometry into one slot each.  The worker calls :meth:`process` on the
 newest image; it returns an :class:`Outcome` that the node publishes.  Every decision (drop, NO_FIX
 with which reason, FIX) is made here, so it is unit-tested without DDS (``test/test_session.py``).
+One frame's path from admission to outcome is one responsibility, so the module stays whole at
+about 400 lines; what is not on that path lives beside it (``outcome``, ``tracking``, ``gallery``).
 """
 from __future__ import annotations
 
